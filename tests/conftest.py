@@ -1,0 +1,45 @@
+"""Shared fixtures: float64 mode, paths to the real sample data in ../shared/data."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def shared_data_dir() -> Path:
+    """Folder of real sample data: $JAXGLUE_SHARED_DATA, else ../shared/data beside the repo."""
+    env = os.environ.get("JAXGLUE_SHARED_DATA")
+    return Path(env) if env else REPO.parent / "shared" / "data"
+
+
+@pytest.fixture
+def x64():
+    """Run the test body with 64-bit JAX types (the float64 reference mode)."""
+    with jax.enable_x64(True):
+        yield
+
+
+@pytest.fixture
+def shared_data():
+    """Path of ../shared/data; the test is skipped with a reason when it is absent."""
+    d = shared_data_dir()
+    if not d.is_dir():
+        pytest.skip(f"real sample data not found at {d} (set JAXGLUE_SHARED_DATA to its folder)")
+    return d
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
+
+
+def random_rotation_vectors(rng: np.random.Generator, n: int, max_angle: float = np.pi) -> np.ndarray:
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    return axis * rng.uniform(0, max_angle, size=(n, 1))
