@@ -1,0 +1,39 @@
+"""The command-line entry points exist, parse their arguments and say what they can do."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+
+import jaxglue
+from conftest import REPO
+
+
+def run(script: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(REPO / script), *args], capture_output=True,
+                          text=True, timeout=120, cwd=REPO)
+
+
+def test_train_reports_not_yet_available():
+    r = run("train.py", "--dataset", "synthetic")
+    assert r.returncode == 2
+    assert "training is not available yet" in r.stderr
+    assert r.stdout == ""  # nothing that looks like a result
+
+
+def test_evaluate_reports_not_yet_available():
+    r = run("evaluate.py", "--ckpt", "runs/x")
+    assert r.returncode == 2
+    assert "evaluation is not available yet" in r.stderr
+
+
+def test_help_works():
+    for script in ("train.py", "evaluate.py"):
+        r = run(script, "--help")
+        assert r.returncode == 0 and "usage" in r.stdout
+
+
+def test_version_matches_pyproject():
+    text = (REPO / "pyproject.toml").read_text()
+    assert re.search(r'^version = "([^"]+)"', text, re.M).group(1) == jaxglue.__version__

@@ -1,0 +1,260 @@
+"""The spatial distribution prior: analytic warps, masking, NumPy reference, real TUM pair."""
+
+from __future__ import annotations
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxglue import geometry as g
+from jaxglue import prior as P
+
+H_IMG, W_IMG = 480, 640
+SIZE = (H_IMG, W_IMG)
+K = np.array([[520.0, 0, 320.0], [0, 515.0, 240.0], [0, 0, 1.0]])
+
+
+def np_cross_sqdist(pred, valid, other, size):
+    """Loop-based NumPy reference of the normalised cross prior."""
+    h, w = size
+    out = np.zeros((len(pred), len(other)))
+    for i in range(len(pred)):
+        if not valid[i]:
+            continue
+        for j in range(len(other)):
+            out[i, j] = ((pred[i, 0] - other[j, 0]) / w) ** 2 + ((pred[i, 1] - other[j, 1]) / h) ** 2
+    return out
+
+
+def plane_depth(Kc, n, d, size):
+    vv, uu = np.mgrid[0:size[0], 0:size[1]].astype(np.float64)
+    rays = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(Kc).T
+    return d / (rays @ n)
+
+
+def plane_pair(rng, n_pts=60):
+    """A tilted plane seen from two cameras; kpts_B are the exact images of kpts_A."""
+    n = np.array([0.1, -0.2, 1.0])
+    n /= np.linalg.norm(n)
+    d = 3.0
+    R = np.asarray(g.so3_exp(np.array([0.04, -0.08, 0.02])))
+    t = np.array([0.15, -0.04, 0.08])
+    T_AB = np.asarray(g.se3(R, t))
+    depth_A = plane_depth(K, n, d, SIZE)
+    n_B = R @ n
+    depth_B = plane_depth(K, n_B, d + n_B @ t, SIZE)
+    Hom = K @ (R + np.outer(t, n) / d) @ np.linalg.inv(K)
+    kpts_A = rng.uniform([40, 40], [600, 440], size=(n_pts, 2))
+    kpts_B = cv2.perspectiveTransform(kpts_A[None], Hom)[0]
+    return kpts_A, kpts_B, depth_A, depth_B, T_AB, Hom
+
+
+def test_identity_motion_gives_self_distances(rng):
+    kpts = rng.uniform([0, 0], [639, 479], size=(50, 2)).astype(np.float32)
+    depth = np.full(SIZE, 2.5, np.float32)
+    pr = P.prior_from_depth(kpts, kpts, depth, depth, K.astype(np.float32), K.astype(np.float32),
+                            np.eye(4, dtype=np.float32))
+    assert pr.d2_AB.dtype == np.float32 and pr.d2_AB.shape == (50, 50)
+    assert pr.valid_A.all() and pr.valid_B.all()
+    np.testing.assert_allclose(np.diag(pr.d2_AB), 0, atol=1e-9)
+    np.testing.assert_allclose(pr.d2_AB, pr.d2_AA, atol=1e-6)
+    np.testing.assert_allclose(pr.d2_BA, pr.d2_BB, atol=1e-6)
+
+
+def test_cross_sqdist_matches_numpy_reference_and_units(rng, x64):
+    pred = rng.uniform(-50, 700, size=(12, 2))
+    other = rng.uniform(0, 640, size=(9, 2))
+    valid = rng.uniform(size=12) > 0.3
+    d2 = np.asarray(P.cross_sqdist(pred, valid, other, SIZE))
+    np.testing.assert_allclose(d2, np_cross_sqdist(pred, valid, other, SIZE), atol=1e-15)
+    # normalised units: W/10 horizontally or H/10 vertically is 0.01
+    a = np.array([[100.0, 100.0]])
+    np.testing.assert_allclose(P.cross_sqdist(a, np.array([True]), a + [W_IMG / 10, 0], SIZE), [[0.01]])
+    np.testing.assert_allclose(P.cross_sqdist(a, np.array([True]), a + [0, H_IMG / 10], SIZE), [[0.01]])
+    s = np.asarray(P.self_sqdist(other, SIZE))
+    np.testing.assert_allclose(s, s.T)
+    np.testing.assert_allclose(np.diag(s), 0)
+
+
+def test_plane_under_known_motion_both_directions(rng, x64):
+    kpts_A, kpts_B, depth_A, depth_B, T_AB, Hom = plane_pair(rng)
+    pr = P.prior_from_depth(kpts_A, kpts_B, depth_A, depth_B, K, K, T_AB)
+    assert pr.valid_A.all() and pr.valid_B.all()
+    # true correspondences are at (numerically) zero distance, and the row minimum
+    px2 = (1.0 / W_IMG) ** 2  # (1 px)^2 in normalised units, roughly
+    assert np.diag(pr.d2_AB).max() < 1e-4 * px2 and np.diag(pr.d2_BA).max() < 1e-4 * px2
+    np.testing.assert_array_equal(np.argmin(pr.d2_AB, 1), np.arange(len(kpts_A)))
+    np.testing.assert_array_equal(np.argmin(pr.d2_BA, 1), np.arange(len(kpts_A)))
+    # the homography prior of the same plane agrees
+    ph = P.prior_from_homography(kpts_A, kpts_B, Hom, SIZE, SIZE)
+    np.testing.assert_allclose(ph.d2_AB, pr.d2_AB, atol=1e-8)
+    np.testing.assert_allclose(ph.d2_BA, pr.d2_BA, atol=1e-8)
+
+
+def test_invalid_depth_rows_are_uninformative(rng, x64):
+    kpts_A, kpts_B, depth_A, depth_B, T_AB, _ = plane_pair(rng, 20)
+    holes = np.array([3, 7, 11])
+    for i in holes:  # knock out the depth around those keypoints
+        u, v = np.round(kpts_A[i]).astype(int)
+        depth_A[v - 2:v + 3, u - 2:u + 3] = 0.0
+    pr = P.prior_from_depth(kpts_A, kpts_B, depth_A, depth_B, K, K, T_AB)
+    valid = np.asarray(pr.valid_A)
+    assert not valid[holes].any() and valid.sum() == 17
+    d2 = np.asarray(pr.d2_AB)
+    np.testing.assert_array_equal(d2[holes], 0.0)  # constant over j: softmax ignores it
+    assert (d2[valid].max(1) > 0).all()
+    # softmax over j of an uninformative row equals the plain softmax of the logits
+    logits = rng.normal(size=(20, 20))
+    att = np.asarray(jax.nn.softmax(logits - d2 / 0.1, -1))
+    np.testing.assert_allclose(att[holes], jax.nn.softmax(logits[holes], -1), atol=1e-12)
+    # a motion that puts all of A's points behind camera B invalidates every A row
+    # (the inverse motion moves B's points 10 m in front of A: those rows stay valid)
+    T_behind = np.asarray(g.se3(np.eye(3), [0.0, 0.0, -10.0]))
+    pb = P.prior_from_depth(kpts_A, kpts_B, depth_A, depth_B, K, K, T_behind)
+    assert not np.asarray(pb.valid_A).any() and np.asarray(pb.valid_B).all()
+    assert np.all(np.asarray(pb.d2_AB) == 0) and np.isfinite(pb.d2_BA).all()
+
+
+def test_depth_only_in_A(rng, x64):
+    kpts_A, kpts_B, depth_A, _, T_AB, _ = plane_pair(rng, 10)
+    pr = P.prior_from_depth(kpts_A, kpts_B, depth_A, None, K, K, T_AB, size_B=SIZE)
+    assert pr.valid_A.all() and not pr.valid_B.any()
+    np.testing.assert_array_equal(pr.d2_BA, 0.0)
+    with pytest.raises(ValueError, match="size_B: required"):
+        P.prior_from_depth(kpts_A, kpts_B, depth_A, None, K, K, T_AB)
+
+
+def synthetic_scene(rng, T_AB, n=80):
+    X_A = rng.uniform([-2, -1.5, 2], [2, 1.5, 8], size=(n, 3))
+    pA, _ = g.project(K, X_A)
+    pB, _ = g.project(K, g.se3_apply(T_AB, X_A))
+    return np.asarray(pA), np.asarray(pB)
+
+
+def test_epipolar_prior_zero_for_true_correspondences(rng, x64):
+    T_AB = np.asarray(g.se3(g.so3_exp(np.array([0.05, 0.1, -0.03])), [0.3, 0.05, 0.1]))
+    kpts_A, kpts_B = synthetic_scene(rng, T_AB)
+    pr = P.prior_from_epipolar(kpts_A, kpts_B, K, K, T_AB, SIZE, SIZE)
+    assert pr.valid_A.all() and pr.valid_B.all()
+    assert np.diag(pr.d2_AB).max() < 1e-16 and np.diag(pr.d2_BA).max() < 1e-16
+    off = np.asarray(pr.d2_AB)[~np.eye(len(kpts_A), dtype=bool)]
+    assert np.median(off) > 1e-3  # other points are generally off the line
+    # line distance in normalised units equals a NumPy point-to-line computation
+    F = np.asarray(g.fundamental_matrix(K, K, T_AB))
+    l = np.concatenate([kpts_A[:1], [[1.0]]], 1) @ F.T
+    a, b, c = l[0]
+    xs, ys = kpts_B[:, 0] / W_IMG, kpts_B[:, 1] / H_IMG
+    ref = (a * W_IMG * xs + b * H_IMG * ys + c) ** 2 / ((a * W_IMG) ** 2 + (b * H_IMG) ** 2)
+    np.testing.assert_allclose(pr.d2_AB[0], ref, rtol=1e-9, atol=1e-20)
+
+
+def test_epipolar_prior_pure_rotation_falls_back_to_homography(rng, x64):
+    T_AB = np.asarray(g.se3(g.so3_exp(np.array([0.05, 0.1, -0.03])), np.zeros(3)))
+    kpts_A, kpts_B = synthetic_scene(rng, T_AB)
+    pr = P.prior_from_epipolar(kpts_A, kpts_B, K, K, T_AB, SIZE, SIZE)
+    assert pr.valid_A.all() and np.isfinite(pr.d2_AB).all()
+    assert np.diag(pr.d2_AB).max() < 1e-16
+    np.testing.assert_array_equal(np.argmin(pr.d2_AB, 1), np.arange(len(kpts_A)))
+
+
+def test_homography_prior_line_at_infinity(x64):
+    Hom = np.array([[1.0, 0, 0], [0, 1, 0], [-0.01, 0, 1]])  # w = 1 - 0.01 u
+    kpts = np.array([[10.0, 10.0], [150.0, 20.0]])  # the second maps beyond infinity
+    pr = P.prior_from_homography(kpts, kpts, Hom, SIZE, SIZE)
+    np.testing.assert_array_equal(pr.valid_A, [True, False])
+    np.testing.assert_array_equal(pr.d2_AB[1], 0.0)
+    assert np.isfinite(pr.d2_AB).all() and np.isfinite(pr.d2_BA).all()
+    with pytest.raises(ValueError, match="H_AB: homography is singular"):
+        P.prior_from_homography(kpts, kpts, np.zeros((3, 3)), SIZE, SIZE)
+
+
+def test_jit_vmap_and_prior_from_warps_agree(rng):
+    pairs = [plane_pair(rng, 30) for _ in range(3)]
+    f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
+    kA, kB, dA, dB, T = (np.stack([f32(p[i]) for p in pairs]) for i in range(5))
+    Kf = f32(K)
+    batched = jax.jit(jax.vmap(lambda a, b, da, db, t: P.prior_from_depth(a, b, da, db, Kf, Kf, t, SIZE, SIZE)))
+    out = batched(kA, kB, dA, dB, T)
+    for i in range(3):
+        one = P.prior_from_depth(kA[i], kB[i], dA[i], dB[i], Kf, Kf, T[i])
+        for a, b in zip(one, jax.tree.map(lambda x: x[i], out)):
+            np.testing.assert_allclose(a, b, atol=1e-6)
+        # the same prior from precomputed warps
+        wA, vA = g.warp_points(kA[i], dA[i], Kf, Kf, T[i])
+        wB, vB = g.warp_points(kB[i], dB[i], Kf, Kf, g.se3_inverse(T[i]))
+        pw = P.prior_from_warps(kA[i], kB[i], wA, vA, wB, vB, SIZE, SIZE)
+        for a, b in zip(one, pw):
+            np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_prior_is_a_pytree():
+    pr = P.prior_from_homography(np.zeros((3, 2)) + 5, np.zeros((4, 2)) + 5, np.eye(3), SIZE, SIZE)
+    leaves = jax.tree.leaves(pr)
+    assert len(leaves) == 6
+    doubled = jax.tree.map(lambda x: x * 2 if x.dtype != bool else x, pr)
+    assert isinstance(doubled, P.Prior)
+
+
+def test_prior_bad_input(rng):
+    kp = rng.uniform(0, 400, size=(5, 2))
+    depth = np.ones(SIZE)
+    with pytest.raises(ValueError, match="kpts_A: empty set of keypoints"):
+        P.prior_from_depth(np.zeros((0, 2)), kp, depth, depth, K, K, np.eye(4))
+    with pytest.raises(ValueError, match="kpts_B: empty set of keypoints"):
+        P.prior_from_homography(kp, np.zeros((0, 2)), np.eye(3), SIZE, SIZE)
+    with pytest.raises(ValueError, match="kpts_B: expected shape"):
+        P.prior_from_epipolar(kp, kp[:, :1], K, K, np.eye(4), SIZE, SIZE)
+    bad = kp.copy()
+    bad[2, 0] = np.inf
+    with pytest.raises(ValueError, match="kpts_A: contains 1 non-finite"):
+        P.prior_from_depth(bad, kp, depth, depth, K, K, np.eye(4))
+    with pytest.raises(ValueError, match="kpts_A: expected a floating-point"):
+        P.prior_from_homography(kp.astype(int), kp, np.eye(3), SIZE, SIZE)
+    with pytest.raises(ValueError, match=r"size_B: image size \(H, W\) must be two positive"):
+        P.prior_from_homography(kp, kp, np.eye(3), SIZE, (0, 640))
+    with pytest.raises(ValueError, match="size_A: expected shape"):
+        P.prior_from_homography(kp, kp, np.eye(3), (480, 640, 3), SIZE)
+    with pytest.raises(ValueError, match="T_AB"):
+        P.prior_from_depth(kp, kp, depth, depth, K, K, np.ones((4, 4)))
+    with pytest.raises(ValueError, match="K_A"):
+        P.prior_from_epipolar(kp, kp, np.eye(4), K, np.eye(4), SIZE, SIZE)
+
+
+def test_real_tum_pair_prior_ranks_verified_matches_first(shared_data, x64):
+    """fr1/xyz pair with mocap pose: the prior puts RANSAC-verified SIFT matches nearest."""
+    case = shared_data / "tum_fr1_xyz_pairs" / "case_1"
+    if not case.is_dir():
+        pytest.skip(f"{case} not found")
+    img_A = cv2.imread(str(case / "img_prev.png"), cv2.IMREAD_GRAYSCALE)
+    img_B = cv2.imread(str(case / "img_curr.png"), cv2.IMREAD_GRAYSCALE)
+    depth_A = cv2.imread(str(case / "dep_prev.png"), cv2.IMREAD_UNCHANGED) / 5000.0
+    depth_B = cv2.imread(str(case / "dep_curr.png"), cv2.IMREAD_UNCHANGED) / 5000.0
+
+    def pose(name):
+        v = np.array((case / name).read_text().split(), np.float64)
+        return np.asarray(g.se3(g.quat_to_rotmat(v[3:7], "xyzw"), v[:3]))
+
+    T_AB = np.asarray(g.relative_pose_from_world(pose("pose_prev.txt"), pose("pose_curr.txt")))
+    Kk = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    sift = cv2.SIFT_create(nfeatures=500)
+    kA, dA = sift.detectAndCompute(img_A, None)
+    kB, dB = sift.detectAndCompute(img_B, None)
+    pA = np.array([k.pt for k in kA])
+    pB = np.array([k.pt for k in kB])
+    m = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(dA, dB)
+    ia, ib = np.array([x.queryIdx for x in m]), np.array([x.trainIdx for x in m])
+    _, inl = cv2.findFundamentalMat(pA[ia], pB[ib], cv2.FM_RANSAC, 1.0, 0.999)
+    ia, ib = ia[inl.ravel() > 0], ib[inl.ravel() > 0]
+    pr = P.prior_from_depth(pA, pB, depth_A, depth_B, Kk, Kk, T_AB)
+    d2 = np.asarray(pr.d2_AB)
+    ok = np.asarray(pr.valid_A)[ia]
+    assert len(ia) > 100 and ok.mean() > 0.8
+    # rank of the verified match within its prior row (0 = the nearest predicted keypoint)
+    rank = np.array([(d2[i] < d2[i, j]).sum() for i, j in zip(ia[ok], ib[ok])])
+    err_px = np.sqrt(d2[ia[ok], ib[ok]]) * W_IMG  # ~px (normalised distance x width)
+    print(f"verified matches {len(ia)}, rank median {np.median(rank)}, rank<5 {np.mean(rank < 5):.2f}, "
+          f"error median {np.median(err_px):.2f} px")
+    assert np.median(rank) <= 1 and np.mean(rank < 5) > 0.8, np.percentile(rank, [50, 80, 95])
+    assert np.median(err_px) < 6.0, np.median(err_px)
