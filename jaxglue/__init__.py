@@ -8,17 +8,28 @@ The functional core, in pipeline order:
   the keypoint warp. Convention: ``T_AB`` maps camera-A points into camera B.
 * :mod:`jaxglue.prior` - the spatial distribution prior (squared distances between predicted
   and detected keypoints) in a :class:`Prior` container.
+* :mod:`jaxglue.attention`, :mod:`jaxglue.sinkhorn` - attention with the log-prior and the
+  log-space optimal transport; :mod:`jaxglue.model` composes them into the Flax matcher.
+* :mod:`jaxglue.losses` - matching and projection losses.
+
+Entry points: ``jaxglue.init(config, key)``, ``jaxglue.load(path)``,
+``jaxglue.match(params, kpts, desc, prior, image_size=...)``.
 """
 
-from jaxglue import checks, geometry, imu, prior
+from jaxglue import attention, checks, geometry, imu, losses, prior, sinkhorn
+from jaxglue.api import BUCKETS, MatchResult, init, match, match_batch
+from jaxglue.checkpoint import load, save
 from jaxglue.imu import Preintegrated, preintegrate, preintegrate_with_covariance
+from jaxglue.model import Matcher, MatcherConfig, MatcherParams, PairBatch
 from jaxglue.prior import (Prior, prior_from_depth, prior_from_epipolar, prior_from_homography,
                            prior_from_warps)
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "checks", "geometry", "imu", "prior",
+    "attention", "checks", "geometry", "imu", "losses", "prior", "sinkhorn",
+    "BUCKETS", "MatchResult", "init", "match", "match_batch", "load", "save",
+    "Matcher", "MatcherConfig", "MatcherParams", "PairBatch",
     "Preintegrated", "preintegrate", "preintegrate_with_covariance",
     "Prior", "prior_from_depth", "prior_from_epipolar", "prior_from_homography", "prior_from_warps",
     "__version__",

@@ -1,0 +1,252 @@
+"""The public matching API: ``init``, ``match`` (one pair, NumPy in/out) and ``match_batch``.
+
+``match`` pads both keypoint sets to a bucket size (:data:`BUCKETS`) so that calls with
+different keypoint counts reuse compiled code: one compilation per (bucket_A, bucket_B) pair
+and config, none on repeated calls.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxglue import checks
+from jaxglue.model import (MatcherConfig, MatcherParams, PairBatch, extract_matches, forward,
+                           init_variables)
+from jaxglue.prior import Prior, self_sqdist
+
+BUCKETS: tuple[int, ...] = (32, 64, 128, 256, 512, 768, 1024, 1536, 2048, 3072, 4096)
+# Keypoints may lie this fraction of the image size outside it (undistortion can push them
+# out); farther means the wrong units or swapped (x, y), and is rejected.
+OUTSIDE_TOLERANCE = 0.25
+
+
+class MatchResult(NamedTuple):
+    """Matches of one pair (NumPy), or of a batch (leading [B], padded) from ``match_batch``.
+
+    matches0: [N_A] int, index into B's keypoints or -1.   matches1: [N_B] likewise.
+    matching_scores0: [N_A] float in [0, 1] (0 when unmatched).   matching_scores1: [N_B].
+    log_assignment: [N_A + 1, N_B + 1] (last row/column = dustbins), only when requested.
+    """
+
+    matches0: np.ndarray
+    matches1: np.ndarray
+    matching_scores0: np.ndarray
+    matching_scores1: np.ndarray
+    log_assignment: np.ndarray | None = None
+
+
+def init(config: MatcherConfig | None = None, key: jax.Array | int = 0) -> MatcherParams:
+    """Fresh weights for `config` (default :class:`MatcherConfig`); `key` a PRNG key or seed."""
+    config = MatcherConfig() if config is None else config
+    if not isinstance(config, MatcherConfig):
+        raise ValueError(f"config: expected a MatcherConfig, got {type(config).__name__}")
+    if isinstance(key, int):
+        key = jax.random.PRNGKey(key)
+    return MatcherParams(init_variables(config, key), config)
+
+
+def bucket_size(n: int) -> int:
+    """Smallest bucket >= n (multiples of 1024 beyond the largest bucket)."""
+    for b in BUCKETS:
+        if n <= b:
+            return b
+    return int(np.ceil(n / 1024) * 1024)
+
+
+@partial(jax.jit, static_argnames=("with_log_assignment",))
+def _match_padded(params: MatcherParams, batch: PairBatch, with_log_assignment: bool):
+    log_P = forward(params, batch)
+    m0, m1, s0, s1 = extract_matches(log_P, batch.mask0, batch.mask1, params.config.match_threshold)
+    return m0, m1, s0, s1, (log_P if with_log_assignment else None)
+
+
+def match_batch(params: MatcherParams, batch: PairBatch, with_log_assignment: bool = False) -> MatchResult:
+    """Match B padded pairs at once (jit-compiled per padded shape).
+
+    Returns a :class:`MatchResult` of JAX arrays with a leading batch dim; padded entries of
+    matches are -1 and their scores 0.
+    """
+    _check_params(params)
+    B = checks.check_shape("batch.kpts0", batch.kpts0, ("B", "N", 2))
+    checks.check_shape("batch.kpts1", batch.kpts1, ("B", "M", 2), B)
+    checks.check_shape("batch.desc0", batch.desc0, ("B", "N", params.config.descriptor_dim), B)
+    checks.check_shape("batch.desc1", batch.desc1, ("B", "M", params.config.descriptor_dim), B)
+    for name in ("scores0", "mask0"):
+        checks.check_shape(f"batch.{name}", getattr(batch, name), ("B", "N"), B)
+    for name in ("scores1", "mask1"):
+        checks.check_shape(f"batch.{name}", getattr(batch, name), ("B", "M"), B)
+    checks.check_shape("batch.size0", batch.size0, ("B", 2), B)
+    checks.check_shape("batch.size1", batch.size1, ("B", 2), B)
+    if batch.prior is not None:
+        _check_prior_shapes(batch.prior, B, "batch.prior.")
+    return MatchResult(*_match_padded(params, batch, with_log_assignment))
+
+
+def _check_params(params) -> None:
+    if not isinstance(params, MatcherParams):
+        raise ValueError(f"params: expected MatcherParams from jaxglue.init/jaxglue.load, "
+                         f"got {type(params).__name__}")
+
+
+def _check_prior_shapes(prior: Prior, dims: dict, prefix: str) -> None:
+    lead = ("B",) if "B" in dims else ()
+    if not isinstance(prior, Prior):
+        raise ValueError(f"{prefix.rstrip('.')}: expected a jaxglue.Prior or None, got {type(prior).__name__}")
+    checks.check_shape(prefix + "d2_AB", prior.d2_AB, (*lead, "N", "M"), dims)
+    checks.check_shape(prefix + "d2_BA", prior.d2_BA, (*lead, "M", "N"), dims)
+    checks.check_shape(prefix + "d2_AA", prior.d2_AA, (*lead, "N", "N"), dims)
+    checks.check_shape(prefix + "d2_BB", prior.d2_BB, (*lead, "M", "M"), dims)
+    checks.check_shape(prefix + "valid_A", prior.valid_A, (*lead, "N"), dims)
+    checks.check_shape(prefix + "valid_B", prior.valid_B, (*lead, "M"), dims)
+
+
+def _pair(name: str, x) -> tuple:
+    if not (isinstance(x, (tuple, list)) and len(x) == 2):
+        raise ValueError(f"{name}: expected a pair (for image A, for image B), got {type(x).__name__}")
+    return tuple(x)
+
+
+def _image_sizes(image_size) -> tuple[tuple[int, int], tuple[int, int]]:
+    if image_size is None:
+        raise ValueError("image_size: required, (H, W) for both images or ((H_A, W_A), (H_B, W_B)); "
+                         "keypoints are normalised by it")
+    arr = np.asarray(image_size, dtype=np.float64)
+    if arr.shape == (2,):
+        arr = np.stack([arr, arr])
+    if arr.shape != (2, 2) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(f"image_size: expected (H, W) or ((H_A, W_A), (H_B, W_B)) of positive "
+                         f"numbers, got {image_size!r}")
+    return (int(arr[0, 0]), int(arr[0, 1])), (int(arr[1, 0]), int(arr[1, 1]))
+
+
+def _check_inside(name: str, kpts: np.ndarray, size: tuple[int, int]) -> None:
+    if len(kpts) == 0:
+        return
+    H, W = size
+    lo = -0.5 - OUTSIDE_TOLERANCE * np.array([W, H])
+    hi = np.array([W, H]) - 0.5 + OUTSIDE_TOLERANCE * np.array([W, H])
+    bad = np.any((kpts < lo) | (kpts > hi), 1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"{name}: keypoint {i} at {tuple(kpts[i])} lies far outside the "
+                         f"{W}x{H} image (given as image_size (H, W) = {size}); keypoints are "
+                         f"(x, y) pixels")
+
+
+def _pad(x: np.ndarray, n: int, value=0) -> np.ndarray:
+    pad = [(0, n - x.shape[0])] + [(0, 0)] * (x.ndim - 1)
+    return np.pad(x, pad, constant_values=value)
+
+
+def _pad2(x: np.ndarray, n: int, m: int) -> np.ndarray:
+    return np.pad(x, [(0, n - x.shape[0]), (0, m - x.shape[1])])
+
+
+def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.ndarray],
+          prior: Prior | None = None, *, image_size=None, scores: Sequence[np.ndarray] | None = None,
+          return_log_assignment: bool = False) -> MatchResult:
+    """Match the keypoints of two images.
+
+    Args:
+      params: from :func:`jaxglue.init` or :func:`jaxglue.load` (carries its config).
+      kpts: (kpts_A [N_A, 2], kpts_B [N_B, 2]) in pixels (x, y), pixel centres at integers.
+      desc: (desc_A [N_A, C], desc_B [N_B, C]) with C = params.config.descriptor_dim.
+      prior: a :class:`~jaxglue.prior.Prior` for this pair (e.g. ``prior_from_depth``), or
+        None for no motion estimate: a prior-trained model then keeps its self prior (computed
+        from the keypoints) and runs its cross steps without spatial information; a model with
+        ``attention="none"`` refuses a prior.
+      image_size: keyword, (H, W) of both images, or ((H_A, W_A), (H_B, W_B)): keypoints are
+        normalised by it and checked to lie (nearly) inside the image.
+      scores: optional (scores_A [N_A], scores_B [N_B]) detection scores; default 1.
+      return_log_assignment: also return the [N_A + 1, N_B + 1] log assignment.
+
+    Returns:
+      :class:`MatchResult` of NumPy arrays. With 0 keypoints on either side every keypoint is
+      unmatched (-1) and nothing is compiled.
+
+    Raises:
+      ValueError naming the argument for mismatched counts, a wrong descriptor size, NaN/inf,
+      keypoints far outside the image, or a prior of the wrong shape.
+    """
+    _check_params(params)
+    cfg = params.config
+    kA, kB = (np.asarray(k, np.float32) if np.asarray(k).dtype.kind in "fiu" else np.asarray(k)
+              for k in _pair("kpts", kpts))
+    dA, dB = (np.asarray(d, np.float32) for d in _pair("desc", desc))
+    dims = checks.check_shape("kpts[0]", kA, ("N_A", 2))
+    checks.check_shape("kpts[1]", kB, ("N_B", 2), dims)
+    checks.check_shape("desc[0]", dA, ("N_A", None), dims)
+    checks.check_shape("desc[1]", dB, ("N_B", None), dims)
+    for name, d in (("desc[0]", dA), ("desc[1]", dB)):
+        if d.shape[1] != cfg.descriptor_dim:
+            raise ValueError(f"{name}: descriptors have {d.shape[1]} dims but the model expects "
+                             f"descriptor_dim={cfg.descriptor_dim}")
+    for name, x in (("kpts[0]", kA), ("kpts[1]", kB), ("desc[0]", dA), ("desc[1]", dB)):
+        checks.check_finite(name, x)
+    size_A, size_B = _image_sizes(image_size)
+    _check_inside("kpts[0]", kA, size_A)
+    _check_inside("kpts[1]", kB, size_B)
+    if scores is None:
+        sA, sB = np.ones(len(kA), np.float32), np.ones(len(kB), np.float32)
+    else:
+        sA, sB = (np.asarray(s, np.float32) for s in _pair("scores", scores))
+        checks.check_shape("scores[0]", sA, ("N_A",), dims)
+        checks.check_shape("scores[1]", sB, ("N_B",), dims)
+        checks.check_finite("scores[0]", sA)
+        checks.check_finite("scores[1]", sB)
+    if prior is not None:
+        if not cfg.uses_prior:
+            raise ValueError("prior: this model was built with attention='none' and would ignore "
+                             "the prior; pass prior=None")
+        _check_prior_shapes(prior, {"N": dims["N_A"], "M": dims["N_B"]}, "prior.")
+        for f in ("d2_AB", "d2_BA", "d2_AA", "d2_BB"):
+            checks.check_finite(f"prior.{f}", getattr(prior, f))
+
+    nA, nB = len(kA), len(kB)
+    if nA == 0 or nB == 0:
+        log_P = None
+        if return_log_assignment:  # everything in the dustbins
+            log_P = np.full((nA + 1, nB + 1), -np.inf, np.float32)
+            log_P[:nA, nB] = 0.0
+            log_P[nA, :nB] = 0.0
+        return MatchResult(np.full(nA, -1, np.int32), np.full(nB, -1, np.int32),
+                           np.zeros(nA, np.float32), np.zeros(nB, np.float32), log_P)
+
+    NA, NB = bucket_size(nA), bucket_size(nB)
+    pr = None
+    if prior is not None:
+        pr = Prior(_pad2(np.asarray(prior.d2_AB, np.float32), NA, NB)[None],
+                   _pad2(np.asarray(prior.d2_BA, np.float32), NB, NA)[None],
+                   _pad2(np.asarray(prior.d2_AA, np.float32), NA, NA)[None],
+                   _pad2(np.asarray(prior.d2_BB, np.float32), NB, NB)[None],
+                   _pad(np.asarray(prior.valid_A, bool), NA)[None],
+                   _pad(np.asarray(prior.valid_B, bool), NB)[None])
+    elif cfg.uses_prior:
+        pr = _no_motion_prior(kA, kB, size_A, size_B, NA, NB)
+    batch = PairBatch(
+        _pad(kA, NA)[None], _pad(kB, NB)[None], _pad(dA, NA)[None], _pad(dB, NB)[None],
+        _pad(sA, NA)[None], _pad(sB, NB)[None],
+        (np.arange(NA) < nA)[None], (np.arange(NB) < nB)[None],
+        np.array([size_A], np.float32), np.array([size_B], np.float32), pr)
+    m0, m1, s0, s1, log_P = _match_padded(params, batch, return_log_assignment)
+    m0, m1, s0, s1 = (np.asarray(x)[0] for x in (m0, m1, s0, s1))
+    if log_P is not None:
+        lp = np.asarray(log_P)[0]
+        log_P = np.concatenate([np.concatenate([lp[:nA, :nB], lp[:nA, -1:]], 1),
+                                np.concatenate([lp[-1:, :nB], lp[-1:, -1:]], 1)], 0)
+    return MatchResult(m0[:nA], m1[:nB], s0[:nA], s1[:nB], log_P)
+
+
+def _no_motion_prior(kA, kB, size_A, size_B, NA: int, NB: int) -> Prior:
+    """Prior without a motion estimate: the self prior (it needs only the keypoints) and
+    uninformative cross rows, so a prior-trained model runs the same compiled code."""
+    z = np.zeros
+    dAA = _pad2(np.asarray(self_sqdist(kA, size_A)), NA, NA)
+    dBB = _pad2(np.asarray(self_sqdist(kB, size_B)), NB, NB)
+    return Prior(z((1, NA, NB), np.float32), z((1, NB, NA), np.float32), dAA[None], dBB[None],
+                 z((1, NA), bool), z((1, NB), bool))

@@ -1,0 +1,88 @@
+"""Attention with the spatial log-prior, as pure functions (the model's layers call these).
+
+Three modes (the paper's Eq. for alpha_ij, per head, with the usual 1/sqrt(d) scale):
+
+* ``"none"``: alpha_ij = softmax_j(q_i.k_j / sqrt(d))                         (SuperGlue)
+* ``"direct"``: alpha_ij = softmax_j((1 + s_ij) q_i.k_j / sqrt(d)), s_ij = exp(-d2_ij / sigma),
+  sigma fixed (0.1 in normalised units).
+* ``"probabilistic"``: alpha_ij = softmax_j(q_i.k_j / sqrt(d) - d2_ij / sigma), sigma > 0
+  trainable per layer and step: the prior enters as an additive log-prior (the paper's method).
+
+Rows of the prior without information (``prior_valid`` False) use plain attention in every
+mode. Keys outside ``key_mask`` (padding) get no weight; a query with no valid key at all gets
+a zero message instead of a uniform average over padding.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+Mode = Literal["none", "direct", "probabilistic"]
+MODES: tuple[str, ...] = ("none", "direct", "probabilistic")
+MASKED = -1e9
+
+
+def split_heads(x: Array, heads: int) -> Array:
+    """[B, N, D] -> [B, heads, N, D // heads]; channel c = h * (D // heads) + d."""
+    B, N, D = x.shape
+    return x.reshape(B, N, heads, D // heads).transpose(0, 2, 1, 3)
+
+
+def merge_heads(x: Array) -> Array:
+    """[B, heads, N, dh] -> [B, N, heads * dh] (inverse of :func:`split_heads`)."""
+    B, H, N, dh = x.shape
+    return x.transpose(0, 2, 1, 3).reshape(B, N, H * dh)
+
+
+def attention_logits(q: Array, k: Array, mode: Mode, d2: Array | None = None,
+                     prior_valid: Array | None = None, sigma: Array | float | None = None) -> Array:
+    """Attention logits with the prior.
+
+    Args:
+      q: [B, H, N, dh] queries; k: [B, H, M, dh] keys.
+      mode: "none", "direct" or "probabilistic".
+      d2: [B, N, M] squared normalised prior distances (shared by all heads); None = no prior.
+      prior_valid: [B, N] bool, rows of d2 that carry information (default: all).
+      sigma: prior width (> 0), a scalar.
+
+    Returns:
+      logits: [B, H, N, M] (before key masking and softmax).
+    """
+    dh = q.shape[-1]
+    logits = jnp.einsum("bhnd,bhmd->bhnm", q, k) / jnp.sqrt(jnp.asarray(dh, q.dtype))
+    if mode == "none" or d2 is None:
+        if mode not in MODES:
+            raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+        return logits
+    valid = jnp.ones(d2.shape[:-1], bool) if prior_valid is None else prior_valid
+    if mode == "direct":
+        s = jnp.where(valid[..., None], jnp.exp(-d2 / sigma), 0.0)
+        return (1.0 + s[:, None]) * logits
+    if mode == "probabilistic":
+        bias = jnp.where(valid[..., None], d2 / sigma, 0.0)
+        return logits - bias[:, None]
+    raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+
+
+def attend(q: Array, k: Array, v: Array, key_mask: Array, mode: Mode = "none",
+           d2: Array | None = None, prior_valid: Array | None = None,
+           sigma: Array | float | None = None) -> tuple[Array, Array]:
+    """Masked multi-head attention with the prior.
+
+    Args:
+      q: [B, H, N, dh]; k, v: [B, H, M, dh]; key_mask: [B, M] bool (False = padding).
+      mode, d2, prior_valid, sigma: see :func:`attention_logits`.
+
+    Returns:
+      messages: [B, H, N, dh] = sum_j alpha_ij v_j;  alpha: [B, H, N, M].
+    """
+    logits = attention_logits(q, k, mode, d2, prior_valid, sigma)
+    logits = jnp.where(key_mask[:, None, None, :], logits, MASKED)
+    alpha = jax.nn.softmax(logits, axis=-1)
+    any_key = jnp.any(key_mask, -1)[:, None, None, None]
+    alpha = jnp.where(any_key, alpha, 0.0)
+    return jnp.einsum("bhnm,bhmd->bhnd", alpha, v), alpha

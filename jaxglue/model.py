@@ -1,0 +1,279 @@
+"""The matcher: keypoint encoder -> L x (self, cross) attention with the prior -> Sinkhorn.
+
+One readable file (LightGlue-style): :class:`MatcherConfig` states every knob and its default,
+:class:`Matcher` is a thin Flax module whose forward pass reads like the paper, and the pure
+functions it calls live in :mod:`jaxglue.attention` and :mod:`jaxglue.sinkhorn`.
+
+Forward pass for a batch of B pairs padded to N (image 0 = A) and M (image 1 = B) keypoints::
+
+    f_i   = W_in d_i (+ b)                  only when descriptor_dim != model_dim
+    f_i  += MLP_kenc([x_i, y_i, score_i])   keypoint encoder ("penc"), positions normalised
+                                            as (p - [W/2, H/2]) / (0.7 max(W, H))
+    for l in 1..L:                          each layer = self step then cross step; the same
+        f += MLP([f || attend(f, f, d2_self)])        weights serve both images
+        f += MLP([f || attend(f, f_other, d2_cross)])
+    S_ij  = <W f0_i + b, W f1_j + b> / sqrt(D)
+    log P = log_optimal_transport(S, bin_score, sinkhorn_iterations)   [B, N+1, M+1]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any, NamedTuple, Sequence
+
+import flax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from jaxglue.attention import MODES, attend, merge_heads, split_heads
+from jaxglue.prior import Prior
+from jaxglue.sinkhorn import NEG, log_optimal_transport
+
+Array = jax.Array
+NORMS = ("layer", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class MatcherConfig:
+    """Every model knob, with the paper's defaults (2 layers, 1 head, probabilistic prior)."""
+
+    descriptor_dim: int = 128          # C: input descriptor size (SIFT 128, SuperPoint 256)
+    model_dim: int = 256               # D: a linear input projection is added when C != D
+    layers: int = 2                    # L: each layer is one self step and one cross step
+    heads: int = 1                     # 1 for the prior modes (paper); 4 for SuperGlue
+    attention: str = "probabilistic"   # "none" | "direct" | "probabilistic"
+    keypoint_encoder: bool = True      # MLP of normalised (x, y, score) added to descriptors
+    keypoint_encoder_layers: tuple[int, ...] = (32, 64, 128, 256)  # SuperGlue's
+    mlp_norm: str = "layer"            # "layer" (LayerNorm) | "none" (e.g. BatchNorm folded)
+    sinkhorn_iterations: int = 100
+    match_threshold: float = 0.2       # on exp(log P) of mutual best matches
+    sigma_init: float = 0.1            # probabilistic: initial sigma of every layer and step
+    direct_sigma: float = 0.1          # direct: fixed sigma (paper)
+    bin_score_init: float = 1.0
+
+    def __post_init__(self):
+        def need(cond, field, what):
+            if not cond:
+                raise ValueError(f"MatcherConfig.{field}: expected {what}, got {getattr(self, field)!r}")
+
+        need(self.descriptor_dim > 0, "descriptor_dim", "a positive int")
+        need(self.model_dim > 0, "model_dim", "a positive int")
+        need(self.layers >= 1, "layers", "at least 1")
+        need(self.heads >= 1 and self.model_dim % self.heads == 0, "heads",
+             f"a divisor of model_dim={self.model_dim}")
+        need(self.attention in MODES, "attention", f"one of {MODES}")
+        need(self.mlp_norm in NORMS, "mlp_norm", f"one of {NORMS}")
+        need(self.sinkhorn_iterations >= 1, "sinkhorn_iterations", "at least 1")
+        need(0.0 <= self.match_threshold < 1.0, "match_threshold", "a value in [0, 1)")
+        need(self.sigma_init > 0, "sigma_init", "a positive number")
+        need(self.direct_sigma > 0, "direct_sigma", "a positive number")
+        object.__setattr__(self, "keypoint_encoder_layers", tuple(self.keypoint_encoder_layers))
+
+    @property
+    def uses_prior(self) -> bool:
+        return self.attention != "none"
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MatcherConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"MatcherConfig: unknown fields {sorted(unknown)} "
+                             f"(written by a newer jaxglue?)")
+        return cls(**d)
+
+
+class PairBatch(NamedTuple):
+    """B pairs, padded to N (image 0) and M (image 1) keypoints, as the model consumes them.
+
+    kpts0: [B, N, 2] pixels; kpts1: [B, M, 2].  desc0: [B, N, C]; desc1: [B, M, C].
+    scores0: [B, N], scores1: [B, M] detection scores (1.0 when unknown).
+    mask0: [B, N], mask1: [B, M] bool, True for real keypoints.
+    size0, size1: [B, 2] image sizes (H, W) in pixels.
+    prior: a batched :class:`~jaxglue.prior.Prior` ([B, N, M] etc.) or None.
+    """
+
+    kpts0: Array
+    kpts1: Array
+    desc0: Array
+    desc1: Array
+    scores0: Array
+    scores1: Array
+    mask0: Array
+    mask1: Array
+    size0: Array
+    size1: Array
+    prior: Prior | None = None
+
+
+@flax.struct.dataclass
+class MatcherParams:
+    """Model weights together with their config (the config is static pytree metadata)."""
+
+    variables: Any
+    config: MatcherConfig = flax.struct.field(pytree_node=False)
+
+
+# ----------------------------------------------------------------------------- modules
+
+class MLP(nn.Module):
+    """Dense -> [norm] -> ReLU ... -> Dense; the last bias starts at 0 (as SuperGlue)."""
+
+    features: Sequence[int]
+    norm: str = "layer"
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        for i, f in enumerate(self.features):
+            last = i == len(self.features) - 1
+            x = nn.Dense(f, name=f"dense_{i}", bias_init=nn.initializers.zeros)(x)
+            if not last:
+                if self.norm == "layer":
+                    x = nn.LayerNorm(name=f"norm_{i}")(x)
+                x = nn.relu(x)
+        return x
+
+
+def normalize_for_encoder(kpts: Array, size: Array) -> Array:
+    """SuperGlue's keypoint normalisation: (p - [W/2, H/2]) / (0.7 max(W, H)).
+
+    kpts: [B, N, 2] pixels; size: [B, 2] (H, W) -> [B, N, 2].
+    """
+    wh = size[:, ::-1].astype(kpts.dtype)
+    return (kpts - wh[:, None, :] / 2) / (0.7 * jnp.max(wh, -1))[:, None, None]
+
+
+class AttentionalStep(nn.Module):
+    """One self or cross step for both images with shared weights (a SuperGlue GNN layer)."""
+
+    config: MatcherConfig
+
+    @nn.compact
+    def __call__(self, f0, f1, mask0, mask1, cross: bool, d2_0=None, valid_0=None,
+                 d2_1=None, valid_1=None, sigma=None):
+        """f0: [B, N, D], f1: [B, M, D]; d2_0 are the prior rows of image 0's queries
+        ([B, N, N] self / [B, N, M] cross), d2_1 likewise. Returns updated (f0, f1)."""
+        cfg = self.config
+        D, H = cfg.model_dim, cfg.heads
+        q_proj, k_proj, v_proj = (nn.Dense(D, name=n) for n in ("q", "k", "v"))
+        merge = nn.Dense(D, name="merge")
+        mlp = MLP((2 * D, D), cfg.mlp_norm, name="mlp")
+
+        q0, k0, v0 = (split_heads(p(f0), H) for p in (q_proj, k_proj, v_proj))
+        q1, k1, v1 = (split_heads(p(f1), H) for p in (q_proj, k_proj, v_proj))
+        src0, src1 = ((k1, v1, mask1), (k0, v0, mask0)) if cross else ((k0, v0, mask0), (k1, v1, mask1))
+        m0, a0 = attend(q0, src0[0], src0[1], src0[2], cfg.attention, d2_0, valid_0, sigma)
+        m1, a1 = attend(q1, src1[0], src1[1], src1[2], cfg.attention, d2_1, valid_1, sigma)
+        self.sow("intermediates", "attention0", a0)
+        self.sow("intermediates", "attention1", a1)
+        delta0 = mlp(jnp.concatenate([f0, merge(merge_heads(m0))], -1))
+        delta1 = mlp(jnp.concatenate([f1, merge(merge_heads(m1))], -1))
+        return f0 + delta0, f1 + delta1
+
+
+class Matcher(nn.Module):
+    """Attentional GNN + optimal transport. ``apply(variables, batch) -> log P [B, N+1, M+1]``."""
+
+    config: MatcherConfig
+
+    @nn.compact
+    def __call__(self, batch: PairBatch) -> Array:
+        cfg = self.config
+        f0, f1 = batch.desc0, batch.desc1
+        if cfg.descriptor_dim != cfg.model_dim:
+            proj = nn.Dense(cfg.model_dim, name="input_proj")
+            f0, f1 = proj(f0), proj(f1)
+        if cfg.keypoint_encoder:
+            kenc = MLP((*cfg.keypoint_encoder_layers, cfg.model_dim), cfg.mlp_norm, name="kenc")
+            x0 = jnp.concatenate([normalize_for_encoder(batch.kpts0, batch.size0), batch.scores0[..., None]], -1)
+            x1 = jnp.concatenate([normalize_for_encoder(batch.kpts1, batch.size1), batch.scores1[..., None]], -1)
+            f0, f1 = f0 + kenc(x0.astype(f0.dtype)), f1 + kenc(x1.astype(f1.dtype))
+
+        pr = batch.prior if cfg.uses_prior else None
+        if cfg.attention == "probabilistic":
+            # sigma = exp(log_sigma) > 0 always; [L, 2] = (self, cross) per layer
+            log_sigma = self.param("log_sigma", nn.initializers.constant(jnp.log(cfg.sigma_init)),
+                                   (cfg.layers, 2))
+            sigmas = jnp.exp(log_sigma)
+        else:
+            sigmas = jnp.full((cfg.layers, 2), cfg.direct_sigma)
+
+        for layer in range(cfg.layers):
+            kw_self = kw_cross = {}
+            if pr is not None:
+                kw_self = dict(d2_0=pr.d2_AA, d2_1=pr.d2_BB, sigma=sigmas[layer, 0])
+                kw_cross = dict(d2_0=pr.d2_AB, valid_0=pr.valid_A, d2_1=pr.d2_BA,
+                                valid_1=pr.valid_B, sigma=sigmas[layer, 1])
+            f0, f1 = AttentionalStep(cfg, name=f"layers_{2 * layer}")(
+                f0, f1, batch.mask0, batch.mask1, False, **kw_self)
+            f0, f1 = AttentionalStep(cfg, name=f"layers_{2 * layer + 1}")(
+                f0, f1, batch.mask0, batch.mask1, True, **kw_cross)
+
+        final = nn.Dense(cfg.model_dim, name="final_proj")
+        m0, m1 = final(f0), final(f1)
+        scores = jnp.einsum("bnd,bmd->bnm", m0, m1) / jnp.sqrt(jnp.asarray(cfg.model_dim, m0.dtype))
+        bin_score = self.param("bin_score", nn.initializers.constant(cfg.bin_score_init), ())
+        return log_optimal_transport(scores, bin_score, cfg.sinkhorn_iterations, batch.mask0, batch.mask1)
+
+
+# ----------------------------------------------------------------------------- pure wrappers
+
+def sigmas(params: MatcherParams) -> Array | None:
+    """Current prior widths [L, 2] (self, cross) of a probabilistic model, else None."""
+    if params.config.attention != "probabilistic":
+        return None
+    return jnp.exp(params.variables["params"]["log_sigma"])
+
+
+def forward(params: MatcherParams, batch: PairBatch, capture_attention: bool = False):
+    """log P [B, N+1, M+1] of a batch (and the attention maps when `capture_attention`)."""
+    model = Matcher(params.config)
+    if capture_attention:
+        out, state = model.apply(params.variables, batch, mutable=["intermediates"])
+        return out, state["intermediates"]
+    return model.apply(params.variables, batch)
+
+
+def extract_matches(log_P: Array, mask0: Array, mask1: Array, threshold: float):
+    """Mutual-argmax matches of the assignment without dustbins, above `threshold`.
+
+    Args:
+      log_P: [B, N+1, M+1]; mask0: [B, N]; mask1: [B, M]; threshold on exp(log P).
+
+    Returns:
+      matches0 [B, N] int32 (-1 = unmatched), matches1 [B, M], matching_scores0 [B, N],
+      matching_scores1 [B, M] (exp(log P) of the match, 0 when unmatched).
+    """
+    P = log_P[:, :-1, :-1]
+    max0, idx0 = jnp.max(P, 2), jnp.argmax(P, 2)
+    max1, idx1 = jnp.max(P, 1), jnp.argmax(P, 1)
+    N, M = P.shape[1], P.shape[2]
+    mutual0 = jnp.take_along_axis(idx1, idx0, 1) == jnp.arange(N)[None]
+    mutual1 = jnp.take_along_axis(idx0, idx1, 1) == jnp.arange(M)[None]
+    ms0 = jnp.where(mutual0 & mask0, jnp.exp(max0), 0.0)
+    ms1 = jnp.where(mutual1 & mask1, jnp.take_along_axis(ms0, idx1, 1), 0.0)
+    valid0 = mutual0 & mask0 & (ms0 > threshold) & (max0 > NEG / 2)
+    valid1 = mutual1 & mask1 & jnp.take_along_axis(valid0, idx1, 1)
+    matches0 = jnp.where(valid0, idx0, -1).astype(jnp.int32)
+    matches1 = jnp.where(valid1, idx1, -1).astype(jnp.int32)
+    return matches0, matches1, jnp.where(valid0, ms0, 0.0), jnp.where(valid1, ms1, 0.0)
+
+
+def init_variables(config: MatcherConfig, key: Array) -> Any:
+    """Fresh weights for `config` (shapes do not depend on the keypoint count)."""
+    n, C = 4, config.descriptor_dim
+    prior = None
+    if config.uses_prior:
+        z = jnp.zeros((1, n, n))
+        v = jnp.ones((1, n), bool)
+        prior = Prior(z, z, z, z, v, v)
+    dummy = PairBatch(jnp.zeros((1, n, 2)), jnp.zeros((1, n, 2)), jnp.zeros((1, n, C)),
+                      jnp.zeros((1, n, C)), jnp.ones((1, n)), jnp.ones((1, n)),
+                      jnp.ones((1, n), bool), jnp.ones((1, n), bool),
+                      jnp.array([[480.0, 640.0]]), jnp.array([[480.0, 640.0]]), prior)
+    return Matcher(config).init(key, dummy)
