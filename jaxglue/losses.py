@@ -58,6 +58,7 @@ def matching_loss(log_P: Array, gt_matches0: Array, gt_matches1: Array,
 
 def projection_positives(dist: Array, mask0: Array, mask1: Array, margin: float) -> Array:
     """Mutual minima of the GT reprojection distance below `margin`.  dist: [B, N, M] px -> bool."""
+    dist = jnp.asarray(dist)
     big = jnp.asarray(jnp.finfo(dist.dtype).max / 4, dist.dtype)
     d = jnp.where(mask0[:, :, None] & mask1[:, None, :] & jnp.isfinite(dist), dist, big)
     row_min = jnp.argmin(d, 2)  # [B, N]

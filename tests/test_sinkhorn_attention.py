@@ -1,0 +1,143 @@
+"""Sinkhorn and attention against NumPy references; masking and padding properties."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxglue import attention as A
+from jaxglue.sinkhorn import NEG, log_optimal_transport
+
+
+def np_logsumexp(x, axis):
+    m = np.max(x, axis=axis, keepdims=True)
+    return (m + np.log(np.sum(np.exp(x - m), axis=axis, keepdims=True))).squeeze(axis)
+
+
+def np_sinkhorn(scores, alpha, iters):
+    """SuperGlue's log_optimal_transport, written from its published math in NumPy."""
+    m, n = scores.shape
+    Z = np.full((m + 1, n + 1), alpha, np.float64)
+    Z[:m, :n] = scores
+    norm = -np.log(m + n)
+    log_mu = np.r_[np.full(m, norm), np.log(n) + norm]
+    log_nu = np.r_[np.full(n, norm), np.log(m) + norm]
+    u, v = np.zeros(m + 1), np.zeros(n + 1)
+    for _ in range(iters):
+        u = log_mu - np_logsumexp(Z + v[None, :], 1)
+        v = log_nu - np_logsumexp(Z + u[:, None], 0)
+    return Z + u[:, None] + v[None, :] - norm
+
+
+def test_sinkhorn_matches_numpy_reference(rng, x64):
+    S = rng.normal(size=(7, 5)) * 3
+    out = np.asarray(log_optimal_transport(S[None], 1.3, 50))[0]
+    np.testing.assert_allclose(out, np_sinkhorn(S, 1.3, 50), atol=1e-10)
+
+
+def test_sinkhorn_marginals(rng, x64):
+    m, n = 6, 9
+    S = rng.normal(size=(m, n)) * 2
+    P = np.exp(np.asarray(log_optimal_transport(S, 0.5, 500)))
+    np.testing.assert_allclose(P[:m].sum(1), 1.0, atol=1e-8)       # each real row: mass 1
+    np.testing.assert_allclose(P[:, :n].sum(0), 1.0, atol=1e-8)    # each real column: mass 1
+    np.testing.assert_allclose(P[m].sum(), n, atol=1e-6)           # dustbin row: n
+    np.testing.assert_allclose(P[:, n].sum(), m, atol=1e-6)        # dustbin column: m
+
+
+@pytest.mark.parametrize("dtype,tol", [(np.float32, 2e-5), (np.float64, 1e-10)])
+def test_sinkhorn_padding_changes_nothing(rng, x64, dtype, tol):
+    m, n, M, N = 5, 7, 16, 11
+    S = (rng.normal(size=(m, n)) * 3).astype(dtype)
+    ref = np.asarray(log_optimal_transport(S, 1.0, 100))
+    Sp = (rng.normal(size=(M, N)) * 50).astype(dtype)  # junk in the padding
+    Sp[:m, :n] = S
+    out = np.asarray(log_optimal_transport(Sp, 1.0, 100, np.arange(M) < m, np.arange(N) < n))
+    assert out.dtype == dtype
+    np.testing.assert_allclose(out[:m, :n], ref[:m, :n], atol=tol)
+    np.testing.assert_allclose(out[:m, -1], ref[:m, -1], atol=tol)
+    np.testing.assert_allclose(out[-1, :n], ref[-1, :n], atol=tol)
+    assert np.all(out[m:-1] == NEG) and np.all(out[:, n:-1] == NEG)
+
+
+def test_sinkhorn_empty_side_and_gradients(rng):
+    S = jnp.asarray(rng.normal(size=(2, 4, 6)), jnp.float32)
+    mask0 = jnp.array([[True] * 4, [False] * 4])
+    out = log_optimal_transport(S, 1.0, 20, mask0, jnp.ones((2, 6), bool))
+    assert np.isfinite(np.asarray(out)).all()
+    # no keypoint in A: every keypoint of B goes to the dustbin with probability 1
+    np.testing.assert_allclose(np.exp(out[1, -1, :6]), 1.0, atol=1e-5)
+    g = jax.grad(lambda s, a: log_optimal_transport(s, a, 20, mask0, jnp.ones((2, 6), bool))[0, :4, :6].sum(),
+                 argnums=(0, 1))(S, jnp.float32(1.0))
+    assert all(np.isfinite(np.asarray(x)).all() for x in g)
+
+
+# ----------------------------------------------------------------------------- attention
+
+def np_softmax(x, axis=-1):
+    e = np.exp(x - x.max(axis, keepdims=True))
+    return e / e.sum(axis, keepdims=True)
+
+
+def qkv(rng, B=2, H=2, N=5, M=6, dh=4):
+    return (rng.normal(size=(B, H, N, dh)), rng.normal(size=(B, H, M, dh)),
+            rng.normal(size=(B, H, M, dh)))
+
+
+def test_attention_modes_match_numpy(rng, x64):
+    q, k, v = qkv(rng)
+    d2 = rng.uniform(0, 0.5, size=(2, 5, 6))
+    valid = np.array([[True, True, False, True, True], [True] * 5])
+    mask = np.ones((2, 6), bool)
+    base = np.einsum("bhnd,bhmd->bhnm", q, k) / 2.0
+    sigma = 0.07
+    ref = {
+        "none": base,
+        "probabilistic": base - np.where(valid[:, None, :, None], d2[:, None] / sigma, 0.0),
+        "direct": (1 + np.where(valid[:, None, :, None], np.exp(-d2[:, None] / sigma), 0.0)) * base,
+    }
+    for mode, logits in ref.items():
+        msg, alpha = A.attend(q, k, v, mask, mode, None if mode == "none" else d2, valid, sigma)
+        np.testing.assert_allclose(alpha, np_softmax(logits), atol=1e-12)
+        np.testing.assert_allclose(msg, np.einsum("bhnm,bhmd->bhnd", np_softmax(logits), v), atol=1e-12)
+    # an uninformative row is plain attention in every mode
+    for mode in ("direct", "probabilistic"):
+        _, alpha = A.attend(q, k, v, mask, mode, d2, valid, sigma)
+        np.testing.assert_allclose(alpha[0, :, 2], np_softmax(base)[0, :, 2], atol=1e-12)
+    with pytest.raises(ValueError, match="mode"):
+        A.attend(q, k, v, mask, "gaussian", d2, valid, sigma)
+
+
+def test_attention_key_mask_and_no_keys(rng, x64):
+    q, k, v = qkv(rng, M=8)
+    mask = np.array([[True] * 6 + [False] * 2, [False] * 8])
+    msg, alpha = A.attend(q, k, v, mask)
+    assert np.all(np.asarray(alpha)[0, :, :, 6:] == 0)
+    ref, _ = A.attend(q[:1], k[:1, :, :6], v[:1, :, :6], np.ones((1, 6), bool))
+    np.testing.assert_allclose(msg[:1], ref, atol=1e-12)
+    # junk in the padded keys changes nothing
+    k2, v2 = k.copy(), v.copy()
+    k2[:, :, 6:] *= 1e3
+    v2[:, :, 6:] = np.nan
+    msg2, _ = A.attend(q, k2, np.where(np.isnan(v2), 1e6, v2), mask)
+    np.testing.assert_allclose(msg2[0], msg[0], atol=1e-12)
+    np.testing.assert_array_equal(msg[1], 0.0)  # no valid key: zero message
+
+
+def test_small_sigma_attends_to_the_predicted_position(rng, x64):
+    q, k, v = qkv(rng, B=1, H=1, N=5, M=30)
+    d2 = rng.uniform(0.01, 0.3, size=(1, 5, 30))
+    nearest = d2.argmin(-1)
+    _, alpha = A.attend(q, k, v, np.ones((1, 30), bool), "probabilistic", d2, None, 1e-4)
+    np.testing.assert_array_equal(np.asarray(alpha)[0, 0].argmax(-1), nearest[0])
+    assert np.asarray(alpha)[0, 0].max(-1).min() > 0.99
+
+
+def test_split_merge_heads_roundtrip(rng):
+    x = jnp.asarray(rng.normal(size=(2, 7, 12)))
+    h = A.split_heads(x, 3)
+    assert h.shape == (2, 3, 7, 4)
+    np.testing.assert_array_equal(h[:, 1, :, 2], x[:, :, 1 * 4 + 2])  # c = h * dh + d
+    np.testing.assert_array_equal(A.merge_heads(h), x)
