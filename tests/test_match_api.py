@@ -1,0 +1,279 @@
+"""The matcher end to end: invariances, padding, buckets, batching, bad input, checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxglue
+from jaxglue import api, losses, model
+from jaxglue.prior import Prior, prior_from_homography
+
+SIZE = (480, 640)
+SMALL = jaxglue.MatcherConfig(descriptor_dim=32, model_dim=64, layers=2, sinkhorn_iterations=50)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return jaxglue.init(SMALL, 0)
+
+
+def make_pair(rng, nA=40, nB=35, C=32, shift=(6.0, -4.0)):
+    """B sees a shifted copy of A's first keypoints (noisy descriptors) plus distractors."""
+    kA = rng.uniform([20, 20], [620, 460], size=(nA, 2))
+    n_common = min(nA, nB) - 5
+    kB = np.concatenate([kA[:n_common] + shift, rng.uniform([20, 20], [620, 460], size=(nB - n_common, 2))])
+    dA = rng.normal(size=(nA, C))
+    dB = np.concatenate([dA[:n_common] + 0.2 * rng.normal(size=(n_common, C)), rng.normal(size=(nB - n_common, C))])
+    H = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1.0]])
+    return kA, kB, dA, dB, prior_from_homography(kA, kB, H, SIZE, SIZE)
+
+
+def permute_prior(pr: Prior, pA, pB) -> Prior:
+    return Prior(np.asarray(pr.d2_AB)[pA][:, pB], np.asarray(pr.d2_BA)[pB][:, pA],
+                 np.asarray(pr.d2_AA)[pA][:, pA], np.asarray(pr.d2_BB)[pB][:, pB],
+                 np.asarray(pr.valid_A)[pA], np.asarray(pr.valid_B)[pB])
+
+
+def swap_prior(pr: Prior) -> Prior:
+    return Prior(pr.d2_BA, pr.d2_AB, pr.d2_BB, pr.d2_AA, pr.valid_B, pr.valid_A)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="MatcherConfig.attention"):
+        jaxglue.MatcherConfig(attention="gauss")
+    with pytest.raises(ValueError, match="MatcherConfig.heads"):
+        jaxglue.MatcherConfig(heads=3)
+    with pytest.raises(ValueError, match="MatcherConfig.sigma_init"):
+        jaxglue.MatcherConfig(sigma_init=0.0)
+    with pytest.raises(ValueError, match="unknown fields"):
+        jaxglue.MatcherConfig.from_dict({"layers": 2, "depth": 3})
+    cfg = jaxglue.MatcherConfig(layers=3)
+    assert jaxglue.MatcherConfig.from_dict(__import__("json").loads(cfg.to_json())) == cfg
+
+
+def test_match_returns_typed_numpy_result(params, rng):
+    kA, kB, dA, dB, pr = make_pair(rng)
+    r = jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+    assert isinstance(r, jaxglue.MatchResult)
+    assert r.matches0.shape == (40,) and r.matches1.shape == (35,) and r.matches0.dtype == np.int32
+    assert r.log_assignment.shape == (41, 36) and isinstance(r.log_assignment, np.ndarray)
+    # matches are mutual and scores are probabilities
+    for i, j in enumerate(r.matches0):
+        if j >= 0:
+            assert r.matches1[j] == i
+            assert np.isclose(r.matching_scores0[i], np.exp(r.log_assignment[i, j]), rtol=1e-5)
+    assert np.all((r.matching_scores0 >= 0) & (r.matching_scores0 <= 1))
+    assert np.all(r.matching_scores0[r.matches0 < 0] == 0)
+
+
+def test_permuting_keypoints_permutes_matches(params, rng):
+    kA, kB, dA, dB, pr = make_pair(rng)
+    r = jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+    pA, pB = rng.permutation(40), rng.permutation(35)
+    rp = jaxglue.match(params, (kA[pA], kB[pB]), (dA[pA], dB[pB]), permute_prior(pr, pA, pB),
+                       image_size=SIZE, return_log_assignment=True)
+    np.testing.assert_allclose(rp.log_assignment[:-1, :-1], r.log_assignment[:-1, :-1][pA][:, pB], atol=1e-4)
+    inv_B = np.argsort(pB)
+    expected = np.where(r.matches0[pA] >= 0, inv_B[np.maximum(r.matches0[pA], 0)], -1)
+    np.testing.assert_array_equal(rp.matches0, expected)
+
+
+def test_swapping_images_swaps_outputs(params, rng):
+    kA, kB, dA, dB, pr = make_pair(rng)
+    r = jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE)
+    rs = jaxglue.match(params, (kB, kA), (dB, dA), swap_prior(pr), image_size=SIZE)
+    np.testing.assert_array_equal(rs.matches0, r.matches1)
+    np.testing.assert_array_equal(rs.matches1, r.matches0)
+    # Sinkhorn updates rows before columns, so the probabilities swap exactly only at
+    # convergence (measured on this pair: max |diff| 0.13 at 50 iterations, 3.6e-4 at 1000)
+    p = jaxglue.init(dataclasses.replace(SMALL, sinkhorn_iterations=1000), 0)
+    r = jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+    rs = jaxglue.match(p, (kB, kA), (dB, dA), swap_prior(pr), image_size=SIZE, return_log_assignment=True)
+    np.testing.assert_array_equal(rs.matches0, r.matches1)
+    np.testing.assert_allclose(rs.matching_scores0, r.matching_scores1, atol=2e-3)
+    np.testing.assert_allclose(np.exp(rs.log_assignment), np.exp(r.log_assignment.T), atol=2e-3)
+
+
+def test_result_independent_of_padding(params, rng):
+    kA, kB, dA, dB, pr = make_pair(rng)
+    r = jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+    # the same pair padded by hand to much larger buckets, with junk in the padding
+    NA, NB = 256, 128
+
+    def pad(x, n, junk):
+        return np.concatenate([x, junk(size=(n - len(x),) + x.shape[1:])])
+
+    def pad2(x, n, m):
+        out = rng.uniform(0, 5, size=(n, m))
+        out[:x.shape[0], :x.shape[1]] = x
+        return out
+
+    prp = Prior(pad2(pr.d2_AB, NA, NB)[None], pad2(pr.d2_BA, NB, NA)[None], pad2(pr.d2_AA, NA, NA)[None],
+                pad2(pr.d2_BB, NB, NB)[None], (np.arange(NA) < 40)[None], (np.arange(NB) < 35)[None])
+    batch = model.PairBatch(
+        pad(kA, NA, lambda size: rng.uniform(0, 400, size))[None], pad(kB, NB, lambda size: rng.uniform(0, 400, size))[None],
+        pad(dA, NA, rng.normal)[None], pad(dB, NB, rng.normal)[None],
+        np.ones((1, NA)), np.ones((1, NB)), (np.arange(NA) < 40)[None], (np.arange(NB) < 35)[None],
+        np.array([SIZE], float), np.array([SIZE], float), prp)
+    batch = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if x.dtype.kind == "f" else jnp.asarray(x), batch)
+    out = jaxglue.match_batch(params, batch, with_log_assignment=True)
+    lp = np.asarray(out.log_assignment)[0]
+    np.testing.assert_allclose(lp[:40, :35], r.log_assignment[:-1, :-1], atol=1e-4)
+    np.testing.assert_allclose(lp[:40, -1], r.log_assignment[:-1, -1], atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(out.matches0)[0, :40], r.matches0)
+    assert np.all(np.asarray(out.matches0)[0, 40:] == -1)
+
+
+def test_one_compilation_per_bucket(rng):
+    p = jaxglue.init(dataclasses.replace(SMALL, sinkhorn_iterations=37), 1)  # a config no other test compiles
+    before = api._match_padded._cache_size()
+    for nA, nB in ((40, 35), (50, 60), (64, 33)):  # all in the (64, 64) bucket
+        kA, kB, dA, dB, pr = make_pair(rng, nA, nB)
+        jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE)
+    assert api._match_padded._cache_size() == before + 1
+    jaxglue.match(p, (kA, kB), (dA, dB), None, image_size=SIZE)  # no prior: same code path
+    assert api._match_padded._cache_size() == before + 1
+    kA, kB, dA, dB, pr = make_pair(rng, 100, 35)  # bucket (128, 64)
+    jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE)
+    assert api._match_padded._cache_size() == before + 2
+    assert api.bucket_size(1) == 32 and api.bucket_size(512) == 512 and api.bucket_size(5000) == 5120
+
+
+def test_batched_equals_single(params, rng):
+    pairs = [make_pair(rng, 30 + i, 28 + 2 * i) for i in range(3)]
+    singles = [jaxglue.match(params, (a, b), (c, d), pr, image_size=SIZE, return_log_assignment=True)
+               for a, b, c, d, pr in pairs]
+    N, M = 64, 64
+
+    def padded(x, n):
+        return np.pad(x, [(0, n - len(x))] + [(0, 0)] * (x.ndim - 1))
+
+    def stack(f):
+        return np.stack([f(p) for p in pairs])
+
+    prior = Prior(stack(lambda p: np.pad(p[4].d2_AB, [(0, N - len(p[0])), (0, M - len(p[1]))])),
+                  stack(lambda p: np.pad(p[4].d2_BA, [(0, M - len(p[1])), (0, N - len(p[0]))])),
+                  stack(lambda p: np.pad(p[4].d2_AA, [(0, N - len(p[0]))] * 2)),
+                  stack(lambda p: np.pad(p[4].d2_BB, [(0, M - len(p[1]))] * 2)),
+                  stack(lambda p: padded(np.asarray(p[4].valid_A), N)), stack(lambda p: padded(np.asarray(p[4].valid_B), M)))
+    batch = model.PairBatch(stack(lambda p: padded(p[0], N)), stack(lambda p: padded(p[1], M)),
+                            stack(lambda p: padded(p[2], N)), stack(lambda p: padded(p[3], M)),
+                            np.ones((3, N)), np.ones((3, M)),
+                            stack(lambda p: np.arange(N) < len(p[0])), stack(lambda p: np.arange(M) < len(p[1])),
+                            np.array([SIZE] * 3, float), np.array([SIZE] * 3, float), prior)
+    batch = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if x.dtype.kind == "f" else jnp.asarray(x), batch)
+    out = jaxglue.match_batch(params, batch, with_log_assignment=True)
+    for b, (s, p) in enumerate(zip(singles, pairs)):
+        n, m = len(p[0]), len(p[1])
+        np.testing.assert_array_equal(np.asarray(out.matches0)[b, :n], s.matches0)
+        np.testing.assert_allclose(np.asarray(out.log_assignment)[b, :n, :m], s.log_assignment[:-1, :-1], atol=1e-4)
+
+
+def test_empty_keypoint_sets(params, rng):
+    kA, kB, dA, dB, _ = make_pair(rng)
+    for a, b, c, d in ((kA[:0], kB, dA[:0], dB), (kA, kB[:0], dA, dB[:0]), (kA[:0], kB[:0], dA[:0], dB[:0])):
+        r = jaxglue.match(params, (a, b), (c, d), None, image_size=SIZE, return_log_assignment=True)
+        assert np.all(r.matches0 == -1) and np.all(r.matches1 == -1)
+        assert r.matches0.shape == (len(a),) and r.log_assignment.shape == (len(a) + 1, len(b) + 1)
+
+
+def test_bad_input(params, rng):
+    kA, kB, dA, dB, pr = make_pair(rng)
+    m = lambda *a, **k: jaxglue.match(params, *a, **k)  # noqa: E731
+    with pytest.raises(ValueError, match=r"desc\[0\]: expected shape"):
+        m((kA, kB), (dA[:-1], dB), pr, image_size=SIZE)
+    with pytest.raises(ValueError, match=r"desc\[1\]: descriptors have 16 dims but the model expects descriptor_dim=32"):
+        m((kA, kB), (dA, dB[:, :16]), pr, image_size=SIZE)
+    bad = dA.copy()
+    bad[3, 3] = np.nan
+    with pytest.raises(ValueError, match=r"desc\[0\]: contains 1 non-finite"):
+        m((kA, kB), (bad, dB), pr, image_size=SIZE)
+    with pytest.raises(ValueError, match="image_size: required"):
+        m((kA, kB), (dA, dB), pr)
+    with pytest.raises(ValueError, match=r"kpts\[1\]: keypoint .* lies far outside"):
+        m((kA, kB[:, ::-1] * 2), (dA, dB), pr, image_size=SIZE)
+    with pytest.raises(ValueError, match="prior.d2_AB: expected shape"):
+        m((kA, kB[:-1]), (dA, dB[:-1]), pr, image_size=SIZE)
+    with pytest.raises(ValueError, match="kpts: expected a pair"):
+        m(kA, (dA, dB), pr, image_size=SIZE)
+    with pytest.raises(ValueError, match="params: expected MatcherParams"):
+        jaxglue.match({"params": {}}, (kA, kB), (dA, dB), pr, image_size=SIZE)
+    plain = jaxglue.init(jaxglue.MatcherConfig(descriptor_dim=32, model_dim=64, attention="none"), 0)
+    with pytest.raises(ValueError, match="prior: this model was built with attention='none'"):
+        jaxglue.match(plain, (kA, kB), (dA, dB), pr, image_size=SIZE)
+    # slightly outside the image (undistortion) is accepted
+    jaxglue.match(params, (kA - [25.0, 0.0], kB), (dA, dB), pr, image_size=SIZE)
+
+
+@pytest.mark.parametrize("mode,heads", [("none", 4), ("direct", 1), ("probabilistic", 1), ("probabilistic", 2)])
+def test_gradients_finite_and_sigma_trains(mode, heads, rng):
+    cfg = jaxglue.MatcherConfig(descriptor_dim=32, model_dim=32, layers=1, heads=heads,
+                                attention=mode, sinkhorn_iterations=20)
+    p = jaxglue.init(cfg, 0)
+    kA, kB, dA, dB, pr = make_pair(rng, 20, 20)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)[None]  # noqa: E731
+    batch = model.PairBatch(f32(kA), f32(kB), f32(dA), f32(dB), jnp.ones((1, 20)), jnp.ones((1, 20)),
+                            jnp.ones((1, 20), bool), jnp.ones((1, 20), bool), f32(SIZE), f32(SIZE),
+                            jax.tree.map(lambda x: jnp.asarray(x)[None], pr))
+    gt = jnp.asarray(np.r_[np.arange(15), [-1] * 5], jnp.int32)[None]
+
+    def loss_fn(variables):
+        lp = model.forward(jaxglue.MatcherParams(variables, cfg), batch)
+        return losses.matching_loss(lp, gt, gt, batch.mask0, batch.mask1).mean()
+
+    g = jax.grad(loss_fn)(p.variables)
+    leaves = jax.tree.leaves(g)
+    assert all(np.isfinite(np.asarray(x)).all() for x in leaves)
+    if mode == "probabilistic":
+        assert np.abs(np.asarray(g["params"]["log_sigma"])).max() > 0
+        assert model.sigmas(p).shape == (1, 2)
+        np.testing.assert_allclose(model.sigmas(p), 0.1, rtol=1e-6)
+
+
+def test_capture_attention(params, rng):
+    kA, kB, dA, dB, pr = make_pair(rng, 20, 20)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)[None]  # noqa: E731
+    batch = model.PairBatch(f32(kA), f32(kB), f32(dA), f32(dB), jnp.ones((1, 20)), jnp.ones((1, 20)),
+                            jnp.ones((1, 20), bool), jnp.ones((1, 20), bool), f32(SIZE), f32(SIZE),
+                            jax.tree.map(lambda x: jnp.asarray(x)[None], pr))
+    _, inter = model.forward(params, batch, capture_attention=True)
+    a = inter["layers_1"]["attention0"][0]  # cross step of layer 1: A's queries over B
+    assert a.shape == (1, 1, 20, 20)
+    np.testing.assert_allclose(np.asarray(a).sum(-1), 1.0, atol=1e-5)
+
+
+def test_save_load_roundtrip(params, rng, tmp_path):
+    kA, kB, dA, dB, pr = make_pair(rng)
+    path = jaxglue.save(params, tmp_path / "model", extra={"note": "test"})
+    loaded = jaxglue.load(path)
+    assert loaded.config == params.config
+    a = jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+    b = jaxglue.match(loaded, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+    np.testing.assert_array_equal(a.log_assignment, b.log_assignment)
+    # overwriting is atomic and leaves no temporary folders behind
+    jaxglue.save(jaxglue.init(SMALL, 7), path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]
+    assert not np.array_equal(jaxglue.load(path).variables["params"]["bin_score"] * 0 + 1, 0)
+
+
+def test_load_bad_paths(tmp_path):
+    with pytest.raises(ValueError, match="no checkpoint folder"):
+        jaxglue.load(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="is not a jaxglue checkpoint"):
+        jaxglue.load(tmp_path / "empty")
+    p = jaxglue.save(jaxglue.init(SMALL, 0), tmp_path / "m")
+    meta = (p / "jaxglue.json").read_text().replace('"format": 1', '"format": 99')
+    (p / "jaxglue.json").write_text(meta)
+    with pytest.raises(ValueError, match="checkpoint format 99"):
+        jaxglue.load(p)
+    # config says 3 layers, weights have 2
+    p2 = jaxglue.save(jaxglue.init(SMALL, 0), tmp_path / "m2")
+    (p2 / "jaxglue.json").write_text((p2 / "jaxglue.json").read_text().replace('"layers": 2', '"layers": 3'))
+    with pytest.raises(ValueError, match="do not match the saved config"):
+        jaxglue.load(p2)
