@@ -84,3 +84,13 @@ def test_losses_prefer_the_right_assignment():
     for fn in (lambda lp: L.matching_loss(lp, gt0, gt1, m0, m1),
                lambda lp: L.projection_loss(lp, dist, gt0, gt1, m0, m1)):
         assert float(fn(np.log(good)[None])[0]) < float(fn(np.log(uniform)[None])[0])
+
+
+def test_projection_loss_gradients_finite_with_padding_and_inf():
+    log_P = jnp.log(jnp.full((1, 4, 3), 0.25)).at[0, 2, :].set(-1e9)  # a padded row holds NEG
+    dist = jnp.array([[[1.0, jnp.inf], [jnp.inf, 2.0], [0.5, 0.5]]])
+    m0, m1 = jnp.array([[True, True, False]]), jnp.ones((1, 2), bool)
+    gt = -jnp.ones((1, 3), jnp.int32)
+    g = jax.grad(lambda lp: L.projection_loss(lp, dist, gt, gt[:, :2], m0, m1).sum())(log_P)
+    assert np.isfinite(np.asarray(g)).all()
+    assert np.all(np.asarray(g)[0, 2] == 0)  # the padded keypoint gets no gradient
