@@ -146,6 +146,12 @@ def check_intrinsics(name: str, K: Any) -> None:
             raise ValueError(f"{name}: last row of an intrinsics matrix must be [0, 0, 1]")
 
 
+def _rotation_defect(R: np.ndarray) -> tuple[float, bool]:
+    """(max |R^T R - I|, any det <= 0) of rotation matrices [..., 3, 3]."""
+    err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(initial=0.0)
+    return float(err), bool(np.any(np.linalg.det(R) <= 0))
+
+
 def check_pose(name: str, T: Any, tol: float = 1e-3) -> None:
     """Require an SE(3) matrix [..., 4, 4]: orthonormal rotation with det +1, last row [0,0,0,1]."""
     check_shape(name, T, (..., 4, 4))
@@ -153,9 +159,8 @@ def check_pose(name: str, T: Any, tol: float = 1e-3) -> None:
     check_finite(name, T)
     if is_concrete(T):
         t = np.asarray(T, dtype=np.float64)
-        R = t[..., :3, :3]
-        err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(initial=0.0)
-        if err > tol or np.any(np.linalg.det(R) <= 0):
+        err, flipped = _rotation_defect(t[..., :3, :3])
+        if err > tol or flipped:
             raise ValueError(f"{name}: the 3x3 rotation block is not a proper rotation "
                              f"(max |R^T R - I| = {err:.3g}, tolerance {tol})")
         if not np.allclose(t[..., 3, :], [0.0, 0.0, 0.0, 1.0]):
@@ -168,18 +173,6 @@ def check_rotation(name: str, R: Any, tol: float = 1e-3) -> None:
     check_floating(name, R)
     check_finite(name, R)
     if is_concrete(R):
-        r = np.asarray(R, dtype=np.float64)
-        err = np.abs(np.swapaxes(r, -1, -2) @ r - np.eye(3)).max(initial=0.0)
-        if err > tol or np.any(np.linalg.det(r) <= 0):
+        err, flipped = _rotation_defect(np.asarray(R, dtype=np.float64))
+        if err > tol or flipped:
             raise ValueError(f"{name}: not a proper rotation matrix (max |R^T R - I| = {err:.3g})")
-
-
-def check_image_size(name: str, size: Any) -> tuple[int, int]:
-    """Require an image size (H, W) of two positive integers; returns it as ints."""
-    try:
-        h, w = (int(v) for v in size)
-    except Exception as e:  # noqa: BLE001 - anything that is not two numbers
-        raise ValueError(f"{name}: expected an image size (H, W), got {size!r}") from e
-    if h <= 0 or w <= 0:
-        raise ValueError(f"{name}: image size (H, W) must be positive, got {(h, w)}")
-    return h, w

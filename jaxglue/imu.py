@@ -315,6 +315,9 @@ def propagate(R_i: Array, v_i: Array, p_i: Array, pre: Preintegrated, g_world: A
     R_i: [3, 3] body-to-world rotation; v_i, p_i: [3] world velocity (m/s) and position (m);
     g_world: [3] gravity vector (m/s^2). Returns (R_j, v_j, p_j).
     """
+    checks.check_rotation("R_i", R_i)
+    for name, x in (("v_i", v_i), ("p_i", p_i), ("g_world", g_world)):
+        checks.check_shape(name, x, (3,))
     dt = pre.dt
     R_j = R_i @ pre.dR
     v_j = v_i + g_world * dt + R_i @ pre.dv

@@ -388,6 +388,8 @@ def test_preintegrate_bad_input():
         imu.preintegrate(t + 1.3e9, G, G)
     with pytest.raises(ValueError, match="T_cam_to_imu"):
         imu.relative_pose(imu.identity(), np.zeros(3), np.zeros(3), np.eye(3))
+    with pytest.raises(ValueError, match="R_i: not a proper rotation"):
+        imu.propagate(2 * np.eye(3), np.zeros(3), np.zeros(3), imu.identity(), G_W)
 
 
 # ----------------------------------------------------------------------------- real data

@@ -1,0 +1,402 @@
+"""jaxglue's embedded dataset: procedurally textured rooms seen by a handheld RGB-D + IMU rig.
+
+``python train.py`` must work on a fresh machine without downloads, so jaxglue renders its
+own InteriorNet-like data and writes it in the ETH3D SLAM layout, which the ETH3D reader
+then reads like any real sequence (``data_specs/synthetic.md``):
+
+* Scene: a room (floor, ceiling, four walls) with boxes and thin panels at several depths
+  along the walls; every surface carries its own procedural texture (multi-scale blobs,
+  shapes and strokes: hundreds of repeatable SIFT/ORB keypoints per frame), different per
+  sequence (the sequence seed).
+* Rendering: exact ray casting (ray/box slab tests) in JAX, so the depth is the exact
+  z-depth of the textured surface; 640x480, pinhole K, no distortion.
+* Motion: a smooth 6-DoF handheld-like trajectory, sums of sinusoids in position and in the
+  rotation vector, so angular velocity and acceleration are analytic. The IMU (200 Hz, body
+  frame = IMU frame with a non-trivial camera-IMU extrinsic) measures
+  omega_imu = R_ic J_r(phi) phi' and specific force f = R_wi^T (p_imu'' - g), plus white noise
+  and bias random walks with EuRoC's densities (configurable, or off). Camera at 30 Hz.
+* Deterministic: the same config and seed give the same files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from functools import partial
+from pathlib import Path
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxglue import geometry
+from jaxglue.imu import EUROC_NOISE, ImuNoise
+
+MAX_BOXES = 10
+TILE = 1024               # texels per texture tile side
+TEXELS_PER_M = 220.0      # texture resolution on the surfaces (4.5 mm texels)
+GRID = 4                  # atlas is GRID x GRID tiles
+GRAVITY = np.array([0.0, 0.0, -9.81])
+DEPTH_SCALE = 5000.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticConfig:
+    """What to generate. Defaults make the embedded training set (~1.5 min on 2 cores)."""
+
+    sequences: int = 8
+    duration_s: float = 8.0
+    camera_hz: float = 30.0
+    imu_hz: float = 200.0
+    width: int = 640
+    height: int = 480
+    focal: float = 525.0
+    imu_noise: ImuNoise | None = EUROC_NOISE   # None: exact IMU
+    initial_gyro_bias_std: float = 0.0           # rad/s, drawn once per sequence
+    initial_accel_bias_std: float = 0.0          # m/s^2
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["imu_noise"] = None if self.imu_noise is None else dict(self.imu_noise._asdict())
+        return d
+
+
+# ----------------------------------------------------------------------------- scene
+
+@dataclasses.dataclass
+class Scene:
+    room: np.ndarray          # [3] room size (x, y, z); the room spans [0, size]
+    box_c: np.ndarray         # [MAX_BOXES, 3] centres
+    box_h: np.ndarray         # [MAX_BOXES, 3] half sizes
+    box_yaw: np.ndarray       # [MAX_BOXES]
+    box_on: np.ndarray        # [MAX_BOXES] bool
+    shade: np.ndarray         # [6 + 6 * MAX_BOXES] brightness per face
+    tint: np.ndarray          # [1 + MAX_BOXES, 3] BGR colour per object (room = 0)
+    atlas: np.ndarray         # [GRID * TILE, GRID * TILE] uint8 texture atlas
+    free: np.ndarray          # [2, 3] lower / upper corner of the box the camera stays in
+
+
+def _texture(rng: np.random.Generator) -> np.ndarray:
+    """One TILE x TILE texture: multi-scale noise, shapes at many sizes and strokes (uint8).
+
+    Sized so that a 640x480 view at 1-4 m sees hundreds of corner- and blob-like structures
+    (what SIFT and ORB fire on), like posters, shelves and clutter in a real room.
+    """
+    img = np.zeros((TILE, TILE), np.float32)
+    for cells, amp in ((4, 60), (16, 40), (64, 25), (256, 12)):
+        noise = rng.uniform(-1, 1, (cells, cells)).astype(np.float32)
+        img += amp * cv2.resize(noise, (TILE, TILE), interpolation=cv2.INTER_CUBIC)
+    img = np.clip(img + 128, 0, 255).astype(np.uint8)
+    n_shapes = int(rng.integers(500, 800))
+    sizes = np.exp(rng.uniform(np.log(3), np.log(40), n_shapes))  # many small, few large
+    for r in sorted(sizes, reverse=True):  # large first, small on top
+        kind = rng.integers(0, 4)
+        c = (int(rng.integers(0, TILE)), int(rng.integers(0, TILE)))
+        col = int(rng.integers(0, 256))
+        r = int(r)
+        if kind == 0:
+            cv2.circle(img, c, r, col, -1, cv2.LINE_AA)
+        elif kind == 1:
+            d = (int(rng.integers(r, 2 * r + 2)), int(rng.integers(r, 2 * r + 2)))
+            cv2.rectangle(img, c, (c[0] + d[0], c[1] + d[1]), col, -1)
+        elif kind == 2:
+            pts = np.array(c) + rng.integers(-2 * r, 2 * r + 1, (int(rng.integers(3, 6)), 2))
+            cv2.fillPoly(img, [pts.astype(np.int32)], col, cv2.LINE_AA)
+        else:
+            e = (c[0] + int(rng.integers(-4 * r, 4 * r + 1)), c[1] + int(rng.integers(-4 * r, 4 * r + 1)))
+            cv2.line(img, c, e, col, max(1, r // 4), cv2.LINE_AA)
+    return cv2.GaussianBlur(img, (0, 0), 0.8)  # no sub-texel detail: no aliasing in renders
+
+
+def make_scene(rng: np.random.Generator) -> Scene:
+    room = np.array([rng.uniform(5.0, 8.0), rng.uniform(4.5, 7.0), rng.uniform(2.6, 3.2)])
+    band = 1.3  # boxes stand in a band along the walls; the camera moves inside
+    c = np.zeros((MAX_BOXES, 3))
+    h = np.full((MAX_BOXES, 3), 0.1)
+    yaw = np.zeros(MAX_BOXES)
+    on = np.zeros(MAX_BOXES, bool)
+    n = int(rng.integers(5, MAX_BOXES + 1))
+    for b in range(n):
+        wall = rng.integers(0, 4)
+        panel = rng.uniform() < 0.3
+        hs = np.array([rng.uniform(0.15, 0.6), rng.uniform(0.15, 0.6), rng.uniform(0.15, 0.7)])
+        if panel:  # thin panel, hanging or standing
+            hs[int(rng.integers(0, 2))] = 0.02
+        along = rng.uniform(0.6, (room[0] if wall < 2 else room[1]) - 0.6)
+        off = rng.uniform(0.25, band - 0.3)
+        if wall == 0:
+            xy = (along, off)
+        elif wall == 1:
+            xy = (along, room[1] - off)
+        elif wall == 2:
+            xy = (off, along)
+        else:
+            xy = (room[0] - off, along)
+        z = hs[2] if not panel or rng.uniform() < 0.5 else rng.uniform(hs[2] + 0.3, room[2] - hs[2] - 0.2)
+        c[b] = (xy[0], xy[1], z)
+        h[b] = np.minimum(hs, [band / 2.5, band / 2.5, room[2] / 2.2])
+        yaw[b] = rng.uniform(-0.6, 0.6)
+        on[b] = True
+    n_tiles = 6 + MAX_BOXES
+    atlas = np.zeros((GRID * TILE, GRID * TILE), np.uint8)
+    for k in range(min(n_tiles, GRID * GRID)):
+        y, x = divmod(k, GRID)
+        atlas[y * TILE:(y + 1) * TILE, x * TILE:(x + 1) * TILE] = _texture(rng)
+    shade = rng.uniform(0.55, 1.0, 6 + 6 * MAX_BOXES)
+    tint = rng.uniform(0.75, 1.0, (1 + MAX_BOXES, 3))
+    free = np.array([[band + 0.35, band + 0.35, 0.9], [room[0] - band - 0.35, room[1] - band - 0.35, 2.0]])
+    return Scene(room, c, h, yaw, on, shade, tint, atlas, free)
+
+
+# ----------------------------------------------------------------------------- trajectory
+
+@dataclasses.dataclass
+class Trajectory:
+    """p(t) = p0 + sum a sin(w t + ph);  R(t) = R_base Exp(phi(t)), phi = sum b sin(u t + q)."""
+
+    p0: np.ndarray
+    a: np.ndarray
+    w: np.ndarray
+    ph: np.ndarray
+    R_base: np.ndarray
+    b: np.ndarray
+    u: np.ndarray
+    q: np.ndarray
+
+    def position(self, t):
+        return self.p0 + jnp.sum(self.a * jnp.sin(self.w * t + self.ph), 0)
+
+    def rotvec(self, t):
+        return jnp.sum(self.b * jnp.sin(self.u * t + self.q), 0)
+
+    def rotation(self, t):
+        return self.R_base @ geometry.so3_exp(self.rotvec(t))
+
+
+def make_trajectory(rng: np.random.Generator, scene: Scene) -> Trajectory:
+    lo, hi = scene.free
+    centre, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 0.05)
+    k = 3
+    a = rng.uniform(0.2, 1.0, (k, 3)) * half / k * 1.3
+    w = 2 * np.pi * rng.uniform(0.05, 0.35, (k, 3))
+    ph = rng.uniform(0, 2 * np.pi, (k, 3))
+    yaw0 = rng.uniform(-np.pi, np.pi)
+    # camera looking horizontally along yaw0: columns = camera x, y, z in world (z up)
+    fwd = np.array([np.cos(yaw0), np.sin(yaw0), 0.0])
+    down = np.array([0.0, 0.0, -1.0])
+    right = np.cross(down, fwd)
+    R_base = np.stack([right, down, fwd], 1)
+    # rotation vector in the camera frame: x = pitch, y = yaw (camera y is down), z = roll
+    b = rng.uniform(0.3, 1.0, (k, 3)) * np.array([0.25, 1.0, 0.08]) / k * 1.6
+    u = 2 * np.pi * rng.uniform(0.05, 0.3, (k, 3))
+    q = rng.uniform(0, 2 * np.pi, (k, 3))
+    return Trajectory(centre, a, w, ph, R_base, b, u, q)
+
+
+def camera_imu_extrinsic() -> np.ndarray:
+    """T_cam_to_imu of the synthetic rig: IMU x forward, y left, z up; 3 cm offset."""
+    R_ic = np.array([[0, 0, 1.0], [-1.0, 0, 0], [0, -1.0, 0]])  # rows: imu axes in camera coords
+    T = np.eye(4)
+    T[:3, :3] = R_ic
+    T[:3, 3] = [0.02, -0.03, 0.01]
+    return T
+
+
+def imu_measurements(traj: Trajectory, t: np.ndarray, T_cam_to_imu: np.ndarray):
+    """Exact body-frame gyro [n, 3] and specific force [n, 3] of the IMU along `traj` (float64)."""
+    R_ic = jnp.asarray(T_cam_to_imu[:3, :3])
+    t_ci = -R_ic.T @ jnp.asarray(T_cam_to_imu[:3, 3])  # IMU origin in camera coordinates
+
+    def p_imu(s):
+        return traj.position(s) + traj.rotation(s) @ t_ci
+
+    def one(s):
+        phi = traj.rotvec(s)
+        w_cam = geometry.so3_right_jacobian(phi) @ jax.jacfwd(traj.rotvec)(s)
+        acc = jax.jacfwd(jax.jacfwd(p_imu))(s)
+        R_wi = traj.rotation(s) @ R_ic.T
+        return R_ic @ w_cam, R_wi.T @ (acc - jnp.asarray(GRAVITY))
+
+    g, f = jax.jit(jax.vmap(one))(jnp.asarray(t))
+    return np.asarray(g), np.asarray(f)
+
+
+# ----------------------------------------------------------------------------- rendering
+
+def _scene_arrays(scene: Scene):
+    return tuple(jnp.asarray(x, jnp.float32) for x in
+                 (scene.room, scene.box_c, scene.box_h, scene.box_yaw, scene.box_on, scene.shade))
+
+
+@partial(jax.jit, static_argnames=("H", "W"))
+def _render(room, box_c, box_h, box_yaw, box_on, shade, R_wc, p_wc, K, H: int, W: int):
+    """Ray-cast one view. Returns z-depth [H, W], atlas x/y [H, W] (texels), shade [H, W], object id."""
+    vv, uu = jnp.mgrid[0:H, 0:W].astype(jnp.float32)
+    x = (uu - K[0, 2]) / K[0, 0]
+    y = (vv - K[1, 2]) / K[1, 1]
+    d_cam = jnp.stack([x, y, jnp.ones_like(x)], -1)  # camera z = 1: ray parameter = z-depth
+    d = d_cam @ R_wc.T
+    o = p_wc
+    big = 1e6
+    # room interior: exit through the nearest wall along each axis
+    safe = jnp.where(jnp.abs(d) < 1e-9, 1e-9, d)
+    bound = jnp.where(d > 0, room, 0.0)
+    t_axis = (bound - o) / safe
+    t_axis = jnp.where(t_axis > 0, t_axis, big)
+    axis = jnp.argmin(t_axis, -1)
+    t_hit = jnp.min(t_axis, -1)
+    face = 2 * axis + (jnp.take_along_axis(d, axis[..., None], -1)[..., 0] > 0)
+    P = o + t_hit[..., None] * d
+    # texture coordinates: the two world coordinates other than the hit axis
+    uvs = jnp.stack([jnp.where(axis == 0, P[..., 1], P[..., 0]), jnp.where(axis == 2, P[..., 1], P[..., 2])], -1)
+    tile = face
+    obj = jnp.zeros_like(face)
+    for b in range(MAX_BOXES):
+        cs, sn = jnp.cos(box_yaw[b]), jnp.sin(box_yaw[b])
+        Rz = jnp.array([[cs, -sn, 0.0], [sn, cs, 0.0], [0.0, 0.0, 1.0]])  # box -> world
+        ob = (o - box_c[b]) @ Rz
+        db = d @ Rz
+        sdb = jnp.where(jnp.abs(db) < 1e-9, 1e-9, db)
+        t1 = (-box_h[b] - ob) / sdb
+        t2 = (box_h[b] - ob) / sdb
+        tn = jnp.minimum(t1, t2)
+        tf = jnp.maximum(t1, t2)
+        t_near = jnp.max(tn, -1)
+        ax = jnp.argmax(tn, -1)
+        t_far = jnp.min(tf, -1)
+        hit = (box_on[b] > 0) & (t_near < t_far) & (t_near > 1e-3) & (t_near < t_hit)
+        Pb = ob + t_near[..., None] * db
+        side = jnp.take_along_axis(db, ax[..., None], -1)[..., 0] < 0
+        fb = 2 * ax + side
+        uvb = jnp.stack([jnp.where(ax == 0, Pb[..., 1], Pb[..., 0]), jnp.where(ax == 2, Pb[..., 1], Pb[..., 2])], -1)
+        uvb = uvb + 1.1 * fb[..., None] + 3.0  # each face its own part of the box's tile
+        t_hit = jnp.where(hit, t_near, t_hit)
+        uvs = jnp.where(hit[..., None], uvb, uvs)
+        tile = jnp.where(hit, 6 + b, tile)
+        face = jnp.where(hit, 6 + 6 * b + fb, face)
+        obj = jnp.where(hit, 1 + b, obj)
+    tex = jnp.mod(uvs * TEXELS_PER_M, TILE - 1)
+    ty, tx = jnp.divmod(tile, GRID)
+    ax_ = tx * TILE + tex[..., 0]
+    ay_ = ty * TILE + tex[..., 1]
+    return t_hit, ax_, ay_, shade[face], obj
+
+
+def render(scene: Scene, pose: np.ndarray, K: np.ndarray, size: tuple[int, int]):
+    """(BGR image uint8 [H, W, 3], z-depth float32 [H, W]) of the camera-to-world `pose`."""
+    H, W = size
+    z, axx, ayy, sh, obj = _render(*_scene_arrays(scene), jnp.asarray(pose[:3, :3], jnp.float32),
+                                   jnp.asarray(pose[:3, 3], jnp.float32), jnp.asarray(K, jnp.float32), H=H, W=W)
+    gray = cv2.remap(scene.atlas, np.asarray(axx), np.asarray(ayy), cv2.INTER_LINEAR)
+    lum = gray.astype(np.float32) * np.asarray(sh)
+    img = lum[..., None] * scene.tint[np.asarray(obj)]
+    return np.clip(img, 0, 255).astype(np.uint8), np.asarray(z)
+
+
+# ----------------------------------------------------------------------------- writing
+
+def _noisy_imu(rng, gyro, accel, cfg: SyntheticConfig):
+    if cfg.imu_noise is None:
+        return gyro, accel
+    n = len(gyro)
+    dt = 1.0 / cfg.imu_hz
+    nz = cfg.imu_noise
+    bg = rng.normal(0, cfg.initial_gyro_bias_std, 3) + np.cumsum(
+        rng.normal(0, nz.gyroscope_random_walk * np.sqrt(dt), (n, 3)), 0)
+    ba = rng.normal(0, cfg.initial_accel_bias_std, 3) + np.cumsum(
+        rng.normal(0, nz.accelerometer_random_walk * np.sqrt(dt), (n, 3)), 0)
+    g = gyro + bg + rng.normal(0, nz.gyroscope_noise_density / np.sqrt(dt), (n, 3))
+    a = accel + ba + rng.normal(0, nz.accelerometer_noise_density / np.sqrt(dt), (n, 3))
+    return g, a
+
+
+def _pose_rows(t: np.ndarray, traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+    P = np.asarray(jax.vmap(traj.position)(jnp.asarray(t)))
+    R = np.asarray(jax.vmap(traj.rotation)(jnp.asarray(t)))
+    return P, R
+
+
+def write_sequence(root: Path, cfg: SyntheticConfig, index: int) -> dict:
+    """Render sequence `index` of `cfg` into `root` (ETH3D layout). Returns timing stats."""
+    rng = np.random.default_rng([cfg.seed, index])
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "rgb").mkdir(exist_ok=True)
+    (root / "depth").mkdir(exist_ok=True)
+    t0 = 1000.0 + 100.0 * index  # a rig clock, seconds
+    scene = make_scene(rng)
+    K = np.array([[cfg.focal, 0, (cfg.width - 1) / 2], [0, cfg.focal, (cfg.height - 1) / 2], [0, 0, 1.0]])
+    with jax.enable_x64(True):
+        traj = make_trajectory(rng, scene)
+        n_img = int(round(cfg.duration_s * cfg.camera_hz))
+        t_img = np.arange(n_img) / cfg.camera_hz
+        t_imu = np.arange(-0.1, cfg.duration_s + 0.1, 1.0 / cfg.imu_hz)
+        T_ci = camera_imu_extrinsic()
+        gyro, accel = imu_measurements(traj, t_imu, T_ci)
+        P_gt, R_gt = _pose_rows(t_imu, traj)  # GT at the IMU rate
+        Q_gt = np.asarray(geometry.rotmat_to_quat(jnp.asarray(R_gt), "xyzw"))
+        P_img, R_img = _pose_rows(t_img, traj)
+    gyro, accel = _noisy_imu(rng, gyro, accel, cfg)
+
+    start = time.perf_counter()
+    rgb_lines, depth_lines, assoc_lines = [], [], []
+    for k in range(n_img):
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = R_img[k], P_img[k]
+        img, z = render(scene, pose, K, (cfg.height, cfg.width))
+        ts = f"{t0 + t_img[k]:.6f}"
+        d16 = np.where((z > 0) & (z * DEPTH_SCALE < 65535), np.round(z * DEPTH_SCALE), 0).astype(np.uint16)
+        cv2.imwrite(str(root / "rgb" / f"{ts}.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        cv2.imwrite(str(root / "depth" / f"{ts}.png"), d16, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        rgb_lines.append(f"{ts} rgb/{ts}.png")
+        depth_lines.append(f"{ts} depth/{ts}.png")
+        assoc_lines.append(f"{ts} rgb/{ts}.png {ts} depth/{ts}.png")
+    render_s = time.perf_counter() - start
+
+    head = f"# jaxglue synthetic sequence {index} (seed {cfg.seed})\n"
+    (root / "rgb.txt").write_text(head + "# timestamp filename\n" + "\n".join(rgb_lines) + "\n")
+    (root / "depth.txt").write_text(head + "# timestamp filename\n" + "\n".join(depth_lines) + "\n")
+    (root / "associated.txt").write_text("\n".join(assoc_lines) + "\n")
+    (root / "calibration.txt").write_text(f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")
+    gt = [f"{t0 + t:.6f} " + " ".join(f"{v:.9f}" for v in np.r_[p, q]) for t, p, q in zip(t_imu, P_gt, Q_gt)]
+    (root / "groundtruth.txt").write_text("# timestamp tx ty tz qx qy qz qw\n" + "\n".join(gt) + "\n")
+    imu_rows = [f"{t0 + t:.6f} " + " ".join(f"{v:.9f}" for v in np.r_[g, a]) for t, g, a in zip(t_imu, gyro, accel)]
+    (root / "imu.txt").write_text("# timestamp gx gy gz ax ay az\n" + "\n".join(imu_rows) + "\n")
+    (root / "camera_imu_extrinsics.txt").write_text(
+        "# T_cam_to_imu (X_imu = R X_cam + t), row-major 3x4\n"
+        + "\n".join(" ".join(f"{v:.9f}" for v in row) for row in T_ci[:3]) + "\n")
+    (root / "gravity.txt").write_text("# gravity in the GT world frame, m/s^2\n" + " ".join(map(str, GRAVITY)) + "\n")
+    meta = {"generator": "jaxglue.data.synthetic", "index": index, "config": cfg.to_dict(),
+            "room_size_m": scene.room.tolist(), "boxes": int(scene.box_on.sum()),
+            "frames": n_img, "render_s": round(render_s, 2)}
+    (root / "jaxglue_synthetic.json").write_text(json.dumps(meta, indent=2))
+    return meta
+
+
+def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress=None) -> list[Path]:
+    """Write all sequences of `cfg` below `out` (skipping complete ones). Returns their folders."""
+    out = Path(out)
+    paths = []
+    for i in range(cfg.sequences):
+        root = out / f"synthetic_{cfg.seed:03d}_{i:03d}"
+        meta_file = root / "jaxglue_synthetic.json"
+        if meta_file.is_file() and json.loads(meta_file.read_text()).get("config") == cfg.to_dict():
+            paths.append(root)
+            continue
+        tmp = out / f".{root.name}.partial"
+        if tmp.exists():
+            import shutil
+
+            shutil.rmtree(tmp)
+        meta = write_sequence(tmp, cfg, i)
+        if root.exists():
+            import shutil
+
+            shutil.rmtree(root)
+        tmp.rename(root)  # a sequence appears only when complete
+        paths.append(root)
+        if progress is not None:
+            progress(i, meta)
+    return paths

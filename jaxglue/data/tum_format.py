@@ -1,0 +1,179 @@
+"""Readers for the TUM RGB-D folder format and its ETH3D SLAM extension.
+
+Both layouts (see ``data_specs/tum_rgbd.md`` and ``data_specs/eth3d.md``)::
+
+    <seq>/rgb.txt, depth.txt        "timestamp file" ('#' comments); file names taken as listed
+    <seq>/associated.txt            "t_rgb rgb_file t_depth depth_file" (built with associate.py
+                                    rules when missing)
+    <seq>/groundtruth.txt           "timestamp tx ty tz qx qy qz qw", camera-to-world
+    <seq>/calibration.txt           "fx fy cx cy" (ETH3D; optional for TUM: fr1/2/3 table)
+    <seq>/imu.txt                   ETH3D: "timestamp gx gy gz ax ay az"
+    <seq>/accelerometer.txt         TUM: "timestamp ax ay az" (no gyroscope)
+    <seq>/camera_imu_extrinsics.txt optional (jaxglue): T_cam_to_imu, 12 or 16 numbers
+
+Depth: uint16 PNG, value / 5000 = metres, 0 = invalid.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from jaxglue.data.common import (DataError, Frame, ImuData, Sequence, associate, check_increasing,
+                                 interpolate_poses, load_image, read_calibration, read_extrinsics,
+                                 read_numeric_table, read_rows, read_timestamped_files,
+                                 read_trajectory, require_dir)
+
+# TUM calibration page (OpenCV model): fx fy cx cy, k1 k2 p1 p2 k3
+TUM_INTRINSICS = {
+    "freiburg1": ((517.306408, 516.469215, 318.643040, 255.313989),
+                  (0.262383, -0.953104, -0.005358, 0.002628, 1.163314)),
+    "freiburg2": ((520.908620, 521.007327, 325.141442, 249.701764),
+                  (0.231222, -0.784899, -0.003257, -0.000105, 0.917205)),
+    "freiburg3": ((535.4, 539.2, 320.1, 247.6), (0.0, 0.0, 0.0, 0.0, 0.0)),
+}
+DEPTH_SCALE = 5000.0
+GT_MAX_GAP = 0.05  # s: frames whose bracketing GT samples are farther apart get no pose
+
+
+def tum_camera(name: str) -> str | None:
+    """'freiburg1'/'freiburg2'/'freiburg3' from a folder name (…freiburg1_… or …fr1_…)."""
+    m = re.search(r"(?:freiburg|fr)([123])(?![0-9])", name)
+    return f"freiburg{m.group(1)}" if m else None
+
+
+def read_associations(root: Path) -> list[tuple[float, str, float, str]]:
+    """(t_rgb, rgb_file, t_depth, depth_file) from associated.txt, or associated like associate.py."""
+    assoc = root / "associated.txt"
+    if assoc.is_file():
+        out = []
+        for line, f in read_rows(assoc, 4):
+            try:
+                out.append((float(f[0]), f[1], float(f[2]), f[3]))
+            except ValueError as e:
+                raise DataError(f"{assoc}:{line}: expected 't_rgb rgb_file t_depth depth_file'") from e
+        return out
+    rgb = read_timestamped_files(root / "rgb.txt")
+    depth = read_timestamped_files(root / "depth.txt")
+    return [(rgb[i][0], rgb[i][1], depth[j][0], depth[j][1]) for i, j in associate(rgb, depth)]
+
+
+def _frames(root: Path, assoc, gt_name: str) -> tuple[list[Frame], list[str]]:
+    notes = []
+    t_img = np.array([a[0] for a in assoc])
+    check_increasing(root / "associated.txt", t_img, "rgb timestamps")
+    gt_path = root / gt_name
+    if gt_path.is_file():
+        t_gt, poses = read_trajectory(gt_path, "xyzw")
+        interp = interpolate_poses(t_gt, poses, t_img, GT_MAX_GAP)
+        missing = sum(p is None for p in interp)
+        if missing:
+            notes.append(f"{missing} of {len(assoc)} frames have no GT pose within {GT_MAX_GAP} s")
+    else:
+        interp = [None] * len(assoc)
+        notes.append(f"no {gt_name}: frames have no GT pose (test sequence?)")
+    frames = []
+    for (t, rgb_file, _, depth_file), pose in zip(assoc, interp):
+        frames.append(Frame(t, root / rgb_file, root / depth_file, pose))
+    return frames, notes
+
+
+def _image_size(frames: list[Frame]) -> tuple[int, int]:
+    if not frames:
+        raise DataError("sequence has no frames")
+    img = load_image(frames[0].image)
+    return int(img.shape[0]), int(img.shape[1])
+
+
+def _extrinsics(root: Path, notes: list[str]) -> np.ndarray:
+    path = root / "camera_imu_extrinsics.txt"
+    if path.is_file():
+        return read_extrinsics(path)
+    notes.append("no camera_imu_extrinsics.txt: IMU assumed aligned with the camera (T_cam_to_imu = I)")
+    return np.eye(4)
+
+
+def read_eth3d_sequence(root: Path) -> Sequence:
+    """One ETH3D SLAM (or jaxglue synthetic) RGB-D sequence folder."""
+    root = require_dir(root, "ETH3D sequence")
+    for need in ("rgb", "depth", "calibration.txt"):
+        if not (root / need).exists():
+            raise DataError(f"{root}: not an ETH3D RGB-D folder (missing {need})")
+    K = read_calibration(root / "calibration.txt")
+    frames, notes = _frames(root, read_associations(root), "groundtruth.txt")
+    imu = None
+    if (root / "imu.txt").is_file():
+        tab = read_numeric_table(root / "imu.txt", 7)
+        check_increasing(root / "imu.txt", tab[:, 0])
+        imu = ImuData(tab[:, 0], tab[:, 1:4], tab[:, 4:7])
+    else:
+        notes.append("no imu.txt: the prior's initial pose must come from GT + noise")
+    T = _extrinsics(root, notes)
+    g = None
+    grav = root / "gravity.txt"  # jaxglue synthetic world: gravity in the GT world frame
+    if grav.is_file():
+        g = read_numeric_table(grav, 3)[0]
+    return Sequence(root.name, root, frames, K, _image_size(frames), DEPTH_SCALE, "z", None, imu, T, g, notes)
+
+
+def read_tum_sequence(root: Path) -> Sequence:
+    """One TUM RGB-D sequence folder (rgbd_dataset_freiburgX_*)."""
+    root = require_dir(root, "TUM RGB-D sequence")
+    for need in ("rgb", "depth"):
+        if not (root / need).is_dir():
+            raise DataError(f"{root}: not a TUM RGB-D folder (missing {need}/)")
+    notes: list[str] = []
+    dist = None
+    if (root / "calibration.txt").is_file():
+        K = read_calibration(root / "calibration.txt")
+        cam = tum_camera(root.name)
+        if cam is not None and any(TUM_INTRINSICS[cam][1]):
+            dist = np.array(TUM_INTRINSICS[cam][1])
+            notes.append(f"{cam} images are distorted: undistorted on load with the TUM coefficients")
+    else:
+        cam = tum_camera(root.name)
+        if cam is None:
+            raise DataError(f"{root}: no calibration.txt and the folder name names no freiburg1/2/3 "
+                            f"camera; add calibration.txt ('fx fy cx cy')")
+        (fx, fy, cx, cy), d = TUM_INTRINSICS[cam]
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+        dist = np.array(d) if any(d) else None
+        notes.append(f"intrinsics of {cam} from the TUM calibration table")
+    frames, more = _frames(root, read_associations(root), "groundtruth.txt")
+    notes += more
+    notes.append("TUM has no gyroscope: use a perturbed GT pose or synthesised IMU for the prior")
+    seq = Sequence(root.name, root, frames, K, _image_size(frames), DEPTH_SCALE, "z", dist, None,
+                   np.eye(4), None, notes)
+    return seq
+
+
+def read_tum_accelerometer(root: Path) -> np.ndarray:
+    """TUM ``accelerometer.txt`` -> [M, 4] (t, ax, ay, az) m/s^2 (Kinect axes)."""
+    tab = read_numeric_table(Path(root) / "accelerometer.txt", 4)
+    t = tab[:, 0]
+    if np.any(np.diff(t) < 0):
+        check_increasing(Path(root) / "accelerometer.txt", t)
+    return tab
+
+
+def find_sequences(root: Path, is_sequence) -> list[Path]:
+    """`root` itself if it is a sequence, else its sequence subfolders (sorted)."""
+    root = require_dir(root, "dataset")
+    if is_sequence(root):
+        return [root]
+    seqs = sorted(p for p in root.iterdir() if p.is_dir() and is_sequence(p))
+    if not seqs:
+        raise DataError(f"{root}: no sequence folders found (expected rgb/, depth/ and list files)")
+    return seqs
+
+
+def read_eth3d(root: Path) -> list[Sequence]:
+    return [read_eth3d_sequence(p) for p in
+            find_sequences(root, lambda p: (p / "calibration.txt").is_file() and (p / "rgb").is_dir())]
+
+
+def read_tum(root: Path) -> list[Sequence]:
+    return [read_tum_sequence(p) for p in
+            find_sequences(root, lambda p: (p / "rgb.txt").is_file() and (p / "rgb").is_dir())]
