@@ -56,6 +56,8 @@ class Sequence:
     "ray" (Euclidean distance to the camera centre, converted to z on load).
     imu: :class:`ImuData` or None.  T_cam_to_imu: [4, 4], X_imu = R X_cam + t.
     gravity_world: [3] m/s^2 in the GT world frame, or None if unknown.
+    gt_t, gt_poses: the raw GT trajectory ([n] s, [n, 4, 4] camera-to-world) at its own rate,
+      for velocities and interpolation at IMU times; None without GT.
     notes: how missing pieces were filled in (shown to users, written to caches).
     """
 
@@ -71,6 +73,8 @@ class Sequence:
     T_cam_to_imu: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(4))
     gravity_world: np.ndarray | None = None
     notes: list[str] = dataclasses.field(default_factory=list)
+    gt_t: np.ndarray | None = None
+    gt_poses: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.frames)

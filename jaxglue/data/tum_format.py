@@ -60,8 +60,10 @@ def read_associations(root: Path) -> list[tuple[float, str, float, str]]:
     return [(rgb[i][0], rgb[i][1], depth[j][0], depth[j][1]) for i, j in associate(rgb, depth)]
 
 
-def _frames(root: Path, assoc, gt_name: str) -> tuple[list[Frame], list[str]]:
+def _frames(root: Path, assoc, gt_name: str):
+    """Frames with GT interpolated to the image times, notes, and the raw GT (or None)."""
     notes = []
+    t_gt = poses = None
     t_img = np.array([a[0] for a in assoc])
     check_increasing(root / "associated.txt", t_img, "rgb timestamps")
     gt_path = root / gt_name
@@ -77,7 +79,7 @@ def _frames(root: Path, assoc, gt_name: str) -> tuple[list[Frame], list[str]]:
     frames = []
     for (t, rgb_file, _, depth_file), pose in zip(assoc, interp):
         frames.append(Frame(t, root / rgb_file, root / depth_file, pose))
-    return frames, notes
+    return frames, notes, (t_gt, poses)
 
 
 def _image_size(frames: list[Frame]) -> tuple[int, int]:
@@ -102,7 +104,7 @@ def read_eth3d_sequence(root: Path) -> Sequence:
         if not (root / need).exists():
             raise DataError(f"{root}: not an ETH3D RGB-D folder (missing {need})")
     K = read_calibration(root / "calibration.txt")
-    frames, notes = _frames(root, read_associations(root), "groundtruth.txt")
+    frames, notes, (gt_t, gt_poses) = _frames(root, read_associations(root), "groundtruth.txt")
     imu = None
     if (root / "imu.txt").is_file():
         tab = read_numeric_table(root / "imu.txt", 7)
@@ -115,7 +117,8 @@ def read_eth3d_sequence(root: Path) -> Sequence:
     grav = root / "gravity.txt"  # jaxglue synthetic world: gravity in the GT world frame
     if grav.is_file():
         g = read_numeric_table(grav, 3)[0]
-    return Sequence(root.name, root, frames, K, _image_size(frames), DEPTH_SCALE, "z", None, imu, T, g, notes)
+    return Sequence(root.name, root, frames, K, _image_size(frames), DEPTH_SCALE, "z", None, imu, T, g,
+                    notes, gt_t, gt_poses)
 
 
 def read_tum_sequence(root: Path) -> Sequence:
@@ -141,12 +144,11 @@ def read_tum_sequence(root: Path) -> Sequence:
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
         dist = np.array(d) if any(d) else None
         notes.append(f"intrinsics of {cam} from the TUM calibration table")
-    frames, more = _frames(root, read_associations(root), "groundtruth.txt")
+    frames, more, (gt_t, gt_poses) = _frames(root, read_associations(root), "groundtruth.txt")
     notes += more
     notes.append("TUM has no gyroscope: use a perturbed GT pose or synthesised IMU for the prior")
-    seq = Sequence(root.name, root, frames, K, _image_size(frames), DEPTH_SCALE, "z", dist, None,
-                   np.eye(4), None, notes)
-    return seq
+    return Sequence(root.name, root, frames, K, _image_size(frames), DEPTH_SCALE, "z", dist, None,
+                    np.eye(4), None, notes, gt_t, gt_poses)
 
 
 def read_tum_accelerometer(root: Path) -> np.ndarray:

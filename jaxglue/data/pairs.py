@@ -1,0 +1,338 @@
+"""Training/evaluation pairs: the paper's selection rules, overlap score, caches and batches.
+
+Selection (per sequence, ``PairConfig``): frames i < j with j - i <= max_gap; overlap >= 0.3;
+at least 50 GT matches (3 px); the initial motion estimate (IMU or perturbed GT) within
+0.1 m and 8 degrees of the truth; at most ``max_pairs`` pairs, drawn in a seeded random order
+of the candidates so that long sequences need not be scanned completely.
+
+Overlap of two RGB-D frames (jaxglue's definition): the fraction of A's valid-depth pixels
+(on a grid of every ``overlap_step``-th pixel) that land inside B, in front of it, on valid
+depth that agrees with the warped depth to ``max_rel_depth_error``; the score is the minimum
+of the A->B and B->A fractions.
+
+Features and pair lists are cached on disk under ``cache_dir`` keyed by dataset, sequence,
+frame and settings, so training and evaluation never recompute them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import queue
+import threading
+from pathlib import Path
+from typing import Iterator, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxglue import geometry, groundtruth
+from jaxglue.data import motion
+from jaxglue.data.common import DataError, Sequence
+from jaxglue.features import FeatureConfig, Features, extract
+from jaxglue.model import PairBatch
+from jaxglue.prior import Prior, prior_from_warps
+
+
+@dataclasses.dataclass(frozen=True)
+class PairConfig:
+    max_gap: int = 10
+    min_overlap: float = 0.3
+    min_matches: int = 50
+    max_pose_error_m: float = 0.1
+    max_pose_error_deg: float = 8.0
+    max_pairs: int = 300
+    motion: str = "imu"          # "imu" | "perturbed" (GT + N(0, (0.01 dt)^2)) | "gt"
+    imu_method: str = "sls"
+    overlap_step: int = 8
+    max_rel_depth_error: float = 0.05
+    pos_th: float = 3.0
+    neg_th: float = 5.0
+    seed: int = 0
+
+    def key(self) -> str:
+        return hashlib.sha1(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:10]
+
+
+class PairRecord(NamedTuple):
+    """One selected pair: frames i, j of a sequence, the motion prior's T_AB and GT summary."""
+
+    seq: str
+    i: int
+    j: int
+    T_prior: np.ndarray     # [4, 4] initial estimate (camera i into camera j)
+    T_gt: np.ndarray        # [4, 4]
+    overlap: float
+    num_matches: int
+    err_deg: float
+    err_m: float
+
+
+# ----------------------------------------------------------------------------- overlap
+
+def overlap_fraction(depth_a, depth_b, K_a, K_b, T_ab, step=8, max_rel=0.05) -> float:
+    """Fraction of A's valid grid pixels visible in B (in front, inside, consistent depth)."""
+    H, W = depth_a.shape
+    vv, uu = np.mgrid[step // 2:H:step, step // 2:W:step]
+    pts = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float32)
+    z = depth_a[vv.ravel(), uu.ravel()]
+    ok = z > 0
+    if not ok.any():
+        return 0.0
+    w, zb, valid = geometry.warp_points_with_depth(jnp.asarray(pts[ok]), jnp.asarray(z[ok]),
+                                                   jnp.asarray(K_a, jnp.float32), jnp.asarray(K_b, jnp.float32),
+                                                   jnp.asarray(T_ab, jnp.float32))
+    w, zb, valid = np.asarray(w), np.asarray(zb), np.asarray(valid)
+    Hb, Wb = depth_b.shape
+    ui, vi = np.round(w[:, 0]).astype(int), np.round(w[:, 1]).astype(int)
+    inside = valid & (ui >= 0) & (ui < Wb) & (vi >= 0) & (vi < Hb)
+    db = np.zeros_like(zb)
+    db[inside] = depth_b[vi[inside], ui[inside]]
+    vis = inside & (db > 0) & (np.abs(zb - db) <= max_rel * db)
+    return float(vis.sum() / ok.sum())
+
+
+def overlap_score(depth_a, depth_b, K_a, K_b, T_ab, step=8, max_rel=0.05) -> float:
+    """min(overlap A->B, overlap B->A)."""
+    return min(overlap_fraction(depth_a, depth_b, K_a, K_b, T_ab, step, max_rel),
+               overlap_fraction(depth_b, depth_a, K_b, K_a, np.linalg.inv(T_ab), step, max_rel))
+
+
+# ----------------------------------------------------------------------------- caches
+
+def _atomic_save_npz(path: Path, **arrays) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+class FeatureCache:
+    """Per-frame features (+ depth at the keypoints) on disk, computed once."""
+
+    def __init__(self, cache_dir: Path, dataset: str, cfg: FeatureConfig):
+        self.dir = Path(cache_dir) / "features" / dataset / cfg.key()
+        self.cfg = cfg
+
+    def get(self, seq: Sequence, i: int) -> tuple[Features, np.ndarray]:
+        """(features, z-depth at the keypoints [N] m, 0 = none) of frame i."""
+        path = self.dir / seq.name / f"{i:06d}.npz"
+        if path.is_file():
+            with np.load(path) as f:
+                return Features(f["kpts"], f["desc"], f["scores"], f["random"]), f["z"]
+        rng = np.random.default_rng(int(hashlib.sha1(f"{seq.name}/{i}".encode()).hexdigest()[:8], 16))
+        feats = extract(seq.image(i), self.cfg, rng)
+        z = np.zeros(len(feats.kpts), np.float32)
+        if seq.frames[i].depth is not None:
+            zz, ok = geometry.sample_depth(jnp.asarray(seq.depth(i)), jnp.asarray(feats.kpts), "nearest")
+            z = np.where(np.asarray(ok), np.asarray(zz), 0.0).astype(np.float32)
+        _atomic_save_npz(path, kpts=feats.kpts, desc=feats.desc, scores=feats.scores, random=feats.random, z=z)
+        return feats, z
+
+
+def _gt_path(cache_dir: Path, dataset: str, feat: FeatureConfig, pcfg: PairConfig, seq: str) -> Path:
+    return Path(cache_dir) / "pairs" / dataset / f"{feat.key()}-{pcfg.key()}" / seq
+
+
+# ----------------------------------------------------------------------------- mining
+
+def _prior_pose(seq: Sequence, i: int, j: int, T_gt: np.ndarray, cfg: PairConfig, rng) -> np.ndarray:
+    if cfg.motion == "imu":
+        return motion.imu_relative_pose(seq, i, j, cfg.imu_method)
+    if cfg.motion == "perturbed":
+        dt = seq.frames[j].timestamp - seq.frames[i].timestamp
+        return motion.perturbed_relative_pose(T_gt, dt, rng)
+    if cfg.motion == "gt":
+        return T_gt
+    raise ValueError(f"PairConfig.motion: expected 'imu', 'perturbed' or 'gt', got {cfg.motion!r}")
+
+
+def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig,
+               cache_dir: Path) -> list[PairRecord]:
+    """Select the pairs of one sequence (cached): see the module docstring for the rules."""
+    out_dir = _gt_path(cache_dir, dataset, feats.cfg, cfg, seq.name)
+    index = out_dir / "pairs.json"
+    if index.is_file():
+        rows = json.loads(index.read_text())
+        return [PairRecord(seq.name, r["i"], r["j"], np.array(r["T_prior"]), np.array(r["T_gt"]),
+                           r["overlap"], r["num_matches"], r["err_deg"], r["err_m"]) for r in rows]
+    rng = np.random.default_rng([cfg.seed, int(hashlib.sha1(seq.name.encode()).hexdigest()[:8], 16)])
+    cands = [(i, j) for i in range(len(seq)) for j in range(i + 1, min(len(seq), i + cfg.max_gap + 1))
+             if seq.frames[i].pose is not None and seq.frames[j].pose is not None]
+    order = rng.permutation(len(cands))
+    records, depth_cache = [], {}
+
+    def depth(k):
+        if k not in depth_cache:
+            if len(depth_cache) > 64:
+                depth_cache.clear()
+            depth_cache[k] = seq.depth(k)
+        return depth_cache[k]
+
+    for idx in order:
+        if len(records) >= cfg.max_pairs:
+            break
+        i, j = cands[idx]
+        T_gt = motion.gt_relative_pose(seq, i, j)
+        try:
+            T_prior = _prior_pose(seq, i, j, T_gt, cfg, rng)
+        except (DataError, ValueError):
+            continue  # e.g. no IMU coverage of this interval
+        e_R, e_t = (float(x) for x in geometry.pose_error(T_prior.astype(np.float32), T_gt.astype(np.float32)))
+        if e_t > cfg.max_pose_error_m or e_R > cfg.max_pose_error_deg:
+            continue
+        ov = overlap_score(depth(i), depth(j), seq.K, seq.K, T_gt, cfg.overlap_step, cfg.max_rel_depth_error)
+        if ov < cfg.min_overlap:
+            continue
+        (fa, _), (fb, _) = feats.get(seq, i), feats.get(seq, j)
+        gt = groundtruth.gt_from_depth(fa.kpts, fb.kpts, depth(i), depth(j), seq.K, seq.K, T_gt,
+                                       cfg.pos_th, cfg.neg_th, cfg.max_rel_depth_error)
+        if gt.num_matches < cfg.min_matches:
+            continue
+        save_gt(out_dir / f"{i:06d}_{j:06d}.npz", gt)
+        records.append(PairRecord(seq.name, i, j, T_prior, T_gt, ov, gt.num_matches, e_R, e_t))
+    records.sort(key=lambda r: (r.i, r.j))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = index.with_name(".pairs.json.tmp")
+    tmp.write_text(json.dumps([{"i": r.i, "j": r.j, "T_prior": r.T_prior.tolist(), "T_gt": r.T_gt.tolist(),
+                                "overlap": r.overlap, "num_matches": r.num_matches, "err_deg": r.err_deg,
+                                "err_m": r.err_m} for r in records]))
+    os.replace(tmp, index)
+    return records
+
+
+def save_gt(path: Path, gt: groundtruth.GroundTruth) -> None:
+    """Compact GT: labels plus row minima and column argmins of the distance matrix, which is
+    all the projection loss needs (its positives are mutual minima under a margin)."""
+    d = np.where(np.isfinite(gt.dist), gt.dist, np.inf)
+    row_j = np.argmin(d, 1) if d.size else np.zeros(len(gt.matches0), np.int64)
+    row_d = d[np.arange(len(row_j)), row_j] if d.size else np.full(len(gt.matches0), np.inf)
+    col_i = np.argmin(d, 0) if d.size else np.zeros(len(gt.matches1), np.int64)
+    _atomic_save_npz(path, matches0=gt.matches0.astype(np.int16), matches1=gt.matches1.astype(np.int16),
+                     row_j=row_j.astype(np.int16), row_d=row_d.astype(np.float32), col_i=col_i.astype(np.int16))
+
+
+class PairGT(NamedTuple):
+    matches0: np.ndarray
+    matches1: np.ndarray
+    row_j: np.ndarray
+    row_d: np.ndarray
+    col_i: np.ndarray
+
+
+def load_gt(path: Path) -> PairGT:
+    with np.load(path) as f:
+        return PairGT(*(f[k].astype(np.int32 if k != "row_d" else np.float32)
+                        for k in ("matches0", "matches1", "row_j", "row_d", "col_i")))
+
+
+def projection_dist(gt: PairGT, n: int, m: int) -> np.ndarray:
+    """Dense [n, m] distance matrix holding only the mutual minima (inf elsewhere)."""
+    d = np.full((n, m), np.inf, np.float32)
+    k = len(gt.row_j)
+    mutual = gt.col_i[gt.row_j] == np.arange(k)
+    rows = np.nonzero(mutual & np.isfinite(gt.row_d))[0]
+    d[rows, gt.row_j[rows]] = gt.row_d[rows]
+    return d
+
+
+# ----------------------------------------------------------------------------- batches
+
+class TrainingBatch(NamedTuple):
+    """What a training step consumes: the model input and the padded GT."""
+
+    pairs: PairBatch
+    gt_matches0: np.ndarray  # [B, N] int32
+    gt_matches1: np.ndarray  # [B, M]
+    dist: np.ndarray         # [B, N, M] float32, mutual-minimum GT distances (inf elsewhere)
+
+
+class PairDataset:
+    """Selected pairs of several sequences with their cached features and GT."""
+
+    def __init__(self, sequences: list[Sequence], dataset: str, feat_cfg: FeatureConfig,
+                 pair_cfg: PairConfig, cache_dir: Path):
+        self.seqs = {s.name: s for s in sequences}
+        self.dataset, self.pair_cfg, self.cache_dir = dataset, pair_cfg, Path(cache_dir)
+        self.features = FeatureCache(cache_dir, dataset, feat_cfg)
+        self.records: list[PairRecord] = []
+        for s in sequences:
+            self.records += mine_pairs(s, dataset, self.features, pair_cfg, cache_dir)
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def example(self, k: int, n: int):
+        """Pair k padded to n keypoints: (arrays for PairBatch fields, GT arrays)."""
+        r = self.records[k]
+        seq = self.seqs[r.seq]
+        (fa, za), (fb, zb) = self.features.get(seq, r.i), self.features.get(seq, r.j)
+        gt = load_gt(_gt_path(self.cache_dir, self.dataset, self.features.cfg, self.pair_cfg, r.seq)
+                     / f"{r.i:06d}_{r.j:06d}.npz")
+        size = seq.image_size
+        K = jnp.asarray(seq.K, jnp.float32)
+        T = jnp.asarray(r.T_prior, jnp.float32)
+        wa, _, va = geometry.warp_points_with_depth(jnp.asarray(fa.kpts), jnp.asarray(za), K, K, T)
+        wb, _, vb = geometry.warp_points_with_depth(jnp.asarray(fb.kpts), jnp.asarray(zb), K, K,
+                                                    geometry.se3_inverse(T))
+        pr = prior_from_warps(fa.kpts, fb.kpts, wa, va, wb, vb, size, size)
+        na, nb = len(fa.kpts), len(fb.kpts)
+        if na > n or nb > n:
+            raise DataError(f"pair {r.seq}:{r.i}-{r.j} has {max(na, nb)} keypoints > batch size {n}")
+
+        def pad(x, value=0):
+            return np.pad(np.asarray(x), [(0, n - len(x))] + [(0, 0)] * (np.ndim(x) - 1), constant_values=value)
+
+        def pad2(x):
+            x = np.asarray(x)
+            return np.pad(x, [(0, n - x.shape[0]), (0, n - x.shape[1])])
+
+        prior = Prior(pad2(pr.d2_AB), pad2(pr.d2_BA), pad2(pr.d2_AA), pad2(pr.d2_BB),
+                      pad(pr.valid_A, False), pad(pr.valid_B, False))
+        fields = (pad(fa.kpts), pad(fb.kpts), pad(fa.desc), pad(fb.desc), pad(fa.scores), pad(fb.scores),
+                  np.arange(n) < na, np.arange(n) < nb, np.array(size, np.float32), np.array(size, np.float32))
+        dist = np.full((n, n), np.inf, np.float32)
+        dist[:na, :nb] = projection_dist(gt, na, nb)
+        return fields, prior, pad(gt.matches0, groundtruth.IGNORE), pad(gt.matches1, groundtruth.IGNORE), dist
+
+    def batches(self, batch_size: int, n: int, shuffle: bool = True, seed: int = 0,
+                drop_last: bool = True, prefetch: int = 2) -> Iterator[TrainingBatch]:
+        """Padded batches (NumPy), assembled in a background thread `prefetch` batches ahead."""
+        order = np.random.default_rng(seed).permutation(len(self)) if shuffle else np.arange(len(self))
+        stop = len(order) - (len(order) % batch_size if drop_last else 0)
+        chunks = [order[s:s + batch_size] for s in range(0, stop, batch_size)]
+        q: queue.Queue = queue.Queue(maxsize=max(prefetch, 1))
+        DONE = object()
+
+        def work():
+            try:
+                for idx in chunks:
+                    exs = [self.example(int(k), n) for k in idx]
+                    fields = [np.stack([e[0][f] for e in exs]) for f in range(10)]
+                    prior = Prior(*(np.stack([np.asarray(e[1][f]) for e in exs]) for f in range(6)))
+                    q.put(TrainingBatch(PairBatch(*fields, prior), np.stack([e[2] for e in exs]).astype(np.int32),
+                                        np.stack([e[3] for e in exs]).astype(np.int32), np.stack([e[4] for e in exs])))
+                q.put(DONE)
+            except BaseException as e:  # noqa: BLE001 - re-raised in the consumer
+                q.put(e)
+
+        threading.Thread(target=work, daemon=True).start()
+        while True:
+            item = q.get()
+            if item is DONE:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+
+def split_sequences(names: list[str], val: float = 0.15, test: float = 0.15) -> dict[str, list[str]]:
+    """Deterministic split by sequence (never by frame): sorted names, test last, val before it."""
+    names = sorted(names)
+    n = len(names)
+    n_test = max(1, int(round(test * n))) if n >= 3 else 0
+    n_val = max(1, int(round(val * n))) if n >= 3 else 0
+    return {"train": names[: n - n_val - n_test], "val": names[n - n_val - n_test: n - n_test],
+            "test": names[n - n_test:]}

@@ -1,0 +1,145 @@
+"""Keypoints and descriptors with OpenCV: SIFT (default) or ORB, top-N by response after NMS.
+
+For training, each image gets exactly N keypoints: when the detector finds fewer, the rest
+are uniformly random positions (score 0) whose descriptors are computed there, as the paper
+pads SuperPoint keypoints. Any user-supplied (kpts, desc) works with the matcher too; only
+``descriptor_dim`` must agree with the model (SIFT 128, ORB 256 bits as +-1/16 floats).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+EXTRACTORS = ("sift", "orb")
+DESCRIPTOR_DIM = {"sift": 128, "orb": 256}
+ORB_BORDER = 32  # ORB cannot describe keypoints closer than this to the border
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureConfig:
+    extractor: str = "sift"
+    max_keypoints: int = 512
+    nms_radius: float = 4.0      # px; 0 disables
+    fill_random: bool = False    # pad to exactly max_keypoints with random keypoints
+
+    def __post_init__(self):
+        if self.extractor not in EXTRACTORS:
+            raise ValueError(f"FeatureConfig.extractor: expected one of {EXTRACTORS}, got {self.extractor!r}")
+        if self.max_keypoints < 1:
+            raise ValueError(f"FeatureConfig.max_keypoints: expected >= 1, got {self.max_keypoints}")
+
+    @property
+    def descriptor_dim(self) -> int:
+        return DESCRIPTOR_DIM[self.extractor]
+
+    def key(self) -> str:
+        """Short hash of the settings, for cache folder names."""
+        return hashlib.sha1(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:10]
+
+
+class Features(NamedTuple):
+    """kpts [N, 2] float32 pixels, desc [N, C] float32 (unit norm), scores [N] in [0, 1],
+    random [N] bool (True for fill-in keypoints)."""
+
+    kpts: np.ndarray
+    desc: np.ndarray
+    scores: np.ndarray
+    random: np.ndarray
+
+
+def nms(pts: np.ndarray, response: np.ndarray, radius: float) -> np.ndarray:
+    """Indices kept by greedy non-maximum suppression (strongest first) within `radius` px."""
+    order = np.argsort(-response, kind="stable")
+    if radius <= 0 or len(pts) == 0:
+        return order
+    cell = radius
+    grid: dict[tuple[int, int], list[int]] = {}
+    keep = []
+    r2 = radius * radius
+    for i in order:
+        cx, cy = int(pts[i, 0] // cell), int(pts[i, 1] // cell)
+        ok = True
+        for gx in (cx - 1, cx, cx + 1):
+            for gy in (cy - 1, cy, cy + 1):
+                for k in grid.get((gx, gy), ()):
+                    d = pts[k] - pts[i]
+                    if d[0] * d[0] + d[1] * d[1] < r2:
+                        ok = False
+                        break
+                if not ok:
+                    break
+            if not ok:
+                break
+        if ok:
+            keep.append(i)
+            grid.setdefault((cx, cy), []).append(i)
+    return np.array(keep, np.int64)
+
+
+def _detector(cfg: FeatureConfig):
+    if cfg.extractor == "sift":
+        return cv2.SIFT_create()
+    return cv2.ORB_create(nfeatures=max(4 * cfg.max_keypoints, 2000), edgeThreshold=ORB_BORDER,
+                          patchSize=31, fastThreshold=10)
+
+
+def _describe(det, image, kps, extractor):
+    kps, desc = det.compute(image, kps)
+    if desc is None:
+        return kps, np.zeros((0, DESCRIPTOR_DIM[extractor]), np.float32)
+    if extractor == "orb":
+        bits = np.unpackbits(desc, axis=1).astype(np.float32)
+        return kps, (2 * bits - 1) / 16.0  # +-1 / sqrt(256): unit norm
+    d = desc.astype(np.float32)
+    return kps, d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-6)
+
+
+def extract(image: np.ndarray, cfg: FeatureConfig = FeatureConfig(),
+            rng: np.random.Generator | None = None) -> Features:
+    """Detect and describe keypoints of a uint8 image ([H, W] gray or [H, W, 3] BGR)."""
+    if image is None or image.ndim not in (2, 3) or image.size == 0:
+        raise ValueError(f"image: expected a non-empty [H, W] or [H, W, 3] array, got "
+                         f"{None if image is None else image.shape}")
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.dtype != np.uint8:
+        raise ValueError(f"image: expected uint8, got {image.dtype}")
+    H, W = image.shape
+    det = _detector(cfg)
+    kps = det.detect(image, None)
+    pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+    resp = np.array([k.response for k in kps], np.float32)
+    keep = nms(pts, resp, cfg.nms_radius)[: cfg.max_keypoints]
+    kps = [kps[i] for i in keep]
+    kps, desc = _describe(det, image, kps, cfg.extractor)
+    pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+    resp = np.array([k.response for k in kps], np.float32)
+    scores = resp / resp.max() if len(resp) and resp.max() > 0 else np.ones_like(resp)
+    random = np.zeros(len(pts), bool)
+    n_fill = cfg.max_keypoints - len(pts) if cfg.fill_random else 0
+    if n_fill > 0:
+        rng = rng or np.random.default_rng(0)
+        m = ORB_BORDER + 1 if cfg.extractor == "orb" else 4
+        size = float(np.median([k.size for k in kps])) if kps else 8.0
+        fill_pts, fill_desc = np.zeros((0, 2), np.float32), np.zeros((0, cfg.descriptor_dim), np.float32)
+        for _ in range(5):  # the descriptor may drop a few positions: draw again
+            need = n_fill - len(fill_pts)
+            if need <= 0:
+                break
+            xy = rng.uniform([m, m], [W - 1 - m, H - 1 - m], (need, 2)).astype(np.float32)
+            rk = [cv2.KeyPoint(float(x), float(y), size) for x, y in xy]
+            rk, rd = _describe(det, image, rk, cfg.extractor)
+            fill_pts = np.concatenate([fill_pts, np.array([k.pt for k in rk], np.float32).reshape(-1, 2)])
+            fill_desc = np.concatenate([fill_desc, rd])
+        fill_pts, fill_desc = fill_pts[:n_fill], fill_desc[:n_fill]
+        pts = np.concatenate([pts, fill_pts])
+        desc = np.concatenate([desc, fill_desc])
+        scores = np.concatenate([scores, np.zeros(len(fill_pts), np.float32)])
+        random = np.concatenate([random, np.ones(len(fill_pts), bool)])
+    return Features(pts.astype(np.float32), desc.astype(np.float32), scores.astype(np.float32), random)

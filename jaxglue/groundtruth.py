@@ -1,0 +1,181 @@
+"""Ground-truth matches of two keypoint sets, from depth + pose or from a homography.
+
+Labels per keypoint (glue-factory's convention, used by :mod:`jaxglue.losses`):
+``j >= 0`` matched, ``UNMATCHED = -1`` (has no correspondence: its dustbin is the target),
+``IGNORE = -2`` (undecidable; excluded from the losses and the metrics).
+
+From depth and pose (``gt_from_depth``; SuperGlue/glue-factory protocol):
+
+1. Depth is sampled at the keypoints without mixing valid and invalid pixels; a keypoint
+   without depth is IGNOREd (never called unmatched: SuperGlue's choice).
+2. Each keypoint is warped into the other image with its depth and the true motion; it is
+   *visible* if it lands in front of the camera, inside the image, on valid depth, and the
+   depth there agrees with the warped depth to ``max_rel_depth_error`` (occlusion test).
+3. dist[i, j] = max(|warp_0to1(p0_i) - p1_j|, |p0_i - warp_1to0(p1_j)|) in pixels for visible
+   pairs (inf otherwise); positives are mutual nearest neighbours with dist < ``pos_th``.
+4. A keypoint with depth that is not a positive is UNMATCHED if its warp lands farther than
+   ``neg_th`` from every keypoint of the other image (this includes landing outside the
+   image or behind the camera) or if it is occluded there; otherwise (between the
+   thresholds) it is IGNOREd.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxglue import checks
+from jaxglue.geometry import sample_depth, se3_inverse, warp_points_homography, warp_points_with_depth
+
+UNMATCHED, IGNORE = -1, -2
+
+
+class GroundTruth(NamedTuple):
+    """matches0 [N] int32, matches1 [M] int32 (j / -1 / -2); dist [N, M] float32 pixels
+    (inf where undefined): the reprojection distance the projection loss uses."""
+
+    matches0: np.ndarray
+    matches1: np.ndarray
+    dist: np.ndarray
+
+    @property
+    def num_matches(self) -> int:
+        return int(np.sum(self.matches0 >= 0))
+
+
+def _pairwise(a, b):
+    d = a[:, None, :] - b[None, :, :]
+    return jnp.sqrt(jnp.sum(d * d, -1))
+
+
+def _labels(dist, near0, near1, has0, has1, pos_th):
+    """Mutual-nearest positives of `dist` below pos_th, then the UNMATCHED / IGNORE split."""
+    N, M = dist.shape
+    j_best = jnp.argmin(dist, 1)
+    i_best = jnp.argmin(dist, 0)
+    d_best = jnp.min(dist, 1)
+    mutual0 = i_best[j_best] == jnp.arange(N)
+    pos0 = mutual0 & (d_best < pos_th)
+    m0 = jnp.where(pos0, j_best, IGNORE)
+    m0 = jnp.where(~pos0 & has0 & ~near0, UNMATCHED, m0)
+    pos1 = jnp.zeros(M, bool).at[j_best].max(pos0)
+    m1 = jnp.full(M, IGNORE).at[jnp.where(pos0, j_best, M)].set(jnp.arange(N), mode="drop")
+    m1 = jnp.where(pos1, m1, IGNORE)
+    m1 = jnp.where(~pos1 & has1 & ~near1, UNMATCHED, m1)
+    return m0.astype(jnp.int32), m1.astype(jnp.int32)
+
+
+@partial(jax.jit, static_argnames=("depth_mode",))
+def _gt_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th, neg_th, max_rel, depth_mode):
+    H1, W1 = depth1.shape
+    H0, W0 = depth0.shape
+    z0, has0 = sample_depth(depth0, kpts0, depth_mode)
+    z1, has1 = sample_depth(depth1, kpts1, depth_mode)
+    T_10 = se3_inverse(T_01)
+
+    def project(kp, z, has, Ka, Kb, T, depth_b, Hb, Wb):
+        w, zw, ok = warp_points_with_depth(kp, jnp.where(has, z, 0.0), Ka, Kb, T)
+        inside = (w[:, 0] > -0.5) & (w[:, 0] < Wb - 0.5) & (w[:, 1] > -0.5) & (w[:, 1] < Hb - 0.5)
+        zb, hasb = sample_depth(depth_b, w, "nearest")
+        consistent = jnp.abs(zw - zb) <= max_rel * zb
+        visible = ok & inside & hasb & consistent
+        occluded = ok & inside & hasb & ~consistent
+        return w, ok, visible, occluded
+
+    w01, ok0, vis0, occ0 = project(kpts0, z0, has0, K0, K1, T_01, depth1, H1, W1)
+    w10, ok1, vis1, occ1 = project(kpts1, z1, has1, K1, K0, T_10, depth0, H0, W0)
+    d0 = _pairwise(w01, kpts1)           # [N, M] in image 1
+    d1 = _pairwise(kpts0, w10)           # [N, M] in image 0
+    inf = jnp.asarray(jnp.inf, d0.dtype)
+    dist = jnp.where(vis0[:, None] & vis1[None, :], jnp.maximum(d0, d1), inf)
+    # "near" = close to some keypoint of the other image in the one-directional distance
+    near0 = ok0 & ~occ0 & (jnp.min(jnp.where(ok0[:, None], d0, inf), 1) <= neg_th)
+    near1 = ok1 & ~occ1 & (jnp.min(jnp.where(ok1[:, None], d1.T, inf), 1) <= neg_th)
+    m0, m1 = _labels(dist, near0, near1, has0, has1, pos_th)
+    return m0, m1, dist
+
+
+def _check_pair(kpts0, kpts1):
+    dims: dict = {}
+    k0 = np.asarray(kpts0, np.float32)
+    k1 = np.asarray(kpts1, np.float32)
+    checks.check_shape("kpts0", k0, ("N", 2), dims)
+    checks.check_shape("kpts1", k1, ("M", 2), dims)
+    checks.check_finite("kpts0", k0)
+    checks.check_finite("kpts1", k1)
+    return k0, k1
+
+
+def _empty(n, m) -> GroundTruth:
+    return GroundTruth(np.full(n, IGNORE, np.int32), np.full(m, IGNORE, np.int32),
+                       np.full((n, m), np.inf, np.float32))
+
+
+def gt_from_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th: float = 3.0,
+                  neg_th: float = 5.0, max_rel_depth_error: float = 0.05,
+                  depth_mode: str = "nearest") -> GroundTruth:
+    """Ground truth of an RGB-D pair.
+
+    Args:
+      kpts0: [N, 2], kpts1: [M, 2] pixels.  depth0, depth1: z-depth maps in metres (0 = none).
+      K0, K1: [3, 3].  T_01: [4, 4] true motion, X_1 = R X_0 + t.
+      pos_th, neg_th: pixels (3 and 5 as SuperGlue / glue-factory).
+      max_rel_depth_error: occlusion test tolerance (relative).
+      depth_mode: depth sampling at the keypoints ("nearest" avoids flying depth at edges).
+
+    Returns:
+      GroundTruth (NumPy). Empty keypoint sets give empty labels.
+    """
+    k0, k1 = _check_pair(kpts0, kpts1)
+    checks.check_intrinsics("K0", K0)
+    checks.check_intrinsics("K1", K1)
+    checks.check_pose("T_01", T_01)
+    d0, d1 = np.asarray(depth0, np.float32), np.asarray(depth1, np.float32)
+    checks.check_shape("depth0", d0, (None, None))
+    checks.check_shape("depth1", d1, (None, None))
+    if len(k0) == 0 or len(k1) == 0:
+        return _empty(len(k0), len(k1))
+    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    m0, m1, dist = _gt_depth(f(k0), f(k1), f(d0), f(d1), f(K0), f(K1), f(T_01), pos_th, neg_th,
+                             max_rel_depth_error, depth_mode)
+    return GroundTruth(np.asarray(m0), np.asarray(m1), np.asarray(dist))
+
+
+@jax.jit
+def _gt_h(kpts0, kpts1, H, size0, size1, pos_th, neg_th):
+    w01, ok0 = warp_points_homography(kpts0, H)
+    w10, ok1 = warp_points_homography(kpts1, jnp.linalg.inv(H))
+
+    def inside(w, ok, size):
+        return ok & (w[:, 0] > -0.5) & (w[:, 0] < size[1] - 0.5) & (w[:, 1] > -0.5) & (w[:, 1] < size[0] - 0.5)
+
+    vis0, vis1 = inside(w01, ok0, size1), inside(w10, ok1, size0)
+    d0, d1 = _pairwise(w01, kpts1), _pairwise(kpts0, w10)
+    inf = jnp.asarray(jnp.inf, d0.dtype)
+    dist = jnp.where(vis0[:, None] & vis1[None, :], jnp.maximum(d0, d1), inf)
+    near0 = vis0 & (jnp.min(d0, 1) <= neg_th)
+    near1 = vis1 & (jnp.min(d1.T, 1) <= neg_th)
+    has = jnp.ones(kpts0.shape[0], bool), jnp.ones(kpts1.shape[0], bool)
+    m0, m1 = _labels(dist, near0, near1, *has, pos_th)
+    return m0, m1, dist
+
+
+def gt_from_homography(kpts0, kpts1, H_01, size0, size1, pos_th: float = 3.0,
+                       neg_th: float = 5.0) -> GroundTruth:
+    """Ground truth of a homography pair (x_1 ~ H_01 x_0); sizes (H, W) in pixels.
+
+    Every keypoint has a defined correspondence, so nothing is ignored for lack of depth; a
+    keypoint whose warp leaves the other image is UNMATCHED.
+    """
+    k0, k1 = _check_pair(kpts0, kpts1)
+    checks.check_shape("H_01", np.asarray(H_01), (3, 3))
+    checks.check_finite("H_01", np.asarray(H_01, np.float64))
+    if len(k0) == 0 or len(k1) == 0:
+        return _empty(len(k0), len(k1))
+    m0, m1, dist = _gt_h(jnp.asarray(k0), jnp.asarray(k1), jnp.asarray(H_01, jnp.float32),
+                         jnp.asarray(size0, jnp.float32), jnp.asarray(size1, jnp.float32), pos_th, neg_th)
+    return GroundTruth(np.asarray(m0), np.asarray(m1), np.asarray(dist))
