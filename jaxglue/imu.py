@@ -51,6 +51,7 @@ Array = jax.Array
 Method = Literal["euler", "midpoint", "sls", "sls_left", "sls_foh"]
 METHODS: tuple[str, ...] = ("euler", "midpoint", "sls", "sls_left", "sls_foh")
 IMU_BUCKETS: tuple[int, ...] = (8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192)
+MIN_STEP = 1e-5  # s: imu_window drops samples this close to the window ends
 
 
 class Preintegrated(NamedTuple):
@@ -384,7 +385,8 @@ def imu_window(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t_start: floa
     if dims["M"] < 2 or t_start < t[0] or t_end > t[-1]:
         raise ValueError(f"t_start, t_end: interval [{t_start!r}, {t_end!r}] is not covered by "
                          f"the IMU data [{t[0] if len(t) else None!r}, {t[-1] if len(t) else None!r}]")
-    inside = (t > t_start) & (t < t_end)
+    # interior samples closer than MIN_STEP to an endpoint would make a degenerate step
+    inside = (t > t_start + MIN_STEP) & (t < t_end - MIN_STEP)
     ts = np.concatenate([[t_start], t[inside], [t_end]])
     g = np.stack([np.interp(ts, t, gyro[:, c]) for c in range(3)], -1)
     a = np.stack([np.interp(ts, t, accel[:, c]) for c in range(3)], -1)

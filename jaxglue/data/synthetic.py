@@ -90,7 +90,7 @@ def _texture(rng: np.random.Generator) -> np.ndarray:
         noise = rng.uniform(-1, 1, (cells, cells)).astype(np.float32)
         img += amp * cv2.resize(noise, (TILE, TILE), interpolation=cv2.INTER_CUBIC)
     img = np.clip(img + 128, 0, 255).astype(np.uint8)
-    n_shapes = int(rng.integers(500, 800))
+    n_shapes = int(rng.integers(1000, 1600))
     sizes = np.exp(rng.uniform(np.log(3), np.log(40), n_shapes))  # many small, few large
     for r in sorted(sizes, reverse=True):  # large first, small on top
         kind = rng.integers(0, 4)

@@ -1,0 +1,222 @@
+"""The synthetic world, GT matches, features, overlap and pair mining (one short sequence)."""
+
+from __future__ import annotations
+
+import hashlib
+
+import cv2
+import numpy as np
+import pytest
+
+from jaxglue import features as F
+from jaxglue import geometry as g
+from jaxglue import groundtruth as GT
+from jaxglue.data import motion, read_eth3d
+from jaxglue.data import synthetic as S
+from jaxglue.data.pairs import (PairConfig, PairDataset, overlap_score, projection_dist, save_gt,
+                                load_gt, split_sequences)
+from jaxglue.losses import projection_positives
+
+CFG = S.SyntheticConfig(sequences=1, duration_s=1.0, imu_noise=None, seed=3)
+
+
+@pytest.fixture(scope="module")
+def syn_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("syn")
+    return S.generate(out, CFG)[0]
+
+
+@pytest.fixture(scope="module")
+def seq(syn_dir):
+    return read_eth3d(syn_dir)[0]
+
+
+def test_layout_and_reader(seq, syn_dir):
+    for name in ("rgb.txt", "depth.txt", "associated.txt", "calibration.txt", "groundtruth.txt",
+                 "imu.txt", "camera_imu_extrinsics.txt", "gravity.txt"):
+        assert (syn_dir / name).is_file(), name
+    assert len(seq) == 30 and seq.image_size == (480, 640)
+    assert seq.imu is not None and np.allclose(np.diff(seq.imu.t), 1 / 200, atol=1e-6)
+    np.testing.assert_allclose(seq.gravity_world, [0, 0, -9.81])
+    assert not np.allclose(seq.T_cam_to_imu, np.eye(4))  # a real extrinsic is exercised
+    d = seq.depth(0)
+    assert d.min() > 0.2 and d.max() < 13  # closed room: every pixel has depth
+
+
+def test_deterministic(tmp_path, syn_dir):
+    again = S.generate(tmp_path, CFG)[0]
+    for name in ("imu.txt", "groundtruth.txt", f"rgb/{sorted(p.name for p in (syn_dir / 'rgb').iterdir())[7]}"):
+        h = [hashlib.sha1((p / name).read_bytes()).hexdigest() for p in (syn_dir, again)]
+        assert h[0] == h[1], name
+
+
+def test_textures_give_hundreds_of_keypoints(seq):
+    sift = cv2.SIFT_create()
+    counts = [len(sift.detect(seq.image(k), None)) for k in (0, 14, 29)]
+    assert min(counts) > 300, counts  # measured ~1100-1500 at seed 0
+
+
+def test_depth_and_pose_are_consistent(seq):
+    """Warping frame 0 into frame 4 with depth + GT pose lands on the same intensities."""
+    img0, img1 = seq.image(0).astype(np.float32), seq.image(4).astype(np.float32)
+    vv, uu = np.mgrid[10:470:5, 10:630:5]
+    kp = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float32)
+
+    def err(T):
+        w, ok = g.warp_points(kp, seq.depth(0), seq.K, seq.K, T, depth_mode="nearest")
+        w, ok = np.asarray(w), np.asarray(ok)
+        ins = ok & (w[:, 0] > 1) & (w[:, 0] < 638) & (w[:, 1] > 1) & (w[:, 1] < 478)
+        src = img0[kp[ins, 1].astype(int), kp[ins, 0].astype(int)]
+        dst = cv2.remap(img1, w[ins, 0][None], w[ins, 1][None], cv2.INTER_LINEAR)[0]
+        return float(np.median(np.abs(src - dst)))
+
+    T = motion.gt_relative_pose(seq, 0, 4)
+    good, wrong = err(T), err(np.linalg.inv(T))
+    assert good < 3.0 and good < 0.3 * wrong, (good, wrong)
+
+
+def test_noise_free_imu_reproduces_gt_motion(seq):
+    for gap in (1, 5, 15, 29):
+        e_R, e_t = g.pose_error(motion.imu_relative_pose(seq, 0, gap), motion.gt_relative_pose(seq, 0, gap))
+        # float32 preintegration; measured 5e-5 deg and < 0.1 mm up to 1 s
+        assert float(e_R) < 2e-3 and float(e_t) < 5e-4, (gap, float(e_R), float(e_t))
+
+
+def test_synthesised_imu_from_gt(seq):
+    s2 = motion.synthesize_imu(seq, rate=200.0)
+    e_R, e_t = g.pose_error(motion.imu_relative_pose(s2, 2, 12), motion.gt_relative_pose(s2, 2, 12))
+    assert float(e_R) < 0.2 and float(e_t) < 0.01, (float(e_R), float(e_t))
+
+
+def test_perturbed_pose_statistics(rng):
+    errs = np.array([[float(x) for x in g.pose_error(motion.perturbed_relative_pose(np.eye(4), 2.0, rng), np.eye(4))]
+                     for _ in range(400)])
+    # sigma = 0.01 * 2 s per axis: |t| ~ chi(3) * 0.02 m, mean 0.032 m
+    assert 0.025 < errs[:, 1].mean() < 0.039
+    assert 1.4 < errs[:, 0].mean() < 2.2  # degrees (0.02 rad per axis)
+
+
+# ----------------------------------------------------------------------------- ground truth
+
+K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+
+
+def test_gt_identity_and_translation_of_a_plane(rng):
+    depth = np.full((480, 640), 2.0, np.float32)
+    kp = rng.uniform([20, 20], [620, 460], (200, 2)).astype(np.float32)
+    kp = kp[F.nms(kp, np.ones(len(kp)), 8.0)]
+    gt = GT.gt_from_depth(kp, kp, depth, depth, K, K, np.eye(4))
+    np.testing.assert_array_equal(gt.matches0, np.arange(len(kp)))
+    # fronto-parallel plane, camera moves 10 cm right: points move -25 px in x
+    T = np.eye(4)
+    T[0, 3] = -0.1
+    moved = kp + [-25.0, 0.0]
+    inside = moved[:, 0] > 0
+    kp1 = moved[inside]  # image 1 only has the keypoints that stay in view
+    gt = GT.gt_from_depth(kp, kp1, depth, depth, K, K, T)
+    np.testing.assert_array_equal(gt.matches0[inside], np.arange(inside.sum()))
+    assert np.all(gt.matches0[~inside] == GT.UNMATCHED)  # leaves the image
+    np.testing.assert_allclose(gt.dist[np.nonzero(inside)[0], np.arange(inside.sum())], 0, atol=1e-3)
+    # symmetry: swapping the images transposes the assignment
+    gts = GT.gt_from_depth(kp1, kp, depth, depth, K, K, np.linalg.inv(T))
+    np.testing.assert_array_equal(gts.matches0, gt.matches1)
+
+
+def test_gt_occluder_no_depth_and_between_thresholds():
+    d0 = np.full((480, 640), 4.0, np.float32)
+    d1 = d0.copy()
+    d1[200:280, 280:360] = 1.0  # an occluder in front of the plane, in image 1 only
+    kp0 = np.array([[320.0, 240.0], [100.0, 100.0], [500.0, 400.0], [50.0, 50.0]], np.float32)
+    d0[50, 50] = 0.0  # no depth at keypoint 3
+    kp1 = np.array([[320.0, 240.0], [100.0, 100.0], [504.0, 400.0]], np.float32)
+    gt = GT.gt_from_depth(kp0, kp1, d0, d1, K, K, np.eye(4))
+    assert gt.matches0[0] == GT.UNMATCHED  # occluded in image 1
+    assert gt.matches0[1] == 1
+    assert gt.matches0[2] == GT.IGNORE  # 4 px: between pos_th 3 and neg_th 5
+    assert gt.matches0[3] == GT.IGNORE  # no depth: ignored, never "unmatched"
+
+
+def test_gt_from_homography(rng):
+    H = np.array([[1.1, 0.02, -20], [0.01, 0.95, 15], [1e-5, 0, 1]])
+    kp0 = rng.uniform([0, 0], [639, 479], (150, 2)).astype(np.float32)
+    kp0 = kp0[F.nms(kp0, np.ones(len(kp0)), 10.0)]
+    kp1 = cv2.perspectiveTransform(kp0[None].astype(np.float64), H)[0].astype(np.float32)
+    gt = GT.gt_from_homography(kp0, kp1, H, (480, 640), (480, 640))
+    inside = (kp1[:, 0] > -0.5) & (kp1[:, 0] < 639.5) & (kp1[:, 1] > -0.5) & (kp1[:, 1] < 479.5)
+    np.testing.assert_array_equal(gt.matches0[inside], np.arange(len(kp0))[inside])
+    assert np.all(gt.matches0[~inside] == GT.UNMATCHED)
+
+
+def test_compact_gt_reproduces_projection_positives(tmp_path, rng):
+    depth = np.full((480, 640), 2.0, np.float32)
+    kp0 = rng.uniform([20, 20], [620, 460], (120, 2)).astype(np.float32)
+    kp1 = np.concatenate([kp0[:80] + rng.normal(0, 3, (80, 2)).astype(np.float32),
+                          rng.uniform([20, 20], [620, 460], (30, 2)).astype(np.float32)])
+    gt = GT.gt_from_depth(kp0, kp1, depth, depth, K, K, np.eye(4))
+    save_gt(tmp_path / "g.npz", gt)
+    dense = projection_dist(load_gt(tmp_path / "g.npz"), 120, 110)
+    m = np.ones((1, 120), bool), np.ones((1, 110), bool)
+    for margin in (3.0, 10.0):
+        a = np.asarray(projection_positives(gt.dist[None], *m, margin))
+        b = np.asarray(projection_positives(dense[None], *m, margin))
+        np.testing.assert_array_equal(a, b)
+
+
+# ----------------------------------------------------------------------------- features
+
+def test_features_sift_orb_nms_and_fill(seq):
+    img = seq.image(0)
+    for ex, dim in (("sift", 128), ("orb", 256)):
+        f = F.extract(img, F.FeatureConfig(extractor=ex, max_keypoints=300))
+        assert f.kpts.shape == (300, 2) and f.desc.shape == (300, dim)
+        np.testing.assert_allclose(np.linalg.norm(f.desc, axis=1), 1.0, atol=1e-5)
+        d = np.linalg.norm(f.kpts[:, None] - f.kpts[None], axis=-1) + 1e9 * np.eye(300)
+        assert d.min() >= 4.0 - 1e-4  # NMS radius
+    blank = np.full((480, 640), 100, np.uint8)
+    f = F.extract(blank, F.FeatureConfig(max_keypoints=64, fill_random=True), np.random.default_rng(0))
+    assert f.kpts.shape == (64, 2) and f.random.all() and np.all(f.scores == 0)
+    f = F.extract(blank, F.FeatureConfig(max_keypoints=64))
+    assert f.kpts.shape == (0, 2) and f.desc.shape == (0, 128)
+    with pytest.raises(ValueError, match="FeatureConfig.extractor"):
+        F.FeatureConfig(extractor="akaze")
+    with pytest.raises(ValueError, match="image: expected uint8"):
+        F.extract(blank.astype(np.float32))
+
+
+# ----------------------------------------------------------------------------- pairs
+
+def test_overlap_score(seq):
+    d = seq.depth(0)
+    assert overlap_score(d, d, seq.K, seq.K, np.eye(4)) > 0.99
+    T_away = np.eye(4)
+    T_away[:3, :3] = np.asarray(g.so3_exp(np.array([0.0, np.pi, 0.0])))  # looking backwards
+    assert overlap_score(d, d, seq.K, seq.K, T_away) == 0.0
+    o = overlap_score(seq.depth(0), seq.depth(20), seq.K, seq.K, motion.gt_relative_pose(seq, 0, 20))
+    assert 0.0 < o < 1.0
+
+
+def test_mine_pairs_and_batches(seq, tmp_path):
+    cfg = PairConfig(max_pairs=12)
+    feat = F.FeatureConfig(max_keypoints=256, fill_random=True)
+    ds = PairDataset([seq], "synthetic", feat, cfg, tmp_path)
+    assert len(ds) == 12
+    for r in ds.records:
+        assert 1 <= r.j - r.i <= cfg.max_gap and r.overlap >= 0.3 and r.num_matches >= 50
+        assert r.err_m <= 0.1 and r.err_deg <= 8
+    again = PairDataset([seq], "synthetic", feat, cfg, tmp_path)  # from the cache
+    assert [(r.i, r.j) for r in again.records] == [(r.i, r.j) for r in ds.records]
+    batches = list(ds.batches(4, 256, seed=1))
+    assert len(batches) == 3
+    b = batches[0]
+    assert b.pairs.kpts0.shape == (4, 256, 2) and b.pairs.prior.d2_AB.shape == (4, 256, 256)
+    assert b.gt_matches0.shape == (4, 256) and (b.gt_matches0 >= 0).sum() >= 4 * 50
+    # the prior from the (noise-free) IMU puts GT matches at ~0 distance
+    i = np.nonzero(b.gt_matches0[0] >= 0)[0]
+    d_px = np.sqrt(b.pairs.prior.d2_AB[0, i, b.gt_matches0[0, i]]) * 640
+    assert np.median(d_px) < 2.0
+
+
+def test_split_sequences():
+    s = split_sequences([f"s{k}" for k in range(8)])
+    assert s == {"train": [f"s{k}" for k in range(6)], "val": ["s6"], "test": ["s7"]}
+    assert split_sequences(["a"]) == {"train": ["a"], "val": [], "test": []}
