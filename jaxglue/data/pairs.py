@@ -203,23 +203,31 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
     return records
 
 
-def save_gt(path: Path, gt: groundtruth.GroundTruth) -> None:
+class PairGT(NamedTuple):
     """Compact GT: labels plus row minima and column argmins of the distance matrix, which is
     all the projection loss needs (its positives are mutual minima under a margin)."""
-    d = np.where(np.isfinite(gt.dist), gt.dist, np.inf)
-    row_j = np.argmin(d, 1) if d.size else np.zeros(len(gt.matches0), np.int64)
-    row_d = d[np.arange(len(row_j)), row_j] if d.size else np.full(len(gt.matches0), np.inf)
-    col_i = np.argmin(d, 0) if d.size else np.zeros(len(gt.matches1), np.int64)
-    _atomic_save_npz(path, matches0=gt.matches0.astype(np.int16), matches1=gt.matches1.astype(np.int16),
-                     row_j=row_j.astype(np.int16), row_d=row_d.astype(np.float32), col_i=col_i.astype(np.int16))
 
-
-class PairGT(NamedTuple):
     matches0: np.ndarray
     matches1: np.ndarray
     row_j: np.ndarray
     row_d: np.ndarray
     col_i: np.ndarray
+
+
+def compact_gt(gt: groundtruth.GroundTruth) -> PairGT:
+    d = np.where(np.isfinite(gt.dist), gt.dist, np.inf)
+    n, m = d.shape
+    row_j = np.argmin(d, 1) if m else np.zeros(n, np.int64)
+    row_d = d[np.arange(n), row_j] if m else np.full(n, np.inf)
+    col_i = np.argmin(d, 0) if n else np.zeros(m, np.int64)
+    return PairGT(gt.matches0.astype(np.int32), gt.matches1.astype(np.int32), row_j.astype(np.int32),
+                  row_d.astype(np.float32), col_i.astype(np.int32))
+
+
+def save_gt(path: Path, gt: groundtruth.GroundTruth) -> None:
+    c = compact_gt(gt)
+    _atomic_save_npz(path, matches0=c.matches0.astype(np.int16), matches1=c.matches1.astype(np.int16),
+                     row_j=c.row_j.astype(np.int16), row_d=c.row_d, col_i=c.col_i.astype(np.int16))
 
 
 def load_gt(path: Path) -> PairGT:
@@ -278,54 +286,68 @@ class PairDataset:
         wb, _, vb = geometry.warp_points_with_depth(jnp.asarray(fb.kpts), jnp.asarray(zb), K, K,
                                                     geometry.se3_inverse(T))
         pr = prior_from_warps(fa.kpts, fb.kpts, wa, va, wb, vb, size, size)
-        na, nb = len(fa.kpts), len(fb.kpts)
-        if na > n or nb > n:
-            raise DataError(f"pair {r.seq}:{r.i}-{r.j} has {max(na, nb)} keypoints > batch size {n}")
-
-        def pad(x, value=0):
-            return np.pad(np.asarray(x), [(0, n - len(x))] + [(0, 0)] * (np.ndim(x) - 1), constant_values=value)
-
-        def pad2(x):
-            x = np.asarray(x)
-            return np.pad(x, [(0, n - x.shape[0]), (0, n - x.shape[1])])
-
-        prior = Prior(pad2(pr.d2_AB), pad2(pr.d2_BA), pad2(pr.d2_AA), pad2(pr.d2_BB),
-                      pad(pr.valid_A, False), pad(pr.valid_B, False))
-        fields = (pad(fa.kpts), pad(fb.kpts), pad(fa.desc), pad(fb.desc), pad(fa.scores), pad(fb.scores),
-                  np.arange(n) < na, np.arange(n) < nb, np.array(size, np.float32), np.array(size, np.float32))
-        dist = np.full((n, n), np.inf, np.float32)
-        dist[:na, :nb] = projection_dist(gt, na, nb)
-        return fields, prior, pad(gt.matches0, groundtruth.IGNORE), pad(gt.matches1, groundtruth.IGNORE), dist
+        return pad_example(fa, fb, pr, gt, size, size, n)
 
     def batches(self, batch_size: int, n: int, shuffle: bool = True, seed: int = 0,
                 drop_last: bool = True, prefetch: int = 2) -> Iterator[TrainingBatch]:
         """Padded batches (NumPy), assembled in a background thread `prefetch` batches ahead."""
-        order = np.random.default_rng(seed).permutation(len(self)) if shuffle else np.arange(len(self))
-        stop = len(order) - (len(order) % batch_size if drop_last else 0)
-        chunks = [order[s:s + batch_size] for s in range(0, stop, batch_size)]
-        q: queue.Queue = queue.Queue(maxsize=max(prefetch, 1))
-        DONE = object()
+        return iterate_batches(self.example, len(self), batch_size, n, shuffle, seed, drop_last, prefetch)
 
-        def work():
-            try:
-                for idx in chunks:
-                    exs = [self.example(int(k), n) for k in idx]
-                    fields = [np.stack([e[0][f] for e in exs]) for f in range(10)]
-                    prior = Prior(*(np.stack([np.asarray(e[1][f]) for e in exs]) for f in range(6)))
-                    q.put(TrainingBatch(PairBatch(*fields, prior), np.stack([e[2] for e in exs]).astype(np.int32),
-                                        np.stack([e[3] for e in exs]).astype(np.int32), np.stack([e[4] for e in exs])))
-                q.put(DONE)
-            except BaseException as e:  # noqa: BLE001 - re-raised in the consumer
-                q.put(e)
 
-        threading.Thread(target=work, daemon=True).start()
-        while True:
-            item = q.get()
-            if item is DONE:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
+def collate(examples: list) -> TrainingBatch:
+    fields = [np.stack([e[0][f] for e in examples]) for f in range(10)]
+    prior = Prior(*(np.stack([np.asarray(e[1][f]) for e in examples]) for f in range(6)))
+    return TrainingBatch(PairBatch(*fields, prior), np.stack([e[2] for e in examples]).astype(np.int32),
+                         np.stack([e[3] for e in examples]).astype(np.int32), np.stack([e[4] for e in examples]))
+
+
+def iterate_batches(example, count: int, batch_size: int, n: int, shuffle: bool = True, seed: int = 0,
+                    drop_last: bool = True, prefetch: int = 2) -> Iterator[TrainingBatch]:
+    """Batches of `example(k, n)` for k in a (seeded) order, built in a background thread."""
+    order = np.random.default_rng(seed).permutation(count) if shuffle else np.arange(count)
+    stop = len(order) - (len(order) % batch_size if drop_last else 0)
+    chunks = [order[s:s + batch_size] for s in range(0, stop, batch_size)]
+    q: queue.Queue = queue.Queue(maxsize=max(prefetch, 1))
+    DONE = object()
+
+    def work():
+        try:
+            for idx in chunks:
+                q.put(collate([example(int(k), n) for k in idx]))
+            q.put(DONE)
+        except BaseException as e:  # noqa: BLE001 - re-raised in the consumer
+            q.put(e)
+
+    threading.Thread(target=work, daemon=True).start()
+    while True:
+        item = q.get()
+        if item is DONE:
+            return
+        if isinstance(item, BaseException):
+            raise item
+        yield item
+
+
+def pad_example(fa: Features, fb: Features, pr: Prior, gt: PairGT, size_a, size_b, n: int):
+    """Arrays of one pair padded to n keypoints (the layout `collate` stacks)."""
+    na, nb = len(fa.kpts), len(fb.kpts)
+    if na > n or nb > n:
+        raise DataError(f"pair has {max(na, nb)} keypoints, more than the batch size {n}")
+
+    def pad(x, value=0):
+        return np.pad(np.asarray(x), [(0, n - len(x))] + [(0, 0)] * (np.ndim(x) - 1), constant_values=value)
+
+    def pad2(x):
+        x = np.asarray(x)
+        return np.pad(x, [(0, n - x.shape[0]), (0, n - x.shape[1])])
+
+    prior = Prior(pad2(pr.d2_AB), pad2(pr.d2_BA), pad2(pr.d2_AA), pad2(pr.d2_BB),
+                  pad(pr.valid_A, False), pad(pr.valid_B, False))
+    fields = (pad(fa.kpts), pad(fb.kpts), pad(fa.desc), pad(fb.desc), pad(fa.scores), pad(fb.scores),
+              np.arange(n) < na, np.arange(n) < nb, np.array(size_a, np.float32), np.array(size_b, np.float32))
+    dist = np.full((n, n), np.inf, np.float32)
+    dist[:na, :nb] = projection_dist(gt, na, nb)
+    return fields, prior, pad(gt.matches0, groundtruth.IGNORE), pad(gt.matches1, groundtruth.IGNORE), dist
 
 
 def split_sequences(names: list[str], val: float = 0.15, test: float = 0.15) -> dict[str, list[str]]:
