@@ -151,3 +151,25 @@ def test_real_tum_sample(shared_data):
     # consecutive frames: mean ~3 deg / 0.4 cm per frame (SOURCE.md)
     e = [float(g.pose_error(s.frames[k].pose, s.frames[k + 1].pose)[0]) for k in range(0, 80, 10)]
     assert 0.5 < np.median(e) < 8
+
+
+def test_real_euroc_sample(shared_data):
+    from jaxglue.data import read_euroc_sequence
+    from jaxglue.data.euroc import read_euroc_noise
+
+    root = shared_data / "euroc_v101_micro"
+    if not root.is_dir():
+        pytest.skip(f"{root} not found")
+    s = read_euroc_sequence(root)
+    assert len(s) == 5 and s.image_size == (480, 752)
+    np.testing.assert_allclose(s.K[0], [458.654, 0, 367.215])
+    np.testing.assert_allclose(s.T_cam_to_imu[:3, 3], [-0.0216401454975, -0.064676986768, 0.00981073058949])
+    assert s.imu is not None and s.imu.gyro.shape == (29120, 3)
+    np.testing.assert_allclose(np.median(np.diff(s.imu.t)), 0.005, atol=1e-6)  # 200 Hz
+    assert s.frames[0].pose is None  # the micro sample ships no GT for its images
+    img = s.image(0)  # undistorted with the radtan coefficients
+    assert img.shape == (480, 752) and img.dtype == np.uint8
+    n = read_euroc_noise(root / "mav0" / "imu0" / "sensor.yaml")
+    assert n.gyroscope_noise_density == 1.6968e-04 and n.accelerometer_random_walk == 3.0e-3
+    # static MAV: the accelerometer reads ~g
+    assert 9.5 < np.linalg.norm(s.imu.accel[:200].mean(0)) < 10.1
