@@ -176,3 +176,21 @@ def check_rotation(name: str, R: Any, tol: float = 1e-3) -> None:
         err, flipped = _rotation_defect(np.asarray(R, dtype=np.float64))
         if err > tol or flipped:
             raise ValueError(f"{name}: not a proper rotation matrix (max |R^T R - I| = {err:.3g})")
+
+
+MAX_DEPTH_M = 1000.0  # anything deeper is a unit error (raw uint16 sensor values, millimetres)
+
+
+def check_depth(name: str, depth: Any) -> None:
+    """Require a float depth map [H, W] in metres (0 = invalid)."""
+    check_shape(name, depth, (None, None))
+    dtype = np.dtype(depth.dtype if hasattr(depth, "dtype") else np.asarray(depth).dtype)
+    if dtype.kind != "f":
+        raise ValueError(f"{name}: expected float z-depth in metres, got dtype {dtype} "
+                         f"(divide raw sensor values by the depth scale, e.g. 5000 for TUM/ETH3D)")
+    if is_concrete(depth):
+        d = np.asarray(depth)
+        mx = float(np.nanmax(d)) if d.size else 0.0
+        if mx > MAX_DEPTH_M:
+            raise ValueError(f"{name}: depth values up to {mx:.4g} m look like raw sensor units; "
+                             f"pass metres")

@@ -418,7 +418,7 @@ def warp_points(kpts_A: Array, depth_A: Array, K_A: Array, K_B: Array, T_AB: Arr
       the keypoint went.
     """
     checks.check_shape("kpts_A", kpts_A, ("N", 2))
-    checks.check_shape("depth_A", depth_A, (None, None))
+    checks.check_depth("depth_A", depth_A)
     checks.check_intrinsics("K_A", K_A)
     checks.check_intrinsics("K_B", K_B)
     checks.check_pose("T_AB", T_AB)

@@ -134,9 +134,9 @@ def gt_from_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th: float = 3.
     checks.check_intrinsics("K0", K0)
     checks.check_intrinsics("K1", K1)
     checks.check_pose("T_01", T_01)
+    checks.check_depth("depth0", depth0)
+    checks.check_depth("depth1", depth1)
     d0, d1 = np.asarray(depth0, np.float32), np.asarray(depth1, np.float32)
-    checks.check_shape("depth0", d0, (None, None))
-    checks.check_shape("depth1", d1, (None, None))
     if len(k0) == 0 or len(k1) == 0:
         return _empty(len(k0), len(k1))
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731

@@ -201,9 +201,9 @@ def prior_from_depth(kpts_A: Array, kpts_B: Array, depth_A: Array, depth_B: Arra
     kpts_A = _check_kpts("kpts_A", kpts_A, dims, "N_A")
     kpts_B = _check_kpts("kpts_B", kpts_B, dims, "N_B")
     dtype = kpts_A.dtype
-    checks.check_shape("depth_A", depth_A, (None, None))
+    checks.check_depth("depth_A", depth_A)
     if depth_B is not None:
-        checks.check_shape("depth_B", depth_B, (None, None))
+        checks.check_depth("depth_B", depth_B)
     checks.check_intrinsics("K_A", K_A)
     checks.check_intrinsics("K_B", K_B)
     checks.check_pose("T_AB", T_AB)

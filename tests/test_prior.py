@@ -220,6 +220,10 @@ def test_prior_bad_input(rng):
         P.prior_from_depth(kp, kp, depth, depth, K, K, np.ones((4, 4)))
     with pytest.raises(ValueError, match="K_A"):
         P.prior_from_epipolar(kp, kp, np.eye(4), K, np.eye(4), SIZE, SIZE)
+    with pytest.raises(ValueError, match="depth_A: expected float z-depth in metres, got dtype uint16"):
+        P.prior_from_depth(kp, kp, np.full(SIZE, 5000, np.uint16), depth, K, K, np.eye(4))
+    with pytest.raises(ValueError, match="depth_B: depth values up to 5000 m look like raw sensor units"):
+        P.prior_from_depth(kp, kp, depth, np.full(SIZE, 5000.0), K, K, np.eye(4))
 
 
 def test_real_tum_pair_prior_ranks_verified_matches_first(shared_data, x64):
