@@ -1,28 +1,86 @@
-"""Train a jaxglue matcher: ``python train.py --dataset synthetic``.
+"""Train a jaxglue matcher: ``python train.py [--dataset synthetic] [options]``.
 
-The matcher, the data pipeline and the training loop are not in this release yet (see the
-README's status table); this entry point says so instead of pretending to train.
+With no options it trains the paper's model (2 layers, probabilistic prior, projection loss)
+on jaxglue's embedded synthetic RGB-D + IMU world, generated on first use into --cache-dir,
+within a 12-minute training budget so that the whole run fits ~20 minutes on a 2-core CPU.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-
-NOT_YET = ("jaxglue: training is not available yet in version {v}.\n"
-           "This release contains the functional core (IMU preintegration, geometry, spatial "
-           "prior);\nthe matcher, the embedded synthetic dataset and the training loop land "
-           "next (see README.md, 'Status').")
+from datetime import datetime
+from pathlib import Path
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", default="synthetic", help="dataset name (default: synthetic)")
-    parser.parse_known_args(argv)
-    import jaxglue
+def parse_args(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description="Train a jaxglue matcher (IMU/odometry prior + attentional GNN).",
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    d = ap.add_argument_group("data")
+    d.add_argument("--dataset", default="synthetic",
+                   help="synthetic | eth3d | tum | interiornet | hpatches | homography, or several joined by commas")
+    d.add_argument("--data-root", default=None, help="dataset folder(s), comma-separated, one per non-synthetic dataset")
+    d.add_argument("--cache-dir", default="cache", help="generated data, features and pair lists")
+    d.add_argument("--keypoints", type=int, default=512, help="keypoints per image (random fill when fewer)")
+    d.add_argument("--extractor", choices=("sift", "orb"), default="sift")
+    d.add_argument("--max-pairs", type=int, default=None, help="pairs per sequence (default: the paper's per dataset)")
+    d.add_argument("--synthetic-sequences", type=int, default=6)
+    d.add_argument("--synthetic-duration", type=float, default=8.0, help="seconds per synthetic sequence")
+    m = ap.add_argument_group("model")
+    m.add_argument("--prior", choices=("none", "direct", "probabilistic"), default="probabilistic")
+    m.add_argument("--layers", type=int, default=2, help="each layer = one self and one cross step")
+    m.add_argument("--heads", type=int, default=None, help="attention heads (default: 1 with a prior, 4 without)")
+    m.add_argument("--model-dim", type=int, default=256)
+    m.add_argument("--keypoint-encoder", action=argparse.BooleanOptionalAction, default=True)
+    m.add_argument("--sinkhorn-iterations", type=int, default=100)
+    m.add_argument("--sigma-init", type=float, default=0.1)
+    t = ap.add_argument_group("training")
+    t.add_argument("--loss", choices=("projection", "matching"), default="projection")
+    t.add_argument("--batch-size", type=int, default=8)
+    t.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate")
+    t.add_argument("--epochs", type=int, default=300)
+    t.add_argument("--patience", type=int, default=20, help="early stop after this many epochs without val improvement")
+    t.add_argument("--max-minutes", type=float, default=None,
+                   help="training-loop budget (default: 12 for --dataset synthetic, unlimited otherwise)")
+    t.add_argument("--max-steps", type=int, default=None)
+    t.add_argument("--val-pairs", type=int, default=200, help="validation pairs evaluated per epoch")
+    t.add_argument("--seed", type=int, default=0)
+    r = ap.add_argument_group("run")
+    r.add_argument("--workdir", default=None, help="run folder (default: runs/<dataset>-<time>)")
+    r.add_argument("--resume", action="store_true", help="continue the run in --workdir exactly")
+    r.add_argument("--init", default=None, help="start from a jaxglue checkpoint (e.g. converted SuperGlue weights)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap.parse_args(argv)
 
-    print(NOT_YET.format(v=jaxglue.__version__), file=sys.stderr)
-    return 2
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from jaxglue.model import MatcherConfig
+    from jaxglue.training import DataConfig, TrainConfig, TrainingError, train
+
+    if args.resume and not args.workdir:
+        print("error: --resume needs --workdir", file=sys.stderr)
+        return 2
+    try:
+        descriptor_dim = {"sift": 128, "orb": 256}[args.extractor]
+        mcfg = MatcherConfig(descriptor_dim=descriptor_dim, model_dim=args.model_dim, layers=args.layers,
+                             heads=args.heads or (1 if args.prior != "none" else 4), attention=args.prior,
+                             keypoint_encoder=args.keypoint_encoder, sinkhorn_iterations=args.sinkhorn_iterations,
+                             sigma_init=args.sigma_init)
+        dcfg = DataConfig(dataset=args.dataset, data_root=args.data_root, cache_dir=args.cache_dir,
+                          keypoints=args.keypoints, extractor=args.extractor, max_pairs=args.max_pairs,
+                          synthetic_sequences=args.synthetic_sequences, synthetic_duration_s=args.synthetic_duration,
+                          seed=args.seed)
+        budget = args.max_minutes if args.max_minutes is not None else (12.0 if args.dataset == "synthetic" else None)
+        tcfg = TrainConfig(loss=args.loss, lr=args.lr, batch_size=args.batch_size, epochs=args.epochs,
+                           patience=args.patience, max_minutes=budget, max_steps=args.max_steps,
+                           val_pairs=args.val_pairs, seed=args.seed)
+        workdir = Path(args.workdir or f"runs/{args.dataset.replace(',', '+')}-{datetime.now():%Y%m%d-%H%M%S}")
+        train(mcfg, dcfg, tcfg, workdir, resume=args.resume, init_from=args.init, progress=not args.no_progress)
+    except (TrainingError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
 
 
 if __name__ == "__main__":

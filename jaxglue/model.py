@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from jaxglue.attention import MODES, attend, merge_heads, split_heads
 from jaxglue.prior import Prior
-from jaxglue.sinkhorn import NEG, log_optimal_transport
+from jaxglue.sinkhorn import NEG, log_optimal_transport, optimal_transport_scaling
 
 Array = jax.Array
 NORMS = ("layer", "none")
@@ -48,6 +48,7 @@ class MatcherConfig:
     keypoint_encoder_layers: tuple[int, ...] = (32, 64, 128, 256)  # SuperGlue's
     mlp_norm: str = "layer"            # "layer" (LayerNorm) | "none" (e.g. BatchNorm folded)
     sinkhorn_iterations: int = 100
+    sinkhorn_mode: str = "scaling"     # "scaling" (fast, matrix-vector) | "log" (reference)
     match_threshold: float = 0.2       # on exp(log P) of mutual best matches
     sigma_init: float = 0.1            # probabilistic: initial sigma of every layer and step
     direct_sigma: float = 0.1          # direct: fixed sigma (paper)
@@ -66,6 +67,7 @@ class MatcherConfig:
         need(self.attention in MODES, "attention", f"one of {MODES}")
         need(self.mlp_norm in NORMS, "mlp_norm", f"one of {NORMS}")
         need(self.sinkhorn_iterations >= 1, "sinkhorn_iterations", "at least 1")
+        need(self.sinkhorn_mode in ("scaling", "log"), "sinkhorn_mode", "'scaling' or 'log'")
         need(0.0 <= self.match_threshold < 1.0, "match_threshold", "a value in [0, 1)")
         need(self.sigma_init > 0, "sigma_init", "a positive number")
         need(self.direct_sigma > 0, "direct_sigma", "a positive number")
@@ -218,7 +220,8 @@ class Matcher(nn.Module):
         m0, m1 = final(f0), final(f1)
         scores = jnp.einsum("bnd,bmd->bnm", m0, m1) / jnp.sqrt(jnp.asarray(cfg.model_dim, m0.dtype))
         bin_score = self.param("bin_score", nn.initializers.constant(cfg.bin_score_init), ())
-        return log_optimal_transport(scores, bin_score, cfg.sinkhorn_iterations, batch.mask0, batch.mask1)
+        ot = optimal_transport_scaling if cfg.sinkhorn_mode == "scaling" else log_optimal_transport
+        return ot(scores, bin_score, cfg.sinkhorn_iterations, batch.mask0, batch.mask1)
 
 
 # ----------------------------------------------------------------------------- pure wrappers

@@ -15,13 +15,6 @@ def run(script: str, *args: str) -> subprocess.CompletedProcess:
                           text=True, timeout=120, cwd=REPO)
 
 
-def test_train_reports_not_yet_available():
-    r = run("train.py", "--dataset", "synthetic")
-    assert r.returncode == 2
-    assert "training is not available yet" in r.stderr
-    assert r.stdout == ""  # nothing that looks like a result
-
-
 def test_evaluate_reports_not_yet_available():
     r = run("evaluate.py", "--ckpt", "runs/x")
     assert r.returncode == 2

@@ -277,3 +277,22 @@ def test_load_bad_paths(tmp_path):
     (p2 / "jaxglue.json").write_text((p2 / "jaxglue.json").read_text().replace('"layers": 2', '"layers": 3'))
     with pytest.raises(ValueError, match="do not match the saved config"):
         jaxglue.load(p2)
+
+
+def test_fast_sinkhorn_agrees_with_log_domain_model(rng):
+    """The default (scaling-domain) Sinkhorn and the log-domain reference give the same model output."""
+    kA, kB, dA, dB, pr = make_pair(rng, 300, 280)
+    out = {}
+    for mode in ("scaling", "log"):
+        cfg = dataclasses.replace(jaxglue.MatcherConfig(descriptor_dim=32), sinkhorn_mode=mode)
+        p = jaxglue.init(cfg, 0)
+        out[mode] = jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+    a, b = out["scaling"].log_assignment, out["log"].log_assignment
+    # where probabilities matter (P > 1e-6); below that float32 rounding of tiny values differs.
+    # Measured: 4.8e-5 on keypoint entries, 1.1e-4 on the dustbin row/column (which sum
+    # hundreds of entries); max |P_a - P_b| 1.8e-6.
+    real = b[:-1, :-1] > np.log(1e-6)
+    assert np.abs(a - b)[:-1, :-1][real].max() < 1e-4
+    assert max(np.abs(a - b)[-1].max(), np.abs(a - b)[:, -1].max()) < 3e-4
+    assert np.abs(np.exp(a) - np.exp(b)).max() < 1e-5
+    np.testing.assert_array_equal(out["scaling"].matches0, out["log"].matches0)

@@ -141,3 +141,33 @@ def test_split_merge_heads_roundtrip(rng):
     assert h.shape == (2, 3, 7, 4)
     np.testing.assert_array_equal(h[:, 1, :, 2], x[:, :, 1 * 4 + 2])  # c = h * dh + d
     np.testing.assert_array_equal(A.merge_heads(h), x)
+
+
+from jaxglue.sinkhorn import optimal_transport_scaling  # noqa: E402
+
+
+@pytest.mark.parametrize("scale,tol", [(1.0, 2e-5), (5.0, 1e-4)])
+def test_scaling_sinkhorn_agrees_with_log_domain(rng, scale, tol):
+    S = jnp.asarray(rng.normal(size=(2, 60, 45)) * scale, jnp.float32)
+    m0 = jnp.asarray(np.arange(60) < 52)[None].repeat(2, 0)
+    m1 = jnp.asarray(np.arange(45) < 40)[None].repeat(2, 0)
+    a = np.asarray(log_optimal_transport(S, 1.0, 100, m0, m1))
+    b = np.asarray(optimal_transport_scaling(S, 1.0, 100, m0, m1))
+    real = a > -30  # where probabilities are representable at all
+    assert np.abs(a - b)[real].max() < tol
+    assert np.all(b[:, 52:60] == NEG) and np.all(b[:, :, 40:45] == NEG)
+    ga = jax.grad(lambda s: log_optimal_transport(s, 1.0, 100, m0, m1)[:, :52, :40].max(-1).sum())(S)
+    gb = jax.grad(lambda s: optimal_transport_scaling(s, 1.0, 100, m0, m1)[:, :52, :40].max(-1).sum())(S)
+    np.testing.assert_allclose(gb, ga, atol=5e-5)
+
+
+def test_scaling_sinkhorn_matches_numpy_and_survives_large_scores(rng, x64):
+    S = rng.normal(size=(7, 5)) * 3
+    out = np.asarray(optimal_transport_scaling(S[None], 1.3, 50))[0]
+    np.testing.assert_allclose(out, np_sinkhorn(S, 1.3, 50), atol=1e-9)
+    big = jnp.asarray(rng.normal(size=(30, 30)) * 200, jnp.float32)  # far beyond exp's range
+    out = np.asarray(optimal_transport_scaling(big, 1.0, 100))
+    ref = np.asarray(log_optimal_transport(big, 1.0, 100))
+    assert np.isfinite(out).all()
+    # the kernel underflows below e^-87 of a row's best, so values differ there, not the argmax
+    np.testing.assert_array_equal(out[:30, :30].argmax(1), ref[:30, :30].argmax(1))

@@ -1,0 +1,536 @@
+"""Training: datasets by name, the jitted data-parallel train step, checkpoints, resume, logs.
+
+``train.py`` only parses arguments into the config dataclasses below and calls :func:`train`.
+
+Run folder (``--workdir``)::
+
+    config.json      model / data / training configs of the run
+    state/           full training state (weights, Adam moments, step, epoch, position, best
+                     validation loss, patience counter): what --resume continues from
+    latest/, best/   models (jaxglue.save format) loadable by jaxglue.load and evaluate.py
+    log.jsonl        one line per epoch: losses, validation P/R/F1 at 0.2, sigma per layer, time
+    curves.png       the curves, drawn at the end
+
+Every folder is written under a temporary name and renamed into place, so a kill at any
+moment leaves the previous complete checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import shutil
+import signal
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from jaxglue import checkpoint, losses
+from jaxglue.data import DataError
+from jaxglue.data.pairs import TrainingBatch, iterate_batches
+from jaxglue.metrics import MatchCounts, match_counts
+from jaxglue.model import MatcherConfig, MatcherParams, extract_matches, forward, init_variables, sigmas
+
+DATASETS = ("synthetic", "eth3d", "tum", "interiornet", "hpatches", "homography")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Which pairs to train on. ``dataset`` may join several names with commas."""
+
+    dataset: str = "synthetic"
+    data_root: str | None = None      # comma-separated, one per dataset (synthetic: unused)
+    cache_dir: str = "cache"          # generated data, features, pair lists
+    keypoints: int = 512
+    extractor: str = "sift"
+    synthetic_sequences: int = 6
+    synthetic_duration_s: float = 8.0
+    max_pairs: int | None = None      # per sequence; None = the paper's per-dataset value
+    homography_noise_px: float = 10.0
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    loss: str = "projection"          # "projection" | "matching"
+    lr: float = 1e-4
+    batch_size: int = 8
+    epochs: int = 300
+    patience: int = 20
+    max_minutes: float | None = None  # wall-clock budget of the training loop
+    max_steps: int | None = None      # stop after this many steps (tests, smoke runs)
+    val_pairs: int = 200              # validation subset size (fixed, for speed)
+    seed: int = 0
+    projection_th: float = 3.0
+    projection_margin: float = 10.0
+
+
+class TrainState(NamedTuple):
+    variables: Any
+    opt_state: Any
+    step: jax.Array
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot start or continue (the message says why and what to do)."""
+
+
+# ----------------------------------------------------------------------------- step
+
+def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    return optax.adam(cfg.lr)
+
+
+def loss_fn(variables, model_cfg: MatcherConfig, tcfg: TrainConfig, batch: TrainingBatch) -> jax.Array:
+    log_P = forward(MatcherParams(variables, model_cfg), batch.pairs)
+    p = batch.pairs
+    if tcfg.loss == "projection":
+        per = losses.projection_loss(log_P, batch.dist, batch.gt_matches0, batch.gt_matches1, p.mask0, p.mask1,
+                                     tcfg.projection_th, tcfg.projection_margin)
+    elif tcfg.loss == "matching":
+        per = losses.matching_loss(log_P, batch.gt_matches0, batch.gt_matches1, p.mask0, p.mask1)
+    else:
+        raise ValueError(f"TrainConfig.loss: expected 'projection' or 'matching', got {tcfg.loss!r}")
+    return jnp.mean(per)
+
+
+def make_train_step(model_cfg: MatcherConfig, tcfg: TrainConfig, tx) -> Callable:
+    """jit(state, batch) -> (state, loss). Sharding follows the inputs (see :func:`shard`)."""
+
+    def step(state: TrainState, batch: TrainingBatch):
+        loss, grads = jax.value_and_grad(loss_fn)(state.variables, model_cfg, tcfg, batch)
+        updates, opt_state = tx.update(grads, state.opt_state, state.variables)
+        return TrainState(optax.apply_updates(state.variables, updates), opt_state, state.step + 1), loss
+
+    return jax.jit(step, donate_argnums=0)
+
+
+def make_eval_step(model_cfg: MatcherConfig, tcfg: TrainConfig) -> Callable:
+    def ev(variables, batch: TrainingBatch):
+        params = MatcherParams(variables, model_cfg)
+        log_P = forward(params, batch.pairs)
+        p = batch.pairs
+        if tcfg.loss == "projection":
+            per = losses.projection_loss(log_P, batch.dist, batch.gt_matches0, batch.gt_matches1, p.mask0,
+                                         p.mask1, tcfg.projection_th, tcfg.projection_margin)
+        else:
+            per = losses.matching_loss(log_P, batch.gt_matches0, batch.gt_matches1, p.mask0, p.mask1)
+        m0, _, _, _ = extract_matches(log_P, p.mask0, p.mask1, model_cfg.match_threshold)
+        return per, m0
+
+    return jax.jit(ev)
+
+
+def device_mesh(devices=None) -> Mesh:
+    """1-D data-parallel mesh over `devices` (default: all local devices)."""
+    return Mesh(np.array(jax.devices() if devices is None else devices), ("data",))
+
+
+def shard(tree, mesh: Mesh, batch_axis: bool):
+    """Put a pytree on the mesh: split the leading (batch) axis, or replicate."""
+    spec = NamedSharding(mesh, P("data") if batch_axis else P())
+    return jax.tree.map(lambda x: jax.device_put(x, spec), tree)
+
+
+# ----------------------------------------------------------------------------- datasets
+
+def _default_pairs(name: str, seq) -> dict:
+    # the paper's per-dataset rules; sequences without IMU use the perturbed-GT protocol
+    gap, pairs = {"eth3d": (8, 200), "tum": (10, 300), "interiornet": (10, 300)}.get(name, (10, 300))
+    motion = "imu" if (seq.imu is not None and seq.gravity_world is not None) else "perturbed"
+    return dict(max_gap=gap, max_pairs=pairs, motion=motion)
+
+
+class ConcatDataset:
+    """Several datasets behind one example(k, n) index."""
+
+    def __init__(self, parts: list):
+        self.parts = [p for p in parts if len(p)]
+        self.offsets = np.cumsum([0] + [len(p) for p in self.parts])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def example(self, k: int, n: int):
+        i = int(np.searchsorted(self.offsets, k, side="right") - 1)
+        return self.parts[i].example(k - int(self.offsets[i]), n)
+
+    def subset(self, count: int, seed: int = 0) -> "Subset":
+        idx = np.random.default_rng(seed).permutation(len(self))[:count]
+        return Subset(self, np.sort(idx))
+
+
+class Subset:
+    def __init__(self, base, idx):
+        self.base, self.idx = base, idx
+
+    def __len__(self) -> int:
+        return len(self.idx)
+
+    def example(self, k: int, n: int):
+        return self.base.example(int(self.idx[k]), n)
+
+
+def build_splits(dcfg: DataConfig, log=print) -> dict[str, ConcatDataset]:
+    """train / val / test datasets (split by sequence) for the names in ``dcfg.dataset``."""
+    from jaxglue.data import (HomographyDataset, estimate_gravity, random_pairs_from_folder, read_eth3d,
+                              read_hpatches, read_interiornet, read_tum)
+    from jaxglue.data import synthetic as syn
+    from jaxglue.data.pairs import PairConfig, PairDataset, split_sequences
+    from jaxglue.features import FeatureConfig
+
+    names = [n.strip() for n in dcfg.dataset.split(",") if n.strip()]
+    for n in names:
+        if n not in DATASETS:
+            raise TrainingError(f"--dataset: unknown dataset {n!r}; choose from {', '.join(DATASETS)}")
+    roots = [r.strip() for r in dcfg.data_root.split(",")] if dcfg.data_root else []
+    needs_root = [n for n in names if n != "synthetic"]
+    if len(roots) != len(needs_root):
+        raise TrainingError(f"--data-root: give one folder per non-synthetic dataset ({', '.join(needs_root) or 'none'}), "
+                            f"comma-separated; got {len(roots)}")
+    root_of = dict(zip(needs_root, roots))
+    cache = Path(dcfg.cache_dir)
+    feat = FeatureConfig(extractor=dcfg.extractor, max_keypoints=dcfg.keypoints, fill_random=True)
+    splits: dict[str, list] = {"train": [], "val": [], "test": []}
+    for name in names:
+        if name in ("hpatches", "homography"):
+            root = Path(root_of[name])
+            pairs = read_hpatches(root) if name == "hpatches" else random_pairs_from_folder(root, seed=dcfg.seed)
+            seq_names = sorted({p.name.split("/")[0] for p in pairs})
+            sp = split_sequences(seq_names)
+            for split, members in sp.items():
+                sel = [p for p in pairs if p.name.split("/")[0] in members]
+                if sel:
+                    splits[split].append(HomographyDataset(sel, name, feat, cache, dcfg.homography_noise_px, dcfg.seed))
+            continue
+        if name == "synthetic":
+            scfg = syn.SyntheticConfig(sequences=dcfg.synthetic_sequences, duration_s=dcfg.synthetic_duration_s,
+                                       seed=dcfg.seed)
+            out = cache / "synthetic" / f"seed{dcfg.seed}"
+            t0 = time.perf_counter()
+            paths = syn.generate(out, scfg, progress=lambda i, m: log(
+                f"synthetic: rendered sequence {i + 1}/{scfg.sequences} ({m['frames']} frames, {m['render_s']:.0f} s)"))
+            if time.perf_counter() - t0 > 1:
+                log(f"synthetic: {scfg.sequences} sequences ready in {time.perf_counter() - t0:.0f} s under {out}")
+            seqs = [s for p in paths for s in read_eth3d(p)]
+        else:
+            reader = {"eth3d": read_eth3d, "tum": read_tum, "interiornet": read_interiornet}[name]
+            try:
+                seqs = reader(Path(root_of[name]))
+            except DataError as e:
+                raise TrainingError(f"--data-root for {name}: {e}") from e
+            for s in seqs:
+                if s.imu is not None and s.gravity_world is None and s.gt_t is not None:
+                    s.gravity_world = estimate_gravity(s)
+        sp = split_sequences([s.name for s in seqs])
+        for split, members in sp.items():
+            for s in seqs:
+                if s.name in members:
+                    kw = _default_pairs(name, s)
+                    if dcfg.max_pairs is not None:
+                        kw["max_pairs"] = dcfg.max_pairs
+                    t0 = time.perf_counter()
+                    ds = PairDataset([s], name, feat, PairConfig(seed=dcfg.seed, **kw), cache)
+                    if time.perf_counter() - t0 > 2:
+                        log(f"{name}/{s.name}: {len(ds)} {split} pairs ({time.perf_counter() - t0:.0f} s)")
+                    splits[split].append(ds)
+    out = {k: ConcatDataset(v) for k, v in splits.items()}
+    if len(out["train"]) == 0:
+        raise TrainingError(f"no training pairs passed the filters for {dcfg.dataset} "
+                            f"(overlap >= 0.3, >= 50 GT matches, initial pose within 0.1 m / 8 deg)")
+    return out
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+def _atomic_replace(tmp: Path, final: Path) -> None:
+    if final.exists():
+        old = final.with_name(f".{final.name}.old-{os.getpid()}")
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+
+
+def save_state(workdir: Path, state: TrainState, meta: dict) -> None:
+    """Full training state for --resume, written atomically to workdir/state."""
+    tmp = Path(tempfile.mkdtemp(prefix=".state.tmp-", dir=workdir))
+    try:
+        ck = ocp.StandardCheckpointer()
+        ck.save(tmp / "tree", jax.tree.map(np.asarray, {"variables": state.variables,
+                                                        "opt_state": state.opt_state, "step": state.step}))
+        ck.wait_until_finished()
+        ck.close()
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
+        _atomic_replace(tmp, workdir / "state")
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def load_state(workdir: Path, template: TrainState) -> tuple[TrainState, dict]:
+    path = workdir / "state"
+    if not (path / "meta.json").is_file():
+        raise TrainingError(f"--resume: no training state in {workdir} (state/meta.json missing)")
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
+                            {"variables": template.variables, "opt_state": template.opt_state, "step": template.step})
+    ck = ocp.StandardCheckpointer()
+    try:
+        tree = ck.restore(path / "tree", abstract)
+    except Exception as e:  # noqa: BLE001
+        raise TrainingError(f"--resume: the state in {path} does not match this model config ({e})") from e
+    finally:
+        ck.close()
+    return TrainState(tree["variables"], tree["opt_state"], tree["step"]), json.loads((path / "meta.json").read_text())
+
+
+def _configs_json(mcfg, dcfg, tcfg) -> dict:
+    return {"model": dataclasses.asdict(mcfg), "data": dataclasses.asdict(dcfg), "train": dataclasses.asdict(tcfg)}
+
+
+def _check_workdir(workdir: Path, cfgs: dict, resume: bool) -> None:
+    cfg_file = workdir / "config.json"
+    if not cfg_file.is_file():
+        if resume:
+            raise TrainingError(f"--resume: {workdir} holds no run (no config.json)")
+        if workdir.exists() and any(workdir.iterdir()):
+            raise TrainingError(f"--workdir: {workdir} is not empty and holds no jaxglue run; choose another folder")
+        return
+    old = json.loads(cfg_file.read_text())
+    if not resume:
+        raise TrainingError(f"--workdir: {workdir} already holds a run; pass --resume to continue it, "
+                            f"or choose another --workdir (nothing was overwritten)")
+    skip = {"epochs", "patience", "max_minutes", "max_steps"}  # may change on resume
+    for part in ("model", "data", "train"):
+        a = {k: v for k, v in old.get(part, {}).items() if k not in skip}
+        b = {k: v for k, v in json.loads(json.dumps(cfgs[part])).items() if k not in skip}
+        if a != b:
+            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+            raise TrainingError(f"--resume: {workdir} was trained with other {part} settings ({', '.join(diff)}); "
+                                f"resume with the same settings or start a new --workdir")
+
+
+# ----------------------------------------------------------------------------- loop
+
+def evaluate_split(eval_step, variables, ds, tcfg: TrainConfig, n: int, mesh: Mesh) -> dict:
+    """Mean loss and P/R/F1 (at the model's threshold) over a dataset."""
+    if len(ds) == 0:
+        return {"loss": float("nan"), "precision": 0.0, "recall": 0.0, "f1": 0.0, "pairs": 0}
+    total, count, counts = 0.0, 0, MatchCounts(0, 0, 0)
+    bs = max(tcfg.batch_size // mesh.size * mesh.size, mesh.size)
+    for b in iterate_batches(ds.example, len(ds), bs, n, shuffle=False, drop_last=False):
+        real = len(b.gt_matches0)
+        if real % mesh.size:  # pad the last batch to the device count (repeats, not counted)
+            reps = mesh.size - real % mesh.size
+            b = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], reps, 0)]), b)
+        per, m0 = eval_step(variables, shard(b, mesh, True))
+        per, m0 = np.asarray(per)[:real], np.asarray(m0)[:real]
+        total += float(per.sum())
+        count += real
+        for k in range(real):
+            counts = counts + match_counts(m0[k], b.gt_matches0[k], b.pairs.mask0[k])
+    return {"loss": total / count, "precision": counts.precision, "recall": counts.recall, "f1": counts.f1,
+            "pairs": count}
+
+
+def mutual_nn_split(ds, n: int) -> dict:
+    """Mutual-nearest-neighbour descriptor matching on the same keypoints (the baseline)."""
+    from jaxglue.metrics import mutual_nearest_neighbour
+
+    counts = MatchCounts(0, 0, 0)
+    for k in range(len(ds)):
+        fields, _, gt0, _, _ = ds.example(k, n)
+        m0 = mutual_nearest_neighbour(fields[2], fields[3], fields[6], fields[7])
+        counts = counts + match_counts(m0, gt0, fields[6])
+    return {"precision": counts.precision, "recall": counts.recall, "f1": counts.f1, "pairs": len(ds)}
+
+
+def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Path, resume: bool = False,
+          init_from: str | None = None, progress: bool = True, log=print) -> dict:
+    """Train; returns a summary (best validation loss, steps, times). Raises TrainingError."""
+    workdir = Path(workdir)
+    cfgs = _configs_json(mcfg, dcfg, tcfg)
+    _check_workdir(workdir, cfgs, resume)
+    if mcfg.descriptor_dim != {"sift": 128, "orb": 256}[dcfg.extractor]:
+        raise TrainingError(f"model descriptor_dim {mcfg.descriptor_dim} does not match the {dcfg.extractor} "
+                            f"descriptors ({ {'sift': 128, 'orb': 256}[dcfg.extractor] })")
+    mesh = device_mesh()
+    if tcfg.batch_size % mesh.size:
+        raise TrainingError(f"--batch-size {tcfg.batch_size} must be a multiple of the {mesh.size} devices")
+    splits = build_splits(dcfg, log)
+    val = splits["val"] if len(splits["val"]) else splits["train"]
+    val = val.subset(min(tcfg.val_pairs, len(val)), tcfg.seed) if len(val) > tcfg.val_pairs else val
+    log(f"pairs: {len(splits['train'])} train, {len(splits['val'])} val (using {len(val)}), "
+        f"{len(splits['test'])} test; {mesh.size} device(s)")
+
+    tx = make_optimizer(tcfg)
+    if init_from:
+        params = checkpoint.load(init_from)
+        if params.config != mcfg:
+            raise TrainingError(f"--init: {init_from} has another model config than requested "
+                                f"(its config: {params.config})")
+        variables = params.variables
+    else:
+        variables = init_variables(mcfg, jax.random.PRNGKey(tcfg.seed))
+    state = TrainState(variables, tx.init(variables), jnp.zeros((), jnp.int32))
+    meta = {"epoch": 0, "batch_in_epoch": 0, "best_val": None, "bad_epochs": 0, "elapsed_s": 0.0}
+    workdir.mkdir(parents=True, exist_ok=True)
+    if resume:
+        state, meta = load_state(workdir, state)
+        log(f"resumed at step {int(state.step)}, epoch {meta['epoch']}, batch {meta['batch_in_epoch']}")
+    else:
+        (workdir / "config.json").write_text(json.dumps(cfgs, indent=2))
+    state = shard(state, mesh, False)
+    train_step = make_train_step(mcfg, tcfg, tx)
+    eval_step = make_eval_step(mcfg, tcfg)
+
+    stop = {"flag": False}
+
+    def on_sigint(signum, frame):  # first Ctrl-C: finish the step, save, exit cleanly
+        if stop["flag"]:
+            raise KeyboardInterrupt
+        stop["flag"] = True
+        log("interrupt: saving the current state, then stopping (Ctrl-C again to abort)")
+
+    old_handler = signal.signal(signal.SIGINT, on_sigint) if _main_thread() else None
+    t_start = time.perf_counter() - meta["elapsed_s"]
+    steps_per_epoch = len(splits["train"]) // tcfg.batch_size
+    if steps_per_epoch == 0:
+        raise TrainingError(f"only {len(splits['train'])} training pairs: fewer than --batch-size {tcfg.batch_size}")
+    reason = "epochs"
+    try:
+        from tqdm import tqdm
+
+        while meta["epoch"] < tcfg.epochs:
+            epoch = meta["epoch"]
+            it = iterate_batches(splits["train"].example, len(splits["train"]), tcfg.batch_size, dcfg.keypoints,
+                                 shuffle=True, seed=tcfg.seed * 100003 + epoch)
+            bar = tqdm(total=steps_per_epoch, initial=meta["batch_in_epoch"], desc=f"epoch {epoch}",
+                       disable=not progress, dynamic_ncols=True)
+            losses_epoch, t_epoch = [], time.perf_counter()
+            for k, batch in enumerate(it):
+                if k < meta["batch_in_epoch"]:
+                    continue  # resume inside an epoch: the order is a function of (seed, epoch)
+                t0 = time.perf_counter()
+                state, loss = train_step(state, shard(batch, mesh, True))
+                loss = float(loss)
+                if not math.isfinite(loss):
+                    raise TrainingError(f"loss is {loss} at step {int(state.step)} (epoch {epoch}, batch {k}); "
+                                        f"stopped; the last good checkpoint is {workdir / 'state'}")
+                losses_epoch.append(loss)
+                meta["batch_in_epoch"] = k + 1
+                bar.set_postfix(loss=f"{loss:.3f}", pairs_s=f"{tcfg.batch_size / (time.perf_counter() - t0):.1f}")
+                bar.update(1)
+                out_of_time = tcfg.max_minutes is not None and time.perf_counter() - t_start > 60 * tcfg.max_minutes
+                out_of_steps = tcfg.max_steps is not None and int(state.step) >= tcfg.max_steps
+                if stop["flag"] or out_of_time or out_of_steps:
+                    reason = "interrupt" if stop["flag"] else ("time budget" if out_of_time else "max steps")
+                    break
+            bar.close()
+            epoch_done = meta["batch_in_epoch"] >= steps_per_epoch
+            if epoch_done:
+                meta["epoch"], meta["batch_in_epoch"] = epoch + 1, 0
+            # validation + checkpoints at every epoch end and whenever the run stops
+            v = evaluate_split(eval_step, state.variables, val, tcfg, dcfg.keypoints, mesh)
+            params = MatcherParams(jax.tree.map(np.asarray, state.variables), mcfg)
+            sig = sigmas(params)
+            improved = meta["best_val"] is None or v["loss"] < meta["best_val"]
+            if epoch_done:
+                meta["bad_epochs"] = 0 if improved else meta["bad_epochs"] + 1
+            if improved:
+                meta["best_val"] = v["loss"]
+                checkpoint.save(params, workdir / "best", extra={"step": int(state.step), "val": v, "configs": cfgs})
+            checkpoint.save(params, workdir / "latest", extra={"step": int(state.step), "val": v, "configs": cfgs})
+            meta["elapsed_s"] = time.perf_counter() - t_start
+            save_state(workdir, jax.tree.map(np.asarray, state), meta)
+            row = {"epoch": epoch, "complete": epoch_done, "step": int(state.step),
+                   "train_loss": float(np.mean(losses_epoch)) if losses_epoch else None,
+                   "val_loss": v["loss"], "val_precision": v["precision"], "val_recall": v["recall"],
+                   "val_f1": v["f1"], "sigma": None if sig is None else np.asarray(sig).round(5).tolist(),
+                   "epoch_s": round(time.perf_counter() - t_epoch, 1), "elapsed_s": round(meta["elapsed_s"], 1),
+                   "pairs_per_s": round(len(losses_epoch) * tcfg.batch_size / max(time.perf_counter() - t_epoch, 1e-9), 2)}
+            with open(workdir / "log.jsonl", "a") as f:
+                f.write(json.dumps(row) + "\n")
+            log(f"epoch {epoch}: train {row['train_loss'] if row['train_loss'] is None else round(row['train_loss'], 4)} "
+                f"val {v['loss']:.4f} P {v['precision']:.3f} R {v['recall']:.3f} F1 {v['f1']:.3f}"
+                + ("" if sig is None else f" sigma {np.asarray(sig).round(4).tolist()}"))
+            if reason != "epochs":
+                break
+            if meta["bad_epochs"] >= tcfg.patience:
+                reason = f"early stop ({tcfg.patience} epochs without validation improvement)"
+                break
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
+    plot_curves(workdir)
+    test = None
+    if len(splits["test"]) and (workdir / "best").is_dir():
+        best = checkpoint.load(workdir / "best")
+        test = {"model": evaluate_split(eval_step, shard(best.variables, mesh, False), splits["test"], tcfg,
+                                        dcfg.keypoints, mesh),
+                "mutual_nn": mutual_nn_split(splits["test"], dcfg.keypoints)}
+        (workdir / "test.json").write_text(json.dumps(test, indent=2))
+        m, b = test["model"], test["mutual_nn"]
+        log(f"test split ({m['pairs']} pairs): model P {m['precision']:.3f} R {m['recall']:.3f} F1 {m['f1']:.3f} | "
+            f"mutual NN P {b['precision']:.3f} R {b['recall']:.3f} F1 {b['f1']:.3f}")
+    summary = {"stopped": reason, "test": test, "steps": int(state.step), "epochs": meta["epoch"], "best_val_loss": meta["best_val"],
+               "elapsed_s": round(time.perf_counter() - t_start, 1), "workdir": str(workdir)}
+    log(f"done ({reason}): {summary['steps']} steps, best val loss {meta['best_val']}; best model in {workdir / 'best'}")
+    return summary
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def plot_curves(workdir: Path) -> Path | None:
+    """curves.png from log.jsonl (train/val loss, validation F1, sigma)."""
+    log_file = Path(workdir) / "log.jsonl"
+    if not log_file.is_file():
+        return None
+    rows = [json.loads(line) for line in log_file.read_text().splitlines() if line.strip()]
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [r["step"] for r in rows]
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+    ax[0].plot(steps, [r["train_loss"] if r["train_loss"] is not None else np.nan for r in rows], "o-", label="train")
+    ax[0].plot(steps, [r["val_loss"] for r in rows], "o-", label="val")
+    ax[0].set(xlabel="step", ylabel="loss", title="loss")
+    ax[0].legend()
+    ax[1].plot(steps, [r["val_f1"] for r in rows], "o-", label="F1")
+    ax[1].plot(steps, [r["val_precision"] for r in rows], ".--", label="P")
+    ax[1].plot(steps, [r["val_recall"] for r in rows], ".--", label="R")
+    ax[1].set(xlabel="step", title="validation matching (conf. 0.2)", ylim=(0, 1))
+    ax[1].legend()
+    if rows[0].get("sigma") is not None:
+        s = np.array([r["sigma"] for r in rows])  # [epochs, L, 2]
+        for l in range(s.shape[1]):
+            ax[2].plot(steps, s[:, l, 0], label=f"layer {l + 1} self")
+            ax[2].plot(steps, s[:, l, 1], "--", label=f"layer {l + 1} cross")
+        ax[2].set(xlabel="step", title="sigma (normalised units)", yscale="log")
+        ax[2].legend(fontsize=7)
+    else:
+        ax[2].axis("off")
+    fig.tight_layout()
+    out = Path(workdir) / "curves.png"
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out

@@ -1,0 +1,164 @@
+"""Training end to end on a tiny synthetic set: files, resume exactness, determinism,
+data parallelism on 2 fake CPU devices, Ctrl-C, and bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import numpy as np
+import pytest
+
+import jaxglue
+from conftest import REPO
+from jaxglue.model import MatcherConfig
+from jaxglue.training import DataConfig, TrainConfig, TrainingError, train
+
+MODEL = MatcherConfig(descriptor_dim=128, model_dim=32, layers=1, sinkhorn_iterations=10)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
+def data_cfg(cache) -> DataConfig:
+    return DataConfig(cache_dir=str(cache), keypoints=64, synthetic_sequences=3, synthetic_duration_s=1.0, max_pairs=12)
+
+
+def run(tmp_path, cache, name, steps, resume=False, **kw):
+    tcfg = TrainConfig(batch_size=2, max_steps=steps, val_pairs=4, **kw)
+    return train(MODEL, data_cfg(cache), tcfg, tmp_path / name, resume=resume, progress=False, log=lambda *_: None)
+
+
+def weights(path):
+    return jax.tree.leaves(jaxglue.load(path).variables)
+
+
+def test_run_writes_checkpoints_logs_and_plot(tmp_path, cache):
+    summary = run(tmp_path, cache, "a", 3)
+    wd = tmp_path / "a"
+    for name in ("config.json", "state/meta.json", "latest/jaxglue.json", "best/jaxglue.json", "log.jsonl", "curves.png"):
+        assert (wd / name).is_file(), name
+    assert summary["steps"] == 3 and summary["stopped"] == "max steps"
+    row = json.loads((wd / "log.jsonl").read_text().splitlines()[-1])
+    for key in ("train_loss", "val_loss", "val_precision", "val_recall", "val_f1", "sigma", "epoch_s", "pairs_per_s"):
+        assert key in row
+    assert np.array(row["sigma"]).shape == (1, 2)
+    params = jaxglue.load(wd / "best")
+    assert params.config == MODEL
+    assert not [p for p in wd.iterdir() if p.name.startswith(".")]  # no temporary leftovers
+
+
+def test_resume_continues_exactly_and_runs_are_deterministic(tmp_path, cache):
+    run(tmp_path, cache, "straight", 6)
+    run(tmp_path, cache, "split", 3)
+    run(tmp_path, cache, "split", 6, resume=True)
+    for a, b in zip(weights(tmp_path / "straight" / "latest"), weights(tmp_path / "split" / "latest")):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    run(tmp_path, cache, "again", 6)
+    for a, b in zip(weights(tmp_path / "straight" / "latest"), weights(tmp_path / "again" / "latest")):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_bad_input(tmp_path, cache):
+    with pytest.raises(TrainingError, match="unknown dataset 'imagenet'"):
+        train(MODEL, DataConfig(dataset="imagenet"), TrainConfig(), tmp_path / "x", progress=False)
+    with pytest.raises(TrainingError, match="--data-root: give one folder per non-synthetic dataset"):
+        train(MODEL, DataConfig(dataset="eth3d"), TrainConfig(), tmp_path / "x", progress=False)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(TrainingError, match="no sequence folders found"):
+        train(MODEL, DataConfig(dataset="eth3d", data_root=str(tmp_path / "empty")), TrainConfig(),
+              tmp_path / "x", progress=False, log=lambda *_: None)
+    run(tmp_path, cache, "exists", 1)
+    with pytest.raises(TrainingError, match="already holds a run; pass --resume"):
+        run(tmp_path, cache, "exists", 1)
+    with pytest.raises(TrainingError, match=r"trained with other train settings \(lr\)"):
+        run(tmp_path, cache, "exists", 2, resume=True, lr=1e-3)
+    with pytest.raises(TrainingError, match="holds no run"):
+        run(tmp_path, cache, "nothing", 1, resume=True)
+
+
+def test_nan_loss_stops_naming_the_step(tmp_path, cache):
+    with pytest.raises(TrainingError, match=r"loss is (nan|inf) at step \d+ \(epoch 0, batch \d+\)"):
+        run(tmp_path, cache, "nan", 20, lr=1e30)
+    assert not (tmp_path / "nan" / "state").exists()  # nothing written from a bad state
+
+
+TWO_DEVICES = textwrap.dedent("""
+    import os, sys, json
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax, numpy as np
+    sys.path.insert(0, {tests!r})
+    from jaxglue.model import MatcherConfig, init_variables
+    from jaxglue.training import TrainConfig, TrainState, make_optimizer, make_train_step, device_mesh, shard
+    from jaxglue.training import build_splits, DataConfig
+    from jaxglue.data.pairs import iterate_batches
+    assert jax.device_count() == 2, jax.devices()
+    mcfg = MatcherConfig(descriptor_dim=128, model_dim=32, layers=1, sinkhorn_iterations=10)
+    tcfg = TrainConfig(batch_size=4)
+    splits = build_splits(DataConfig(cache_dir={cache!r}, keypoints=64, synthetic_sequences=3,
+                                     synthetic_duration_s=1.0, max_pairs=12), log=lambda *_: None)
+    batch = next(iterate_batches(splits["train"].example, len(splits["train"]), 4, 64, shuffle=False))
+    tx = make_optimizer(tcfg)
+    out = []
+    for devices in (jax.devices()[:1], jax.devices()):
+        mesh = device_mesh(devices)
+        v = init_variables(mcfg, jax.random.PRNGKey(0))
+        state = shard(TrainState(v, tx.init(v), np.zeros((), np.int32)), mesh, False)
+        step = make_train_step(mcfg, tcfg, tx)
+        b = shard(batch, mesh, True)
+        assert len(b.pairs.kpts0.sharding.device_set) == len(devices)
+        state, loss = step(state, b)
+        out.append((float(loss), [np.asarray(x) for x in jax.tree.leaves(state.variables)]))
+    (l1, w1), (l2, w2) = out
+    assert abs(l1 - l2) < 1e-5, (l1, l2)
+    err = max(float(np.abs(a - b).max()) for a, b in zip(w1, w2))
+    assert err < 1e-6, err
+    from jaxglue.training import TrainingError, train
+    try:
+        train(mcfg, DataConfig(cache_dir={cache!r}), TrainConfig(batch_size=3), {wd!r}, progress=False)
+        raise SystemExit("batch size 3 on 2 devices was accepted")
+    except TrainingError as e:
+        assert "must be a multiple of the 2 devices" in str(e), e
+    print("OK", l1, l2, err)
+""")
+
+
+def test_two_device_step_equals_one_device_step(cache, tmp_path):
+    script = TWO_DEVICES.format(tests=str(REPO / "tests"), cache=str(cache), wd=str(tmp_path / "bs"))
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert r.returncode == 0 and "OK" in r.stdout, r.stdout + r.stderr[-3000:]
+
+
+def test_ctrl_c_saves_and_exits_cleanly(tmp_path, cache):
+    wd = tmp_path / "interrupted"
+    cmd = [sys.executable, str(REPO / "train.py"), "--cache-dir", str(cache), "--keypoints", "64",
+           "--synthetic-sequences", "3", "--synthetic-duration", "1.0", "--max-pairs", "12", "--model-dim", "32",
+           "--layers", "1", "--sinkhorn-iterations", "10", "--batch-size", "2", "--epochs", "100000",
+           "--val-pairs", "4", "--workdir", str(wd), "--no-progress"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
+    deadline = time.time() + 300
+    while time.time() < deadline and not (wd / "log.jsonl").is_file():  # wait for a first epoch
+        time.sleep(0.5)
+    assert (wd / "log.jsonl").is_file(), "training did not start"
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 0, out
+    assert "interrupt: saving" in out and "done (interrupt)" in out
+    meta = json.loads((wd / "state" / "meta.json").read_text())
+    assert meta["epoch"] >= 1
+    jaxglue.load(wd / "latest")
+
+
+def test_cli_reports_bad_dataset():
+    r = subprocess.run([sys.executable, str(REPO / "train.py"), "--dataset", "imagenet"], capture_output=True,
+                       text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 2 and "unknown dataset 'imagenet'" in r.stderr
