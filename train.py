@@ -2,7 +2,7 @@
 
 With no options it trains the paper's model (2 layers, probabilistic prior, projection loss)
 on jaxglue's embedded synthetic RGB-D + IMU world, generated on first use into --cache-dir,
-within a 12-minute training budget so that the whole run fits ~20 minutes on a 2-core CPU.
+within a 10-minute training budget so that the whole run fits 20 minutes on a 2-core CPU.
 """
 
 from __future__ import annotations
@@ -33,7 +33,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     m.add_argument("--model-dim", type=int, default=256)
     m.add_argument("--keypoint-encoder", action=argparse.BooleanOptionalAction, default=True)
     m.add_argument("--sinkhorn-iterations", type=int, default=100)
-    m.add_argument("--sigma-init", type=float, default=0.1)
+    m.add_argument("--sigma-init", type=float, default=1e-3,
+                   help="initial prior width sigma (normalised units; 10 px in 640 px is d2 = 2.4e-4)")
     t = ap.add_argument_group("training")
     t.add_argument("--loss", choices=("projection", "matching"), default="projection")
     t.add_argument("--batch-size", type=int, default=8)
@@ -41,9 +42,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--epochs", type=int, default=300)
     t.add_argument("--patience", type=int, default=20, help="early stop after this many epochs without val improvement")
     t.add_argument("--max-minutes", type=float, default=None,
-                   help="training-loop budget (default: 12 for --dataset synthetic, unlimited otherwise)")
+                   help="training-loop budget (default: 10 for --dataset synthetic, unlimited otherwise)")
     t.add_argument("--max-steps", type=int, default=None)
     t.add_argument("--val-pairs", type=int, default=200, help="validation pairs evaluated per epoch")
+    t.add_argument("--sigma-lr-multiplier", type=float, default=100.0,
+                   help="learning-rate factor for the prior widths log(sigma)")
     t.add_argument("--seed", type=int, default=0)
     r = ap.add_argument_group("run")
     r.add_argument("--workdir", default=None, help="run folder (default: runs/<dataset>-<time>)")
@@ -71,10 +74,10 @@ def main(argv=None) -> int:
                           keypoints=args.keypoints, extractor=args.extractor, max_pairs=args.max_pairs,
                           synthetic_sequences=args.synthetic_sequences, synthetic_duration_s=args.synthetic_duration,
                           seed=args.seed)
-        budget = args.max_minutes if args.max_minutes is not None else (12.0 if args.dataset == "synthetic" else None)
+        budget = args.max_minutes if args.max_minutes is not None else (10.0 if args.dataset == "synthetic" else None)
         tcfg = TrainConfig(loss=args.loss, lr=args.lr, batch_size=args.batch_size, epochs=args.epochs,
                            patience=args.patience, max_minutes=budget, max_steps=args.max_steps,
-                           val_pairs=args.val_pairs, seed=args.seed)
+                           val_pairs=args.val_pairs, seed=args.seed, sigma_lr_multiplier=args.sigma_lr_multiplier)
         workdir = Path(args.workdir or f"runs/{args.dataset.replace(',', '+')}-{datetime.now():%Y%m%d-%H%M%S}")
         train(mcfg, dcfg, tcfg, workdir, resume=args.resume, init_from=args.init, progress=not args.no_progress)
     except (TrainingError, ValueError) as e:

@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--heads", type=int, default=4)
     ap.add_argument("--prior", choices=("none", "direct", "probabilistic"), default="none",
                     help="switch the imported model to a prior mode (for fine-tuning)")
-    ap.add_argument("--sigma-init", type=float, default=0.1)
+    ap.add_argument("--sigma-init", type=float, default=1e-3)
     args = ap.parse_args(argv)
     try:
         params = from_superglue(read_state_dict(args.weights), heads=args.heads)

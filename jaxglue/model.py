@@ -50,7 +50,9 @@ class MatcherConfig:
     sinkhorn_iterations: int = 100
     sinkhorn_mode: str = "scaling"     # "scaling" (fast, matrix-vector) | "log" (reference)
     match_threshold: float = 0.2       # on exp(log P) of mutual best matches
-    sigma_init: float = 0.1            # probabilistic: initial sigma of every layer and step
+    # probabilistic: initial sigma of every layer and step, in normalised units (d2 of 10 px
+    # in a 640-px image is 2.4e-4: sigma = 0.1 would make the prior negligible at pixel scale)
+    sigma_init: float = 1e-3
     direct_sigma: float = 0.1          # direct: fixed sigma (paper)
     bin_score_init: float = 1.0
 

@@ -73,6 +73,7 @@ class TrainConfig:
     seed: int = 0
     projection_th: float = 3.0
     projection_margin: float = 10.0
+    sigma_lr_multiplier: float = 100.0
 
 
 class TrainState(NamedTuple):
@@ -88,7 +89,18 @@ class TrainingError(RuntimeError):
 # ----------------------------------------------------------------------------- step
 
 def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    return optax.adam(cfg.lr)
+    """Adam; the prior widths (log sigma) get `sigma_lr_multiplier` x the learning rate, since
+    Adam moves a log-parameter by ~lr per step and sigma would otherwise barely change."""
+    if cfg.sigma_lr_multiplier == 1.0:
+        return optax.adam(cfg.lr)
+
+    def labels(variables):
+        return jax.tree_util.tree_map_with_path(
+            lambda path, _: "sigma" if any(getattr(k, "key", None) == "log_sigma" for k in path) else "rest",
+            variables)
+
+    return optax.multi_transform({"rest": optax.adam(cfg.lr), "sigma": optax.adam(cfg.lr * cfg.sigma_lr_multiplier)},
+                                 labels)
 
 
 def loss_fn(variables, model_cfg: MatcherConfig, tcfg: TrainConfig, batch: TrainingBatch) -> jax.Array:
@@ -356,10 +368,33 @@ def mutual_nn_split(ds, n: int) -> dict:
     return {"precision": counts.precision, "recall": counts.recall, "f1": counts.f1, "pairs": len(ds)}
 
 
+def _initial_params(path: str, requested: MatcherConfig, log) -> tuple[MatcherParams, MatcherConfig]:
+    """Weights to start from (--init). The checkpoint's architecture wins over the model flags;
+    a no-prior model (e.g. imported SuperGlue) is switched to the requested prior mode."""
+    from jaxglue.convert import with_prior
+
+    try:
+        params = checkpoint.load(path)
+    except ValueError as e:
+        raise TrainingError(f"--init: {e}") from e
+    if not params.config.uses_prior and requested.uses_prior:
+        params = with_prior(params, requested.attention, requested.sigma_init)
+        log(f"--init: {path} has no prior; switched to attention={requested.attention!r} for fine-tuning")
+    if params.config.descriptor_dim != requested.descriptor_dim:
+        raise TrainingError(f"--init: {path} expects {params.config.descriptor_dim}-dim descriptors, the "
+                            f"extractor gives {requested.descriptor_dim}")
+    if params.config != requested:
+        log(f"--init: using the architecture of {path}: {params.config}")
+    return params, params.config
+
+
 def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Path, resume: bool = False,
           init_from: str | None = None, progress: bool = True, log=print) -> dict:
     """Train; returns a summary (best validation loss, steps, times). Raises TrainingError."""
     workdir = Path(workdir)
+    init_params = None
+    if init_from:
+        init_params, mcfg = _initial_params(init_from, mcfg, log)
     cfgs = _configs_json(mcfg, dcfg, tcfg)
     _check_workdir(workdir, cfgs, resume)
     if mcfg.descriptor_dim != {"sift": 128, "orb": 256}[dcfg.extractor]:
@@ -375,12 +410,8 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
         f"{len(splits['test'])} test; {mesh.size} device(s)")
 
     tx = make_optimizer(tcfg)
-    if init_from:
-        params = checkpoint.load(init_from)
-        if params.config != mcfg:
-            raise TrainingError(f"--init: {init_from} has another model config than requested "
-                                f"(its config: {params.config})")
-        variables = params.variables
+    if init_params is not None:
+        variables = init_params.variables
     else:
         variables = init_variables(mcfg, jax.random.PRNGKey(tcfg.seed))
     state = TrainState(variables, tx.init(variables), jnp.zeros((), jnp.int32))
@@ -464,7 +495,7 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
                 f.write(json.dumps(row) + "\n")
             log(f"epoch {epoch}: train {row['train_loss'] if row['train_loss'] is None else round(row['train_loss'], 4)} "
                 f"val {v['loss']:.4f} P {v['precision']:.3f} R {v['recall']:.3f} F1 {v['f1']:.3f}"
-                + ("" if sig is None else f" sigma {np.asarray(sig).round(4).tolist()}"))
+                + ("" if sig is None else " sigma " + str([[float(f"{x:.3g}") for x in r] for r in np.asarray(sig)])))
             if reason != "epochs":
                 break
             if meta["bad_epochs"] >= tcfg.patience:

@@ -87,16 +87,17 @@ def test_swapping_images_swaps_outputs(params, rng):
     kA, kB, dA, dB, pr = make_pair(rng)
     r = jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE)
     rs = jaxglue.match(params, (kB, kA), (dB, dA), swap_prior(pr), image_size=SIZE)
-    np.testing.assert_array_equal(rs.matches0, r.matches1)
-    np.testing.assert_array_equal(rs.matches1, r.matches0)
-    # Sinkhorn updates rows before columns, so the probabilities swap exactly only at
-    # convergence (measured on this pair: max |diff| 0.13 at 50 iterations, 3.6e-4 at 1000)
+    # Sinkhorn updates rows before columns, so the outputs swap exactly only at convergence
+    # (on this pair: max |diff| of the scores 0.13 at 50 iterations, 3.6e-4 at 1000); before
+    # it, a few borderline matches may differ.
+    assert np.mean(rs.matches0 == r.matches1) > 0.9 and np.mean(rs.matches1 == r.matches0) > 0.9
     p = jaxglue.init(dataclasses.replace(SMALL, sinkhorn_iterations=1000), 0)
     r = jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
     rs = jaxglue.match(p, (kB, kA), (dB, dA), swap_prior(pr), image_size=SIZE, return_log_assignment=True)
     np.testing.assert_array_equal(rs.matches0, r.matches1)
+    np.testing.assert_array_equal(rs.matches1, r.matches0)
     np.testing.assert_allclose(rs.matching_scores0, r.matching_scores1, atol=2e-3)
-    np.testing.assert_allclose(np.exp(rs.log_assignment), np.exp(r.log_assignment.T), atol=2e-3)
+    np.testing.assert_allclose(np.exp(rs.log_assignment), np.exp(r.log_assignment.T), atol=2e-3, rtol=1e-4)
 
 
 def test_result_independent_of_padding(params, rng):
@@ -232,7 +233,7 @@ def test_gradients_finite_and_sigma_trains(mode, heads, rng):
     if mode == "probabilistic":
         assert np.abs(np.asarray(g["params"]["log_sigma"])).max() > 0
         assert model.sigmas(p).shape == (1, 2)
-        np.testing.assert_allclose(model.sigmas(p), 0.1, rtol=1e-6)
+        np.testing.assert_allclose(model.sigmas(p), cfg.sigma_init, rtol=1e-6)
 
 
 def test_capture_attention(params, rng):

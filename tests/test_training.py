@@ -106,7 +106,8 @@ TWO_DEVICES = textwrap.dedent("""
     splits = build_splits(DataConfig(cache_dir={cache!r}, keypoints=64, synthetic_sequences=3,
                                      synthetic_duration_s=1.0, max_pairs=12), log=lambda *_: None)
     batch = next(iterate_batches(splits["train"].example, len(splits["train"]), 4, 64, shuffle=False))
-    tx = make_optimizer(tcfg)
+    import optax
+    tx = optax.sgd(1e-3)  # plain SGD: Adam's first step (~lr * sign(g)) would amplify rounding
     out = []
     for devices in (jax.devices()[:1], jax.devices()):
         mesh = device_mesh(devices)
@@ -120,7 +121,7 @@ TWO_DEVICES = textwrap.dedent("""
     (l1, w1), (l2, w2) = out
     assert abs(l1 - l2) < 1e-5, (l1, l2)
     err = max(float(np.abs(a - b).max()) for a, b in zip(w1, w2))
-    assert err < 1e-6, err
+    assert err < 1e-7, err
     from jaxglue.training import TrainingError, train
     try:
         train(mcfg, DataConfig(cache_dir={cache!r}), TrainConfig(batch_size=3), {wd!r}, progress=False)
@@ -162,3 +163,15 @@ def test_cli_reports_bad_dataset():
     r = subprocess.run([sys.executable, str(REPO / "train.py"), "--dataset", "imagenet"], capture_output=True,
                        text=True, timeout=120, cwd=REPO)
     assert r.returncode == 2 and "unknown dataset 'imagenet'" in r.stderr
+
+
+def test_init_from_checkpoint_switches_on_the_prior(tmp_path, cache):
+    plain = MatcherConfig(descriptor_dim=128, model_dim=32, layers=1, heads=4, attention="none",
+                          sinkhorn_iterations=10)
+    src = jaxglue.save(jaxglue.init(plain, 3), tmp_path / "plain")
+    tcfg = TrainConfig(batch_size=2, max_steps=2, val_pairs=4)
+    train(MODEL, data_cfg(cache), tcfg, tmp_path / "tuned", init_from=str(src), progress=False, log=lambda *_: None)
+    tuned = jaxglue.load(tmp_path / "tuned" / "latest")
+    assert tuned.config.attention == "probabilistic" and tuned.config.heads == 4
+    with pytest.raises(TrainingError, match="--init: path: no checkpoint folder"):
+        train(MODEL, data_cfg(cache), tcfg, tmp_path / "bad", init_from=str(tmp_path / "nope"), progress=False)
