@@ -11,7 +11,6 @@ from functools import partial
 from typing import NamedTuple, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxglue import checks

@@ -30,6 +30,19 @@ FORMAT = 1
 META = "jaxglue.json"
 
 
+def atomic_replace(tmp: Path, final: Path) -> None:
+    """Move the complete folder `tmp` to `final`, replacing an existing one by renames only
+    (at every moment either the old or the new folder is complete under `final`'s name, up to
+    the instant between the two renames, when the old one sits under a hidden name)."""
+    if final.exists():
+        old = final.with_name(f".{final.name}.old-{os.getpid()}")
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+
+
 def save(params: MatcherParams, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> Path:
     """Write `params` (weights + config, plus JSON-able `extra` metadata) to the folder `path`."""
     from jaxglue import __version__
@@ -48,13 +61,7 @@ def save(params: MatcherParams, path: str | os.PathLike, extra: dict[str, Any] |
         meta = {"format": FORMAT, "jaxglue_version": __version__,
                 "model": json.loads(params.config.to_json()), "extra": extra or {}}
         (tmp / META).write_text(json.dumps(meta, indent=2, sort_keys=True))
-        if path.exists():
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        atomic_replace(tmp, path)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -256,7 +256,7 @@ def extract_matches(log_P: Array, mask0: Array, mask1: Array, threshold: float):
     """
     P = log_P[:, :-1, :-1]
     max0, idx0 = jnp.max(P, 2), jnp.argmax(P, 2)
-    max1, idx1 = jnp.max(P, 1), jnp.argmax(P, 1)
+    idx1 = jnp.argmax(P, 1)
     N, M = P.shape[1], P.shape[2]
     mutual0 = jnp.take_along_axis(idx1, idx0, 1) == jnp.arange(N)[None]
     mutual1 = jnp.take_along_axis(idx0, idx1, 1) == jnp.arange(M)[None]

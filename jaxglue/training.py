@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import shutil
 import signal
 import tempfile
@@ -265,16 +264,6 @@ def build_splits(dcfg: DataConfig, log=print) -> dict[str, ConcatDataset]:
 
 # ----------------------------------------------------------------------------- checkpoints
 
-def _atomic_replace(tmp: Path, final: Path) -> None:
-    if final.exists():
-        old = final.with_name(f".{final.name}.old-{os.getpid()}")
-        os.replace(final, old)
-        os.replace(tmp, final)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, final)
-
-
 def save_state(workdir: Path, state: TrainState, meta: dict) -> None:
     """Full training state for --resume, written atomically to workdir/state."""
     tmp = Path(tempfile.mkdtemp(prefix=".state.tmp-", dir=workdir))
@@ -285,7 +274,7 @@ def save_state(workdir: Path, state: TrainState, meta: dict) -> None:
         ck.wait_until_finished()
         ck.close()
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
-        _atomic_replace(tmp, workdir / "state")
+        checkpoint.atomic_replace(tmp, workdir / "state")
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -47,7 +47,7 @@ def write_tum_like(root: Path, n=5, eth3d=True, with_assoc=True, gt=True, t0=118
 
 
 def test_eth3d_reader(tmp_path):
-    root = write_tum_like(tmp_path / "seq_a")
+    write_tum_like(tmp_path / "seq_a")
     seqs = read_eth3d(tmp_path)
     assert [s.name for s in seqs] == ["seq_a"]
     s = seqs[0]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import cv2
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
