@@ -151,6 +151,11 @@ def test_real_tum_sample(shared_data):
     # consecutive frames: mean ~3 deg / 0.4 cm per frame (SOURCE.md)
     e = [float(g.pose_error(s.frames[k].pose, s.frames[k + 1].pose)[0]) for k in range(0, 80, 10)]
     assert 0.5 < np.median(e) < 8
+    from jaxglue.data.tum_format import read_tum_accelerometer
+
+    acc = read_tum_accelerometer(root)
+    assert acc.shape == (2704, 4)  # SOURCE.md: 2704 rows, |a| = 9.86 +- 0.67 m/s^2
+    assert 9.5 < np.median(np.linalg.norm(acc[:, 1:], axis=1)) < 10.2
 
 
 def test_real_euroc_sample(shared_data):

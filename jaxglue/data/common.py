@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -322,5 +322,3 @@ def require_dir(path: Path, what: str) -> Path:
         raise DataError(f"{path}: {what} folder not found")
     return path
 
-
-Reader = Callable[[Path], list[Sequence]]
