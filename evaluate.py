@@ -1,27 +1,79 @@
 """Evaluate jaxglue checkpoints against baselines: ``python evaluate.py --ckpt RUN_DIR``.
 
-Evaluation needs trained checkpoints, which this release cannot produce yet; this entry point
-says so instead of printing made-up numbers.
+Every checkpoint and the baselines (mutual NN, FLANN + ratio test, guided matching around the
+prior's prediction) run on the same pairs and keypoints of the dataset's test split. Printed:
+one markdown table (P/R/F1 at the confidence threshold, pose AUC from RANSAC essential
+matrices, rotation-only AUC, homography corner error / accuracy, ms per pair), the F1 by prior
+quality, and the results per frame gap with a ground-truth error proxy. Written to --out:
+results.json, pairs.jsonl (per pair), results.md, f1_threshold.png, prior_noise.png,
+per_gap.png and, with --viz K, match and attention pictures in viz/.
+
+Without --dataset the checkpoint's training data is used (same synthetic world and cache).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-
-NOT_YET = ("jaxglue: evaluation is not available yet in version {v}.\n"
-           "It needs the matcher and trained checkpoints, which land after the functional "
-           "core (see README.md, 'Status').")
+from datetime import datetime
+from pathlib import Path
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--ckpt", action="append", help="run directory of a checkpoint")
-    parser.parse_known_args(argv)
-    import jaxglue
+def parse_args(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description="Evaluate jaxglue checkpoints against matching baselines.",
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--ckpt", action="append", default=[],
+                    help="training run folder (its best/ model) or model folder; repeat to compare several")
+    d = ap.add_argument_group("data (default: the first checkpoint's training data)")
+    d.add_argument("--dataset", default=None,
+                   help="synthetic | eth3d | tum | interiornet | hpatches | homography, or several joined by commas")
+    d.add_argument("--data-root", default=None, help="dataset folder(s), comma-separated")
+    d.add_argument("--cache-dir", default=None, help="features and pair lists (default: the checkpoint's, else cache)")
+    d.add_argument("--split", choices=("test", "val", "train", "all"), default="test",
+                   help="split by sequence as in training; datasets with < 3 sequences need 'all'")
+    d.add_argument("--keypoints", type=int, default=None, help="keypoints per image (default: the checkpoint's)")
+    d.add_argument("--max-pairs-per-sequence", type=int, default=None,
+                   help="pairs mined per sequence (default: the paper's per dataset)")
+    d.add_argument("--limit", type=int, default=None, help="evaluate at most this many pairs (evenly spaced)")
+    m = ap.add_argument_group("metrics")
+    m.add_argument("--threshold", type=float, default=0.2, help="model match confidence for P/R/F1 and geometry")
+    m.add_argument("--guided-radius", type=float, nargs="+", default=[7.0, 15.0],
+                   help="search radii (px) of the guided-matching baseline")
+    m.add_argument("--prior-noise", default="dataset,0.5/1,1/2,2/4",
+                   help="prior qualities: 'dataset' (the pair's own IMU / perturbed-GT / noisy-H prior) and "
+                        "ROT_DEG/TRANS_CM errors added to the GT pose; the first one is the main table's")
+    m.add_argument("--gt-support-px", type=float, default=1.5,
+                   help="a frame gap's GT counts as supported when its error proxy is at most this")
+    o = ap.add_argument_group("output")
+    o.add_argument("--out", default=None, help="output folder (default: runs/eval-<time>)")
+    o.add_argument("--viz", type=int, default=0, help="pictures per method (match pictures; attention for prior models)")
+    o.add_argument("--seed", type=int, default=0, help="RANSAC / FLANN / prior-noise seed")
+    o.add_argument("--no-progress", action="store_true")
+    return ap.parse_args(argv)
 
-    print(NOT_YET.format(v=jaxglue.__version__), file=sys.stderr)
-    return 2
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from jaxglue.evaluation import EvalConfig, EvaluationError, evaluate_checkpoints, markdown_table, parse_noise_levels
+
+    if not args.ckpt and not args.dataset:
+        print("error: --ckpt: give at least one checkpoint (or --dataset for the baselines alone)", file=sys.stderr)
+        return 2
+    try:
+        cfg = EvalConfig(threshold=args.threshold, guided_radii=tuple(args.guided_radius),
+                         prior_noise=tuple(parse_noise_levels(args.prior_noise)), gt_support_px=args.gt_support_px,
+                         viz=args.viz, seed=args.seed)
+        out = Path(args.out or f"runs/eval-{datetime.now():%Y%m%d-%H%M%S}")
+        overrides = {"dataset": args.dataset, "data_root": args.data_root, "cache_dir": args.cache_dir,
+                     "keypoints": args.keypoints, "max_pairs": args.max_pairs_per_sequence}
+        res, paths = evaluate_checkpoints(args.ckpt, overrides, args.split, args.limit, cfg, out,
+                                          progress=not args.no_progress)
+    except (EvaluationError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(markdown_table(res, cfg))
+    print("written: " + ", ".join(str(p) for p in paths.values()))
+    return 0
 
 
 if __name__ == "__main__":

@@ -172,6 +172,31 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
       ValueError naming the argument for mismatched counts, a wrong descriptor size, NaN/inf,
       keypoints far outside the image, or a prior of the wrong shape.
     """
+    batch, (nA, nB) = pad_pair(params, kpts, desc, prior, image_size=image_size, scores=scores)
+    if batch is None:
+        log_P = None
+        if return_log_assignment:  # everything in the dustbins
+            log_P = np.full((nA + 1, nB + 1), -np.inf, np.float32)
+            log_P[:nA, nB] = 0.0
+            log_P[nA, :nB] = 0.0
+        return MatchResult(np.full(nA, -1, np.int32), np.full(nB, -1, np.int32),
+                           np.zeros(nA, np.float32), np.zeros(nB, np.float32), log_P)
+    m0, m1, s0, s1, log_P = _match_padded(params, batch, return_log_assignment)
+    m0, m1, s0, s1 = (np.asarray(x)[0] for x in (m0, m1, s0, s1))
+    if log_P is not None:
+        lp = np.asarray(log_P)[0]
+        log_P = np.concatenate([np.concatenate([lp[:nA, :nB], lp[:nA, -1:]], 1),
+                                np.concatenate([lp[-1:, :nB], lp[-1:, -1:]], 1)], 0)
+    return MatchResult(m0[:nA], m1[:nB], s0[:nA], s1[:nB], log_P)
+
+
+def pad_pair(params: MatcherParams, kpts, desc, prior: Prior | None = None, *, image_size=None,
+             scores=None) -> tuple[PairBatch | None, tuple[int, int]]:
+    """Check one pair's inputs (as :func:`match`) and pad them to their buckets.
+
+    Returns (a [1, ...] :class:`PairBatch`, (N_A, N_B)); the batch is None when either image
+    has no keypoints. ``match`` is ``_match_padded`` on this batch, cropped to (N_A, N_B).
+    """
     _check_params(params)
     cfg = params.config
     kA, kB = (np.asarray(k, np.float32) if np.asarray(k).dtype.kind in "fiu" else np.asarray(k)
@@ -208,14 +233,7 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
 
     nA, nB = len(kA), len(kB)
     if nA == 0 or nB == 0:
-        log_P = None
-        if return_log_assignment:  # everything in the dustbins
-            log_P = np.full((nA + 1, nB + 1), -np.inf, np.float32)
-            log_P[:nA, nB] = 0.0
-            log_P[nA, :nB] = 0.0
-        return MatchResult(np.full(nA, -1, np.int32), np.full(nB, -1, np.int32),
-                           np.zeros(nA, np.float32), np.zeros(nB, np.float32), log_P)
-
+        return None, (nA, nB)
     NA, NB = bucket_size(nA), bucket_size(nB)
     pr = None
     if prior is not None:
@@ -232,13 +250,7 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
         _pad(sA, NA)[None], _pad(sB, NB)[None],
         (np.arange(NA) < nA)[None], (np.arange(NB) < nB)[None],
         np.array([size_A], np.float32), np.array([size_B], np.float32), pr)
-    m0, m1, s0, s1, log_P = _match_padded(params, batch, return_log_assignment)
-    m0, m1, s0, s1 = (np.asarray(x)[0] for x in (m0, m1, s0, s1))
-    if log_P is not None:
-        lp = np.asarray(log_P)[0]
-        log_P = np.concatenate([np.concatenate([lp[:nA, :nB], lp[:nA, -1:]], 1),
-                                np.concatenate([lp[-1:, :nB], lp[-1:, -1:]], 1)], 0)
-    return MatchResult(m0[:nA], m1[:nB], s0[:nA], s1[:nB], log_P)
+    return batch, (nA, nB)
 
 
 def _no_motion_prior(kA, kB, size_A, size_B, NA: int, NB: int) -> Prior:

@@ -166,15 +166,25 @@ class ConcatDataset:
     """Several datasets behind one example(k, n) index."""
 
     def __init__(self, parts: list):
+        # frames that could not be read while selecting pairs: (name, reason)
+        self.failures = [f for p in parts for f in getattr(p, "failures", [])]
         self.parts = [p for p in parts if len(p)]
         self.offsets = np.cumsum([0] + [len(p) for p in self.parts])
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
 
-    def example(self, k: int, n: int):
+    def _locate(self, k: int):
         i = int(np.searchsorted(self.offsets, k, side="right") - 1)
-        return self.parts[i].example(k - int(self.offsets[i]), n)
+        return self.parts[i], k - int(self.offsets[i])
+
+    def example(self, k: int, n: int):
+        part, kk = self._locate(k)
+        return part.example(kk, n)
+
+    def eval_pair(self, k: int):
+        part, kk = self._locate(k)
+        return part.eval_pair(kk)
 
     def subset(self, count: int, seed: int = 0) -> "Subset":
         idx = np.random.default_rng(seed).permutation(len(self))[:count]
@@ -191,9 +201,17 @@ class Subset:
     def example(self, k: int, n: int):
         return self.base.example(int(self.idx[k]), n)
 
+    def eval_pair(self, k: int):
+        return self.base.eval_pair(int(self.idx[k]))
 
-def build_splits(dcfg: DataConfig, log=print) -> dict[str, ConcatDataset]:
-    """train / val / test datasets (split by sequence) for the names in ``dcfg.dataset``."""
+
+def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train", "val", "test"),
+                 require_train: bool = True) -> dict[str, ConcatDataset]:
+    """train / val / test datasets (split by sequence) for the names in ``dcfg.dataset``.
+
+    Only the splits in `which` are mined (the others come back empty); an empty training
+    split is a TrainingError when `require_train`.
+    """
     from jaxglue.data import (HomographyDataset, estimate_gravity, random_pairs_from_folder, read_eth3d,
                               read_hpatches, read_interiornet, read_tum)
     from jaxglue.data import synthetic as syn
@@ -221,7 +239,7 @@ def build_splits(dcfg: DataConfig, log=print) -> dict[str, ConcatDataset]:
             sp = split_sequences(seq_names)
             for split, members in sp.items():
                 sel = [p for p in pairs if p.name.split("/")[0] in members]
-                if sel:
+                if sel and split in which:
                     splits[split].append(HomographyDataset(sel, name, feat, cache, dcfg.homography_noise_px, dcfg.seed))
             continue
         if name == "synthetic":
@@ -246,7 +264,7 @@ def build_splits(dcfg: DataConfig, log=print) -> dict[str, ConcatDataset]:
         sp = split_sequences([s.name for s in seqs])
         for split, members in sp.items():
             for s in seqs:
-                if s.name in members:
+                if s.name in members and split in which:
                     kw = _default_pairs(name, s)
                     if dcfg.max_pairs is not None:
                         kw["max_pairs"] = dcfg.max_pairs
@@ -256,7 +274,7 @@ def build_splits(dcfg: DataConfig, log=print) -> dict[str, ConcatDataset]:
                         log(f"{name}/{s.name}: {len(ds)} {split} pairs ({time.perf_counter() - t0:.0f} s)")
                     splits[split].append(ds)
     out = {k: ConcatDataset(v) for k, v in splits.items()}
-    if len(out["train"]) == 0:
+    if require_train and len(out["train"]) == 0:
         raise TrainingError(f"no training pairs passed the filters for {dcfg.dataset} "
                             f"(overlap >= 0.3, >= 50 GT matches, initial pose within 0.1 m / 8 deg)")
     return out

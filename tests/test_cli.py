@@ -1,4 +1,4 @@
-"""The command-line entry points exist, parse their arguments and say what they can do."""
+"""The command-line entry points exist and parse their arguments."""
 
 from __future__ import annotations
 
@@ -15,10 +15,9 @@ def run(script: str, *args: str) -> subprocess.CompletedProcess:
                           text=True, timeout=120, cwd=REPO)
 
 
-def test_evaluate_reports_not_yet_available():
-    r = run("evaluate.py", "--ckpt", "runs/x")
-    assert r.returncode == 2
-    assert "evaluation is not available yet" in r.stderr
+def test_evaluate_needs_a_checkpoint_or_dataset():
+    r = run("evaluate.py")
+    assert r.returncode == 2 and "--ckpt" in r.stderr
 
 
 def test_help_works():

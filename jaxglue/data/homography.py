@@ -189,6 +189,23 @@ class HomographyDataset:
         gt = gt_from_homography(f0.kpts, f1.kpts, H, s0, s1)
         return pad_example(f0, f1, pr, compact_gt(gt), s0, s1, n)
 
+    def eval_pair(self, k: int):
+        """Pair k unpadded, for evaluation (DataError if an image cannot be read)."""
+        from jaxglue.data.pairs import EvalPair
+        from jaxglue.groundtruth import gt_from_homography
+
+        f0, f1, s0, s1 = self.features(k)
+        p = self.pairs[k]
+        gt = gt_from_homography(f0.kpts, f1.kpts, p.H, s0, s1)
+
+        def images():
+            a, b = self.images(k)
+            return cv2.cvtColor(a, cv2.COLOR_GRAY2BGR), cv2.cvtColor(b, cv2.COLOR_GRAY2BGR)
+
+        return EvalPair(p.name, "homography", f0, f1, tuple(int(x) for x in s0), tuple(int(x) for x in s1),
+                        np.asarray(gt.matches0), f"H with {self.corner_noise_px:g} px corner noise", images,
+                        H_gt=np.asarray(p.H, np.float64), H_prior=self.noisy_H(k, s0))
+
     def batches(self, batch_size: int, n: int, shuffle: bool = True, seed: int = 0,
                 drop_last: bool = True, prefetch: int = 2):
         from jaxglue.data.pairs import iterate_batches

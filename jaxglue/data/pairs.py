@@ -23,7 +23,7 @@ import os
 import queue
 import threading
 from pathlib import Path
-from typing import Iterator, NamedTuple
+from typing import Callable, Iterator, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -68,6 +68,35 @@ class PairRecord(NamedTuple):
     num_matches: int
     err_deg: float
     err_m: float
+
+
+class EvalPair(NamedTuple):
+    """One evaluation pair, unpadded, with everything the metrics and baselines need.
+
+    kind "pose" (RGB-D pairs: K0, K1 [3, 3], T_gt / T_prior [4, 4] camera 0 into camera 1,
+    z0 [N_A], z1 [N_B] z-depth at the keypoints in metres, 0 = none, gap = j - i frames) or
+    "homography" (H_gt / H_prior [3, 3], x_1 ~ H x_0). gt_matches0 [N_A]: j, -1 (unmatched)
+    or -2 (ignored). images() loads (image0, image1) as BGR uint8 for pictures.
+    """
+
+    name: str
+    kind: str
+    feats0: Features
+    feats1: Features
+    size0: tuple[int, int]
+    size1: tuple[int, int]
+    gt_matches0: np.ndarray
+    prior_source: str
+    images: Callable[[], tuple[np.ndarray, np.ndarray]]
+    gap: int | None = None
+    K0: np.ndarray | None = None
+    K1: np.ndarray | None = None
+    T_gt: np.ndarray | None = None
+    T_prior: np.ndarray | None = None
+    z0: np.ndarray | None = None
+    z1: np.ndarray | None = None
+    H_gt: np.ndarray | None = None
+    H_prior: np.ndarray | None = None
 
 
 # ----------------------------------------------------------------------------- overlap
@@ -150,19 +179,27 @@ def _prior_pose(seq: Sequence, i: int, j: int, T_gt: np.ndarray, cfg: PairConfig
 
 
 def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig,
-               cache_dir: Path) -> list[PairRecord]:
-    """Select the pairs of one sequence (cached): see the module docstring for the rules."""
+               cache_dir: Path, failures: list | None = None) -> list[PairRecord]:
+    """Select the pairs of one sequence (cached): see the module docstring for the rules.
+
+    A candidate whose image or depth map cannot be read is not selected; it is appended to
+    `failures` as (name, reason) (and stored with the pair list) so that evaluation counts it
+    as a failed pair instead of dropping it silently.
+    """
     out_dir = _gt_path(cache_dir, dataset, feats.cfg, cfg, seq.name)
     index = out_dir / "pairs.json"
     if index.is_file():
-        rows = json.loads(index.read_text())
+        data = json.loads(index.read_text())
+        rows, failed = (data, []) if isinstance(data, list) else (data["pairs"], data.get("failures", []))
+        if failures is not None:
+            failures += [(f"{seq.name}/{f['i']:06d}_{f['j']:06d}", f["reason"]) for f in failed]
         return [PairRecord(seq.name, r["i"], r["j"], np.array(r["T_prior"]), np.array(r["T_gt"]),
                            r["overlap"], r["num_matches"], r["err_deg"], r["err_m"]) for r in rows]
     rng = np.random.default_rng([cfg.seed, int(hashlib.sha1(seq.name.encode()).hexdigest()[:8], 16)])
     cands = [(i, j) for i in range(len(seq)) for j in range(i + 1, min(len(seq), i + cfg.max_gap + 1))
              if seq.frames[i].pose is not None and seq.frames[j].pose is not None]
     order = rng.permutation(len(cands))
-    records, depth_cache = [], {}
+    records, depth_cache, failed = [], {}, []
 
     def depth(k):
         if k not in depth_cache:
@@ -183,10 +220,14 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
         e_R, e_t = (float(x) for x in geometry.pose_error(T_prior.astype(np.float32), T_gt.astype(np.float32)))
         if e_t > cfg.max_pose_error_m or e_R > cfg.max_pose_error_deg:
             continue
-        ov = overlap_score(depth(i), depth(j), seq.K, seq.K, T_gt, cfg.overlap_step, cfg.max_rel_depth_error)
-        if ov < cfg.min_overlap:
+        try:
+            ov = overlap_score(depth(i), depth(j), seq.K, seq.K, T_gt, cfg.overlap_step, cfg.max_rel_depth_error)
+            if ov < cfg.min_overlap:
+                continue
+            (fa, _), (fb, _) = feats.get(seq, i), feats.get(seq, j)
+        except DataError as e:
+            failed.append({"i": i, "j": j, "reason": str(e)})
             continue
-        (fa, _), (fb, _) = feats.get(seq, i), feats.get(seq, j)
         gt = groundtruth.gt_from_depth(fa.kpts, fb.kpts, depth(i), depth(j), seq.K, seq.K, T_gt,
                                        cfg.pos_th, cfg.neg_th, cfg.max_rel_depth_error)
         if gt.num_matches < cfg.min_matches:
@@ -196,10 +237,13 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
     records.sort(key=lambda r: (r.i, r.j))
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = index.with_name(".pairs.json.tmp")
-    tmp.write_text(json.dumps([{"i": r.i, "j": r.j, "T_prior": r.T_prior.tolist(), "T_gt": r.T_gt.tolist(),
-                                "overlap": r.overlap, "num_matches": r.num_matches, "err_deg": r.err_deg,
-                                "err_m": r.err_m} for r in records]))
+    tmp.write_text(json.dumps({"pairs": [{"i": r.i, "j": r.j, "T_prior": r.T_prior.tolist(), "T_gt": r.T_gt.tolist(),
+                                          "overlap": r.overlap, "num_matches": r.num_matches, "err_deg": r.err_deg,
+                                          "err_m": r.err_m} for r in records],
+                               "failures": failed}))
     os.replace(tmp, index)
+    if failures is not None:
+        failures += [(f"{seq.name}/{f['i']:06d}_{f['j']:06d}", f["reason"]) for f in failed]
     return records
 
 
@@ -266,8 +310,9 @@ class PairDataset:
         self.dataset, self.pair_cfg, self.cache_dir = dataset, pair_cfg, Path(cache_dir)
         self.features = FeatureCache(cache_dir, dataset, feat_cfg)
         self.records: list[PairRecord] = []
+        self.failures: list[tuple[str, str]] = []   # (pair name, reason): unreadable frames
         for s in sequences:
-            self.records += mine_pairs(s, dataset, self.features, pair_cfg, cache_dir)
+            self.records += mine_pairs(s, dataset, self.features, pair_cfg, cache_dir, self.failures)
 
     def __len__(self) -> int:
         return len(self.records)
@@ -287,6 +332,19 @@ class PairDataset:
                                                     geometry.se3_inverse(T))
         pr = prior_from_warps(fa.kpts, fb.kpts, wa, va, wb, vb, size, size)
         return pad_example(fa, fb, pr, gt, size, size, n)
+
+    def eval_pair(self, k: int) -> EvalPair:
+        """Pair k unpadded, for evaluation (DataError if its frames cannot be read)."""
+        r = self.records[k]
+        seq = self.seqs[r.seq]
+        (fa, za), (fb, zb) = self.features.get(seq, r.i), self.features.get(seq, r.j)
+        gt = load_gt(_gt_path(self.cache_dir, self.dataset, self.features.cfg, self.pair_cfg, r.seq)
+                     / f"{r.i:06d}_{r.j:06d}.npz")
+        K = np.asarray(seq.K, np.float64)
+        return EvalPair(f"{r.seq}/{r.i:06d}_{r.j:06d}", "pose", fa, fb, seq.image_size, seq.image_size,
+                        gt.matches0, self.pair_cfg.motion,
+                        lambda: (seq.image(r.i, gray=False), seq.image(r.j, gray=False)),
+                        gap=r.j - r.i, K0=K, K1=K, T_gt=r.T_gt, T_prior=r.T_prior, z0=za, z1=zb)
 
     def batches(self, batch_size: int, n: int, shuffle: bool = True, seed: int = 0,
                 drop_last: bool = True, prefetch: int = 2) -> Iterator[TrainingBatch]:

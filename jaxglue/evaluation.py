@@ -1,0 +1,619 @@
+"""Evaluation of matchers on a dataset split: the library behind ``evaluate.py``.
+
+Every method sees the same pairs and the same keypoints (the dataset's cached features):
+
+* each checkpoint, through :func:`jaxglue.match` (compiled once per keypoint bucket; the
+  first call per bucket is reported as compile time, not as matching time);
+* mutual nearest neighbour, OpenCV FLANN with Lowe's ratio test, and guided matching within
+  r px of the prior's predicted position (the SLAM motion-model search) for each radius.
+
+Per pair and method: TP/FP/FN against the GT labels (:mod:`jaxglue.metrics`), at the model's
+confidence threshold and over a threshold sweep (the F1 curve); the relative pose from the
+matches (RANSAC essential matrix, :mod:`jaxglue.estimation`) or the homography and its corner
+error; the time. Prior-using methods are also run with the prior rebuilt from the GT pose plus
+a controlled error (``prior_noise`` levels), to show how each degrades with a worse IMU.
+
+For RGB-D pairs the results are also reported per frame gap, with a ground-truth error proxy:
+the median reprojection error, under the GT pose and depth, of the mutual-NN matches that
+RANSAC keeps as inliers. Keypoint noise alone gives ~0.5-1 px; a larger value means the GT
+pose (or calibration) is off and the 3 px GT labels of that gap are not trustworthy.
+
+A pair whose frames cannot be read counts as a failure for every method (pose error inf); it
+is listed in the results, never dropped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from functools import partial
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+import jax
+import numpy as np
+
+from jaxglue import baselines, estimation, geometry
+from jaxglue.api import bucket_size, match
+from jaxglue.data import DataError
+from jaxglue.data.motion import pose_with_error
+from jaxglue.data.pairs import EvalPair
+from jaxglue.metrics import MatchCounts, match_counts
+from jaxglue.model import MatcherParams
+from jaxglue.prior import Prior, prior_from_homography, prior_from_warps
+
+THRESHOLDS = tuple(round(0.05 * k, 2) for k in range(20))   # F1-curve confidence thresholds
+
+
+class EvaluationError(RuntimeError):
+    """Evaluation cannot run (the message says why and what to do)."""
+
+
+class NoiseLevel(NamedTuple):
+    """A prior quality: "dataset" (the pair's own prior: IMU, perturbed GT or noisy H) or the
+    GT pose with exactly rot_deg of rotation and trans_cm of translation error."""
+
+    name: str
+    rot_deg: float | None = None
+    trans_cm: float | None = None
+
+
+def parse_noise_levels(text: str) -> list[NoiseLevel]:
+    """ "dataset,0.5/1,1/2" -> levels; each item "dataset" or "ROT_DEG/TRANS_CM"."""
+    out = []
+    for item in (x.strip() for x in text.split(",")):
+        if not item:
+            continue
+        if item in ("dataset", "imu"):
+            out.append(NoiseLevel("dataset"))
+            continue
+        try:
+            r, t = (float(v) for v in item.split("/"))
+        except ValueError:
+            raise ValueError(f"--prior-noise: expected 'dataset' or ROT_DEG/TRANS_CM items (e.g. "
+                             f"'dataset,0.5/1,1/2'), got {item!r}") from None
+        if r < 0 or t < 0 or not (math.isfinite(r) and math.isfinite(t)):
+            raise ValueError(f"--prior-noise: levels must be non-negative numbers, got {item!r}")
+        out.append(NoiseLevel(f"{r:g}deg/{t:g}cm", r, t))
+    if not out:
+        raise ValueError("--prior-noise: no levels given")
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    threshold: float = 0.2                 # model confidence for P/R/F1 and geometry
+    flann_ratio: float = 0.7
+    guided_radii: tuple[float, ...] = (7.0, 15.0)
+    guided_ratio: float = 0.9
+    ransac_px: float = 1.0                 # essential matrix: 1 px / mean focal
+    ransac_conf: float = 0.99999
+    homography_ransac_px: float = 3.0
+    auc_thresholds: tuple[float, ...] = (5.0, 10.0, 20.0)
+    homography_acc_px: tuple[float, ...] = (1.0, 3.0, 5.0)
+    prior_noise: tuple[NoiseLevel, ...] = (NoiseLevel("dataset"),)
+    gt_support_px: float = 1.5             # a gap's GT is "supported" below this proxy error
+    viz: int = 0                           # pictures per method
+    seed: int = 0
+
+
+# ----------------------------------------------------------------------------- methods
+
+class PairPrior(NamedTuple):
+    """A prior for one pair: the model's Prior and A's predicted positions in B (pixels)."""
+
+    prior: Prior
+    pred0: np.ndarray
+    valid0: np.ndarray
+    T: np.ndarray | None
+
+
+class Method(NamedTuple):
+    """name; run(pair, prior or None) -> (matches0 [N_A], scores0 [N_A] or None, model params or
+    None); uses_prior: whether the prior is an input (then it runs at every noise level)."""
+
+    name: str
+    run: Callable
+    uses_prior: bool
+    params: MatcherParams | None = None
+
+
+def model_method(name: str, params: MatcherParams) -> Method:
+    # threshold 0 once; any threshold t is then "score > t" (extract_matches is mutual-then-threshold)
+    p0 = MatcherParams(params.variables, dataclasses.replace(params.config, match_threshold=0.0))
+
+    def run(pair: EvalPair, pp: PairPrior | None):
+        prior = pp.prior if (pp is not None and params.config.uses_prior) else None
+        r = match(p0, (pair.feats0.kpts, pair.feats1.kpts), (pair.feats0.desc, pair.feats1.desc), prior,
+                  image_size=(pair.size0, pair.size1), scores=(pair.feats0.scores, pair.feats1.scores))
+        return r.matches0, r.matching_scores0
+
+    return Method(name, run, params.config.uses_prior, params)
+
+
+def baseline_methods(cfg: EvalConfig) -> list[Method]:
+    out = [Method("mutual NN", lambda p, _: (baselines.mutual_nearest_neighbour(p.feats0.desc, p.feats1.desc), None),
+                  False),
+           Method(f"FLANN ratio {cfg.flann_ratio:g}",
+                  lambda p, _: (baselines.flann_ratio_match(p.feats0.desc, p.feats1.desc, cfg.flann_ratio,
+                                                            seed=cfg.seed), None), False)]
+    for r in cfg.guided_radii:
+        def run(p, pp, r=r):
+            return baselines.guided_match(p.feats0.desc, p.feats1.desc, p.feats1.kpts, pp.pred0, pp.valid0, r,
+                                          cfg.guided_ratio), None
+        out.append(Method(f"guided r={r:g}px", run, True))
+    return out
+
+
+# ----------------------------------------------------------------------------- priors
+
+def pair_prior(pair: EvalPair, level: NoiseLevel, rng: np.random.Generator) -> PairPrior:
+    """The prior of `pair` at a noise level (see :class:`NoiseLevel`)."""
+    k0, k1 = pair.feats0.kpts, pair.feats1.kpts
+    if pair.kind == "homography":
+        H = pair.H_prior if level.name == "dataset" else _homography_with_error(pair, level, rng)
+        pred = _apply_h(H, k0)
+        return PairPrior(_np_prior(prior_from_homography(k0, k1, H, pair.size0, pair.size1)), pred,
+                         np.all(np.isfinite(pred), 1), None)
+    T = pair.T_prior if level.name == "dataset" else pose_with_error(pair.T_gt, level.rot_deg,
+                                                                      level.trans_cm / 100, rng)
+    f32 = partial(np.asarray, dtype=np.float32)
+    pr, w0, v0 = _depth_prior(f32(k0), f32(k1), f32(pair.z0), f32(pair.z1), f32(pair.K0), f32(pair.K1), f32(T),
+                              f32(np.linalg.inv(T)), f32(pair.size0), f32(pair.size1))
+    return PairPrior(_np_prior(pr), np.asarray(w0), np.asarray(v0), T)
+
+
+@jax.jit
+def _depth_prior(k0, k1, z0, z1, K0, K1, T, T_inv, size0, size1):
+    # one compiled function per keypoint count: eager JAX would spend ~30 ms per pair dispatching
+    w0, _, v0 = geometry.warp_points_with_depth(k0, z0, K0, K1, T)
+    w1, _, v1 = geometry.warp_points_with_depth(k1, z1, K1, K0, T_inv)
+    v0, v1 = v0 & (z0 > 0), v1 & (z1 > 0)
+    return prior_from_warps(k0, k1, w0, v0, w1, v1, size0, size1), w0, v0
+
+
+def _homography_with_error(pair: EvalPair, level: NoiseLevel, rng) -> np.ndarray:
+    # a rotation error of r degrees moves image points by ~f tan(r); with f ~ the image width
+    from jaxglue.data.homography import perturb_homography
+
+    px = pair.size0[1] * math.tan(math.radians(level.rot_deg))
+    return perturb_homography(pair.H_gt, pair.size0, rng, px)
+
+
+def _np_prior(pr: Prior) -> Prior:
+    return Prior(*(np.asarray(x) for x in pr))
+
+
+def _apply_h(H, pts) -> np.ndarray:
+    p = np.c_[np.asarray(pts, np.float64), np.ones(len(pts))] @ np.asarray(H, np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = p[:, :2] / p[:, 2:]
+    return np.where(p[:, 2:] > 1e-12, out, np.nan).astype(np.float32)
+
+
+def _warp(kpts, z, K0, K1, T) -> tuple[np.ndarray, np.ndarray]:
+    w, _, ok = geometry.warp_points_with_depth(np.asarray(kpts, np.float32), np.asarray(z, np.float32),
+                                               np.asarray(K0, np.float32), np.asarray(K1, np.float32),
+                                               np.asarray(T, np.float32))
+    return np.asarray(w), np.asarray(ok) & (np.asarray(z) > 0)
+
+
+# ----------------------------------------------------------------------------- geometry per pair
+
+def _matched(pair: EvalPair, m0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    i = np.nonzero(m0 >= 0)[0]
+    return i, pair.feats0.kpts[i], pair.feats1.kpts[m0[i]]
+
+
+def pose_result(pair: EvalPair, m0: np.ndarray, cfg: EvalConfig) -> dict:
+    _, p0, p1 = _matched(pair, m0)
+    est = estimation.estimate_relative_pose(p0, p1, pair.K0, pair.K1, cfg.ransac_px, cfg.ransac_conf, cfg.seed)
+    e_R, e_t = estimation.relative_pose_error(est, pair.T_gt)
+    return {"err_R": e_R, "err_t": e_t, "err": max(e_R, e_t),
+            "inliers": 0 if est is None else int(est.inliers.sum())}
+
+
+def homography_result(pair: EvalPair, m0: np.ndarray, cfg: EvalConfig) -> dict:
+    _, p0, p1 = _matched(pair, m0)
+    H = estimation.estimate_homography(p0, p1, cfg.homography_ransac_px, cfg.seed)
+    return {"corner_err": estimation.homography_error(H, pair.H_gt, pair.size0)}
+
+
+def gt_error_proxy(pair: EvalPair, cfg: EvalConfig) -> list[float]:
+    """Reprojection errors (px) under the GT pose of the RANSAC-inlier mutual-NN matches."""
+    m0 = baselines.mutual_nearest_neighbour(pair.feats0.desc, pair.feats1.desc)
+    i, p0, p1 = _matched(pair, m0)
+    est = estimation.estimate_relative_pose(p0, p1, pair.K0, pair.K1, cfg.ransac_px, cfg.ransac_conf, cfg.seed)
+    if est is None:
+        return []
+    keep = est.inliers & (pair.z0[i] > 0)
+    if not keep.any():
+        return []
+    w, ok = _warp(p0[keep], pair.z0[i][keep], pair.K0, pair.K1, pair.T_gt)
+    return np.linalg.norm(w[ok] - p1[keep][ok], axis=1).astype(float).tolist()
+
+
+# ----------------------------------------------------------------------------- the run
+
+def _level_seed(cfg: EvalConfig, k: int, level: int) -> np.random.Generator:
+    return np.random.default_rng([cfg.seed, k, level])
+
+
+def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | None = None,
+             progress: bool = True, log=print) -> dict:
+    """Run every method on every pair of `dataset` (anything with ``len`` and ``eval_pair``).
+
+    Returns the results dictionary (see :func:`summarise`); writes pictures to
+    ``out_dir/viz`` when ``cfg.viz`` > 0.
+    """
+    from tqdm import tqdm
+
+    if len(dataset) == 0 and not getattr(dataset, "failures", []):
+        raise EvaluationError("no pairs to evaluate")
+    names = [m.name for m in methods]
+    if len(set(names)) != len(names):
+        raise EvaluationError(f"method names must be unique, got {names}")
+    viz_idx = set(np.linspace(0, len(dataset) - 1, cfg.viz).round().astype(int).tolist()) if cfg.viz and len(dataset) else set()
+    seen_buckets: dict[str, set] = {m.name: set() for m in methods}
+    records = []
+    for k in tqdm(range(len(dataset)), desc="pairs", disable=not progress, dynamic_ncols=True):
+        try:
+            pair = dataset.eval_pair(k)
+        except (DataError, OSError) as e:
+            records.append({"index": k, "failed": f"{type(e).__name__}: {e}"})
+            continue
+        rec = {"index": k, "name": pair.name, "kind": pair.kind, "gap": pair.gap, "prior_source": pair.prior_source,
+               "keypoints": [len(pair.feats0.kpts), len(pair.feats1.kpts)],
+               "random_keypoints": int(pair.feats0.random.sum() + pair.feats1.random.sum()),
+               "gt_matches": int(np.sum(pair.gt_matches0 >= 0)), "methods": {}}
+        t0 = time.perf_counter()
+        priors = [pair_prior(pair, lv, _level_seed(cfg, k, li)) for li, lv in enumerate(cfg.prior_noise)]
+        rec["prior_ms"] = 1e3 * (time.perf_counter() - t0) / len(priors)
+        if pair.kind == "pose":
+            rec["gt_proxy_px"] = gt_error_proxy(pair, cfg)
+        for m in methods:
+            out: dict = {"levels": {}}
+            levels = list(enumerate(cfg.prior_noise)) if m.uses_prior else [(0, cfg.prior_noise[0])]
+            for li, lv in levels:
+                t0 = time.perf_counter()
+                m0, s0 = m.run(pair, priors[li])
+                dt = time.perf_counter() - t0
+                m0 = np.asarray(m0, np.int64)
+                if s0 is not None:
+                    s0 = np.asarray(s0, np.float32)
+                    m_at = np.where(s0 > cfg.threshold, m0, -1)
+                else:
+                    m_at = m0
+                c = match_counts(m_at, pair.gt_matches0)
+                out["levels"][lv.name] = list(c)
+                if li != 0:
+                    continue
+                if m.params is not None:
+                    key = (bucket_size(len(pair.feats0.kpts)), bucket_size(len(pair.feats1.kpts)))
+                    if key not in seen_buckets[m.name]:
+                        seen_buckets[m.name].add(key)
+                        out["compile_s"] = dt
+                    else:
+                        out["ms"] = 1e3 * dt
+                else:
+                    out["ms"] = 1e3 * dt
+                out["num_matches"] = int(np.sum(m_at >= 0))
+                if s0 is not None:
+                    out["curve"] = [list(match_counts(np.where(s0 > t, m0, -1), pair.gt_matches0))
+                                    for t in THRESHOLDS]
+                out.update(pose_result(pair, m_at, cfg) if pair.kind == "pose" else homography_result(pair, m_at, cfg))
+                if k in viz_idx and out_dir is not None:
+                    _draw(pair, m, m_at, priors[0], Path(out_dir) / "viz", log)
+            rec["methods"][m.name] = out
+        records.append(rec)
+    for name, reason in getattr(dataset, "failures", []):
+        records.append({"index": None, "name": name, "failed": reason})
+    return summarise(records, [m.name for m in methods], [m.name for m in methods if m.uses_prior], cfg)
+
+
+def _draw(pair: EvalPair, m: Method, m0, pp: PairPrior, folder: Path, log) -> None:
+    from jaxglue import viz
+
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        img0, img1 = pair.images()
+    except DataError as e:
+        log(f"viz: {pair.name}: {e}")
+        return
+    stem = pair.name.replace("/", "_")
+    viz.draw_matches(img0, img1, pair.feats0.kpts, pair.feats1.kpts, m0, pair.gt_matches0,
+                     folder / f"{_slug(m.name)}__{stem}.png", f"{m.name}: {pair.name}")
+    if m.params is not None and m.params.config.uses_prior:
+        viz.draw_attention(m.params, pair, pp.prior, pp.pred0, pp.valid0, img0, img1,
+                           folder / f"attention_{_slug(m.name)}__{stem}.png")
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+# ----------------------------------------------------------------------------- aggregation
+
+def _median(xs) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return float(np.median(xs)) if xs else None
+
+
+def summarise(records: list[dict], methods: list[str], prior_methods: list[str], cfg: EvalConfig) -> dict:
+    """Aggregate per-pair records into the results dictionary written to results.json."""
+    ok = [r for r in records if "failed" not in r]
+    failed = [{"name": r.get("name"), "index": r.get("index"), "reason": r["failed"]} for r in records if "failed" in r]
+    pose = [r for r in ok if r["kind"] == "pose"]
+    homo = [r for r in ok if r["kind"] == "homography"]
+    # a failed pair counts against the geometry metric of its dataset's kind (pose if mixed)
+    fail_h = len(failed) if (homo and not pose) else 0
+    fail_pose = len(failed) - fail_h
+    res: dict = {"pairs": len(ok) + len(failed), "failed_pairs": failed, "pose_pairs": len(pose) + fail_pose,
+                 "homography_pairs": len(homo) + fail_h, "methods": {}, "prior_noise": {}, "f1_curve": {}, "per_gap": {},
+                 "levels": [lv.name for lv in cfg.prior_noise], "thresholds": list(THRESHOLDS)}
+    if ok:
+        kp = np.array([r["keypoints"] for r in ok])
+        res["keypoints"] = {"mean0": float(kp[:, 0].mean()), "mean1": float(kp[:, 1].mean()),
+                            "random_fraction": float(sum(r["random_keypoints"] for r in ok) / kp.sum()),
+                            "gt_matches_mean": float(np.mean([r["gt_matches"] for r in ok]))}
+        res["prior_ms_median"] = _median([r["prior_ms"] for r in ok])
+        res["prior_sources"] = sorted({r["prior_source"] for r in ok})
+    level0 = cfg.prior_noise[0].name
+    for name in methods:
+        per = [r["methods"][name] for r in ok]
+        c = sum((MatchCounts(*p["levels"][level0]) for p in per), MatchCounts(0, 0, 0))
+        row: dict = {"precision": c.precision, "recall": c.recall, "f1": c.f1, "tp": c.tp, "fp": c.fp, "fn": c.fn,
+                     "matches_mean": float(np.mean([p["num_matches"] for p in per])) if per else 0.0,
+                     "ms_median": _median([p.get("ms") for p in per]),
+                     "compile_s": [round(p["compile_s"], 3) for p in per if "compile_s" in p]}
+        if res["pose_pairs"]:
+            pp = [r["methods"][name] for r in pose]
+            errs = [p["err"] for p in pp] + [math.inf] * fail_pose
+            rot = [p["err_R"] for p in pp] + [math.inf] * fail_pose
+            row["pose_auc"] = estimation.pose_auc(errs, cfg.auc_thresholds)
+            row["rotation_auc"] = estimation.pose_auc(rot, cfg.auc_thresholds)
+            row["pose_failures"] = int(sum(not math.isfinite(e) for e in errs))
+            row["rotation_error_median_deg"] = float(np.median(rot)) if rot else None
+        if res["homography_pairs"]:
+            ce = np.array([r["methods"][name]["corner_err"] for r in homo] + [math.inf] * fail_h)
+            fin = ce[np.isfinite(ce)]
+            row["homography"] = {"mean_corner_error_px": float(fin.mean()) if len(fin) else None,
+                                 "median_corner_error_px": float(np.median(ce)),
+                                 "failures": int((~np.isfinite(ce)).sum()),
+                                 **{f"acc@{t:g}px": float(np.mean(ce < t)) for t in cfg.homography_acc_px}}
+        res["methods"][name] = row
+        curves = [p["curve"] for p in per if "curve" in p]
+        if curves:
+            tot = np.sum(np.array(curves), 0)  # [T, 3]
+            cs = [MatchCounts(*map(int, t)) for t in tot]
+            res["f1_curve"][name] = {"f1": [x.f1 for x in cs], "precision": [x.precision for x in cs],
+                                     "recall": [x.recall for x in cs]}
+    for lv in cfg.prior_noise:
+        res["prior_noise"][lv.name] = {}
+        for name in prior_methods:
+            c = sum((MatchCounts(*r["methods"][name]["levels"][lv.name]) for r in ok), MatchCounts(0, 0, 0))
+            res["prior_noise"][lv.name][name] = {"precision": c.precision, "recall": c.recall, "f1": c.f1}
+    gaps = sorted({r["gap"] for r in pose if r["gap"] is not None})
+    for g in gaps:
+        rs = [r for r in pose if r["gap"] == g]
+        proxy = [e for r in rs for e in r["gt_proxy_px"]]
+        med = float(np.median(proxy)) if proxy else None
+        entry = {"pairs": len(rs), "gt_proxy_px": med, "gt_proxy_matches": len(proxy),
+                 "supported": bool(med is not None and med <= cfg.gt_support_px), "f1": {}, "rotation_auc": {}}
+        for name in methods:
+            c = sum((MatchCounts(*r["methods"][name]["levels"][level0]) for r in rs), MatchCounts(0, 0, 0))
+            entry["f1"][name] = c.f1
+            entry["rotation_auc"][name] = estimation.pose_auc([r["methods"][name]["err_R"] for r in rs],
+                                                              cfg.auc_thresholds)
+        res["per_gap"][str(g)] = entry
+    res["records"] = records
+    return res
+
+
+# ----------------------------------------------------------------------------- reports
+
+def _f(x, digits=3) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def markdown_table(res: dict, cfg: EvalConfig) -> str:
+    """The results as markdown: main table, prior-noise table, per-gap table."""
+    ts = "/".join(f"{t:g}" for t in cfg.auc_thresholds)
+    has_pose, has_h = res["pose_pairs"] > 0, res["homography_pairs"] > 0
+    head = ["method", "P", "R", "F1"]
+    if has_pose:
+        head += [f"pose AUC@{ts}°", f"rot AUC@{ts}°", "pose fail"]
+    if has_h:
+        head += ["H corner err px", *[f"Acc_H@{t:g}px" for t in cfg.homography_acc_px]]
+    head += ["matches", "ms/pair"]
+    lines = [f"| {' | '.join(head)} |", "|" + "---|" * len(head)]
+    for name, r in res["methods"].items():
+        cells = [name, _f(r["precision"]), _f(r["recall"]), _f(r["f1"])]
+        if has_pose:
+            cells += ["/".join(f"{100 * a:.1f}" for a in r["pose_auc"]),
+                      "/".join(f"{100 * a:.1f}" for a in r["rotation_auc"]), str(r["pose_failures"])]
+        if has_h:
+            h = r.get("homography", {})
+            cells += [_f(h.get("mean_corner_error_px"), 2), *[_f(h.get(f"acc@{t:g}px")) for t in cfg.homography_acc_px]]
+        cells += [f"{r['matches_mean']:.0f}", _f(r["ms_median"], 1)]
+        lines.append(f"| {' | '.join(cells)} |")
+    out = ["\n".join(lines)]
+    kp = res.get("keypoints")
+    notes = [f"{res['pairs']} pairs ({len(res['failed_pairs'])} failed to load)"]
+    if kp:
+        notes.append(f"keypoints per image {kp['mean0']:.0f}/{kp['mean1']:.0f} ({100 * kp['random_fraction']:.0f} % "
+                     f"random fill), {kp['gt_matches_mean']:.0f} GT matches per pair")
+        notes.append(f"prior: {', '.join(res['prior_sources'])}; building it took {_f(res['prior_ms_median'], 1)} ms "
+                     f"per pair (not in ms/pair)")
+    compile_s = {n: r["compile_s"] for n, r in res["methods"].items() if r["compile_s"]}
+    if compile_s:
+        notes.append("compile (first call per keypoint bucket, s): "
+                     + "; ".join(f"{n}: {', '.join(f'{c:.1f}' for c in v)}" for n, v in compile_s.items()))
+    out.append("\n".join(f"- {n}" for n in notes))
+    if len(res["levels"]) > 1 and res["prior_noise"]:
+        levels = res["levels"]
+        pm = list(next(iter(res["prior_noise"].values())).keys())
+        rows = [f"| method | {' | '.join(levels)} |", "|" + "---|" * (len(levels) + 1)]
+        for name in pm:
+            rows.append(f"| {name} | " + " | ".join(_f(res["prior_noise"][lv][name]["f1"]) for lv in levels) + " |")
+        out.append("F1 by prior quality (GT pose + rotation/translation error):\n\n" + "\n".join(rows))
+    if res["per_gap"]:
+        names = list(res["methods"])
+        rows = [f"| gap | pairs | GT proxy px | supported | {' | '.join(f'F1 {n}' for n in names)} |",
+                "|" + "---|" * (4 + len(names))]
+        for g, e in res["per_gap"].items():
+            rows.append(f"| {g} | {e['pairs']} | {_f(e['gt_proxy_px'], 2)} | {'yes' if e['supported'] else 'no'} | "
+                        + " | ".join(_f(e["f1"][n]) for n in names) + " |")
+        out.append(f"Per frame gap (GT proxy: median reprojection error of RANSAC-inlier mutual-NN matches under the "
+                   f"GT pose; supported = at most {cfg.gt_support_px:g} px):\n\n" + "\n".join(rows))
+    return "\n\n".join(out) + "\n"
+
+
+def write_outputs(res: dict, cfg: EvalConfig, out_dir: Path, meta: dict) -> dict[str, Path]:
+    """results.json (+ per-pair records in pairs.jsonl), results.md and the plots."""
+    from jaxglue import viz
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    records = res.pop("records", [])
+    paths = {"json": out_dir / "results.json", "pairs": out_dir / "pairs.jsonl", "markdown": out_dir / "results.md"}
+    doc = {**meta, "config": _jsonable(dataclasses.asdict(cfg)), **res}
+    paths["json"].write_text(json.dumps(_jsonable(doc), indent=2))
+    with open(paths["pairs"], "w") as f:
+        for r in records:
+            f.write(json.dumps(_jsonable(r)) + "\n")
+    paths["markdown"].write_text(markdown_table(res, cfg))
+    res["records"] = records
+    if res["f1_curve"] or res["methods"]:
+        paths["f1_curve"] = viz.plot_f1_curve(res, cfg.threshold, out_dir / "f1_threshold.png")
+    if len(res["levels"]) > 1 and res["prior_noise"]:
+        paths["prior_noise"] = viz.plot_prior_noise(res, out_dir / "prior_noise.png")
+    if res["per_gap"]:
+        paths["per_gap"] = viz.plot_per_gap(res, cfg.gt_support_px, out_dir / "per_gap.png")
+    return paths
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else (None if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+# ----------------------------------------------------------------------------- checkpoints + data
+
+def resolve_checkpoint(path: str | Path) -> tuple[str, MatcherParams, dict]:
+    """(row name, params, metadata) of a model folder (jaxglue.json inside) or of a training
+    run folder (its best/ model, else latest/). EvaluationError with what was expected."""
+    from jaxglue import checkpoint
+
+    p = Path(path)
+    if not p.exists():
+        raise EvaluationError(f"--ckpt: {p} does not exist")
+    if not (p / checkpoint.META).is_file():
+        for sub in ("best", "latest"):
+            if (p / sub / checkpoint.META).is_file():
+                p = p / sub
+                break
+        else:
+            raise EvaluationError(f"--ckpt: {p} is neither a jaxglue model folder (with {checkpoint.META}) nor a "
+                                  f"training run folder (with best/ or latest/)")
+    try:
+        meta = checkpoint.read_metadata(p)
+        params = checkpoint.load(p)
+    except ValueError as e:
+        raise EvaluationError(f"--ckpt: {e}") from e
+    name = p.parent.name if p.name in ("best", "latest") else p.name
+    if p.name == "latest":
+        name += "/latest"
+    return name, params, meta
+
+
+def data_config_for(metas: list[dict], overrides: dict):
+    """The DataConfig to evaluate on: the first checkpoint's training data settings (same
+    synthetic world, features and cache), with the given overrides (None = keep)."""
+    from jaxglue.training import DataConfig
+
+    base: dict = {}
+    for m in metas:
+        d = m.get("extra", {}).get("configs", {}).get("data")
+        if d:
+            base = {k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(DataConfig)}}
+            break
+    trained_on = base.get("dataset")
+    if overrides.get("dataset") and overrides["dataset"] != trained_on:
+        base.pop("data_root", None)  # the training data's folder belongs to the other dataset
+    base.update({k: v for k, v in overrides.items() if v is not None})
+    if "dataset" not in base:
+        raise EvaluationError("--dataset: required when no checkpoint records its training data")
+    needs_root = [n for n in base["dataset"].split(",") if n.strip() != "synthetic"]
+    if needs_root and not base.get("data_root"):
+        raise EvaluationError(f"--data-root: required for --dataset {base['dataset']}")
+    return DataConfig(**base)
+
+
+def evaluation_pairs(dcfg, split: str, limit: int | None, log=print):
+    """The pairs of `split` ("train" | "val" | "test" | "all") with at most `limit` of them
+    (evenly spaced, deterministic)."""
+    from jaxglue.training import ConcatDataset, Subset, TrainingError, build_splits
+
+    which = ("train", "val", "test") if split == "all" else (split,)
+    try:
+        splits = build_splits(dcfg, log, which=which, require_train=False)
+    except (TrainingError, DataError) as e:
+        raise EvaluationError(str(e)) from e
+    parts = [splits[s] for s in which]
+    ds = parts[0] if len(parts) == 1 else ConcatDataset([p for part in parts for p in part.parts])
+    if len(parts) > 1:
+        ds.failures = [f for part in parts for f in part.failures]
+    if len(ds) == 0 and not ds.failures:
+        hint = (" (datasets with fewer than 3 sequences put all of them in the training split: use --split all)"
+                if split != "all" else "")
+        raise EvaluationError(f"no pairs with ground truth in the {split} split of {dcfg.dataset}{hint}; pairs need "
+                              f"GT poses and depth (overlap >= 0.3, >= 50 GT matches) or homographies")
+    if limit is not None and len(ds) > limit:
+        idx = np.unique(np.linspace(0, len(ds) - 1, limit).round().astype(int))
+        sub = Subset(ds, idx)
+        sub.failures = ds.failures
+        ds = sub
+    return ds
+
+
+def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, limit: int | None,
+                         cfg: EvalConfig, out_dir: Path, progress: bool = True, log=print) -> tuple[dict, dict]:
+    """The whole ``evaluate.py`` job: load, build pairs, run, write. Returns (results, paths)."""
+    from jaxglue import __version__
+    from jaxglue.features import DESCRIPTOR_DIM
+
+    loaded = [resolve_checkpoint(c) for c in ckpts]
+    names = [n for n, _, _ in loaded]
+    names = [n if names.count(n) == 1 else f"{n} [{k}]" for k, n in enumerate(names)]
+    dcfg = data_config_for([m for _, _, m in loaded], data_overrides)
+    for (_, params, _), n in zip(loaded, names):
+        want = DESCRIPTOR_DIM[dcfg.extractor]
+        if params.config.descriptor_dim != want:
+            raise EvaluationError(f"--ckpt {n}: the model takes {params.config.descriptor_dim}-dim descriptors but "
+                                  f"the {dcfg.extractor} features have {want}; evaluate models of one extractor together")
+    ds = evaluation_pairs(dcfg, split, limit, log)
+    log(f"evaluating {len(ds)} {split} pairs of {dcfg.dataset}"
+        + (f" ({len(ds.failures)} unreadable)" if getattr(ds, "failures", None) else "")
+        + f" with {len(names)} checkpoint(s) and {len(cfg.guided_radii) + 2} baselines")
+    methods = [model_method(n, p) for n, (_, p, _) in zip(names, loaded)] + baseline_methods(cfg)
+    res = evaluate(methods, ds, cfg, out_dir, progress, log)
+    meta = {"jaxglue_version": __version__, "dataset": dcfg.dataset, "split": split,
+            "data": dataclasses.asdict(dcfg),
+            "checkpoints": {n: {"path": str(Path(c).absolute()), "model": dataclasses.asdict(p.config),
+                                "step": m.get("extra", {}).get("step")}
+                            for n, c, (_, p, m) in zip(names, ckpts, loaded)}}
+    paths = write_outputs(res, cfg, out_dir, meta)
+    return res, paths

@@ -1,0 +1,235 @@
+"""Evaluation: geometry metrics on exact cases, AUC by hand, baselines, and evaluate.py end to
+end on a tiny synthetic run and on the real samples in ../shared/data."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+import jaxglue
+from conftest import REPO
+from jaxglue import baselines, estimation
+from jaxglue.data.homography import HomographyDataset, HomographyPair
+from jaxglue.evaluation import EvalConfig, NoiseLevel, baseline_methods, evaluate, parse_noise_levels
+from jaxglue.features import FeatureConfig
+from jaxglue.metrics import match_counts
+
+
+def cli(script: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(REPO / script), *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=REPO)
+
+
+# ----------------------------------------------------------------------------- geometry metrics
+
+def exact_two_view(rng, n=200):
+    """Points in front of two cameras: (pts0, pts1, K, T_01) with exact projections."""
+    K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    X = np.c_[rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(3, 8, n)]
+    rvec = np.array([0.05, -0.12, 0.03])
+    R, _ = cv2.Rodrigues(rvec)
+    t = np.array([0.4, -0.05, 0.1])
+    X1 = X @ R.T + t
+    p0 = (X / X[:, 2:]) @ K.T
+    p1 = (X1 / X1[:, 2:]) @ K.T
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return p0[:, :2], p1[:, :2], K, T
+
+
+def test_relative_pose_of_an_exact_pair_is_exact(rng):
+    p0, p1, K, T = exact_two_view(rng)
+    est = estimation.estimate_relative_pose(p0, p1, K, K)
+    e_R, e_t = estimation.relative_pose_error(est, T)
+    assert e_R < 1e-3 and e_t < 1e-2, (e_R, e_t)
+    assert est.inliers.mean() > 0.95
+    # the inverse motion is a different pose: its error is large (the convention is tested)
+    e_R_inv, _ = estimation.relative_pose_error(est, np.linalg.inv(T))
+    assert e_R_inv > 5
+
+
+def test_pose_failures_and_error_definitions(rng):
+    p0, p1, K, _ = exact_two_view(rng, 4)
+    assert estimation.estimate_relative_pose(p0, p1, K, K) is None  # < 5 matches
+    assert estimation.relative_pose_error(None, np.eye(4)) == (np.inf, np.inf)
+    assert estimation.translation_error_deg([0, 0, 1], [0, 0, -2]) == pytest.approx(0.0)   # sign-free
+    assert estimation.translation_error_deg([1, 0, 0], [0, 0, 1]) == pytest.approx(90.0)
+    assert estimation.translation_error_deg([1, 0, 0], [0, 0, 0]) == 0.0                   # no baseline
+    R, _ = cv2.Rodrigues(np.array([0.0, 0.0, np.radians(7.0)]))
+    assert estimation.rotation_error_deg(R, np.eye(3)) == pytest.approx(7.0, abs=1e-9)
+    with pytest.raises(ValueError, match="NaN"):
+        estimation.estimate_relative_pose(np.full((6, 2), np.nan), np.zeros((6, 2)), K, K)
+
+
+def test_pose_auc_against_hand_computed_values():
+    # curve (0,0) (1,1/3) (3,2/3) then flat to 5: area 1/6 + 1 + 4/3 = 2.5 -> 0.5
+    assert estimation.pose_auc([3.0, np.inf, 1.0], (5.0,)) == [pytest.approx(0.5)]
+    # up to 2: 1/6 + 1/3 = 0.5 -> 0.25
+    assert estimation.pose_auc([1.0, 3.0, np.inf], (2.0,)) == [pytest.approx(0.25)]
+    assert estimation.pose_auc([0.0, 0.0], (5.0, 10.0)) == [pytest.approx(1.0), pytest.approx(1.0)]
+    assert estimation.pose_auc([np.inf, np.inf], (5.0,)) == [0.0]
+    assert estimation.pose_auc([5.0], (5.0,)) == [pytest.approx(0.5)]  # error exactly at the threshold
+    with pytest.raises(ValueError, match="NaN"):
+        estimation.pose_auc([1.0, np.nan])
+
+
+def test_known_homography_gives_zero_corner_error(rng):
+    H = np.array([[0.9, 0.05, 20.0], [-0.04, 1.1, -10.0], [1e-4, -2e-4, 1.0]])
+    p0 = rng.uniform([0, 0], [640, 480], (100, 2))
+    p1 = cv2.perspectiveTransform(p0[None], H)[0]
+    H_est = estimation.estimate_homography(p0, p1)
+    assert estimation.homography_error(H_est, H, (480, 640)) < 1e-4  # px; OpenCV refines in float32
+    shifted = np.array([[1, 0, 2.0], [0, 1, 0], [0, 0, 1]]) @ H
+    assert estimation.homography_error(shifted, H, (480, 640)) == pytest.approx(2.0)
+    assert estimation.homography_error(None, H, (480, 640)) == np.inf
+    assert estimation.estimate_homography(p0[:3], p1[:3]) is None
+
+
+def test_perfect_matches_score_one_and_counts_follow_the_spec():
+    gt = np.array([2, 0, -1, -2, 1])
+    c = match_counts(gt.clip(-1), gt)
+    assert (c.precision, c.recall, c.f1) == (1.0, 1.0, 1.0)
+    c = match_counts(np.array([2, 1, 3, 4, -1]), gt)  # 1 TP, wrong j, match of unmatched, ignored, FN
+    assert (c.tp, c.fp, c.fn) == (1, 2, 2)
+
+
+# ----------------------------------------------------------------------------- baselines
+
+def test_guided_matching_window_ratio_and_uniqueness():
+    kpts1 = np.array([[100.0, 100], [110, 100], [300, 300], [305, 300]])
+    d1 = np.eye(4, 8, dtype=np.float32)
+    # A0 predicted at B0 with B0's descriptor; A1 near B2/B3 with an ambiguous descriptor;
+    # A2 predicted far from everything; A3 also wants B0 but with a worse descriptor
+    d0 = np.stack([d1[0], (d1[2] + d1[3]) / np.sqrt(2), d1[1], 0.8 * d1[0] + 0.6 * d1[1]])
+    pred = np.array([[101.0, 100], [302, 300], [500, 50], [99, 101]])
+    m = baselines.guided_match(d0, d1, kpts1, pred, np.ones(4, bool), radius_px=7, ratio=0.9)
+    assert m.tolist() == [0, -1, -1, -1]
+    # a window of 15 px around A2's wrong prediction still finds nothing; invalid predictions never match
+    m = baselines.guided_match(d0, d1, kpts1, pred, np.array([False, True, True, True]), 15)
+    assert m[0] == -1 and m[2] == -1 and m[3] == 0
+
+
+def test_flann_and_mnn_recover_a_permutation(rng):
+    d0 = rng.normal(size=(300, 128)).astype(np.float32)
+    perm = rng.permutation(300)
+    d1 = d0[perm] + rng.normal(0, 0.01, (300, 128)).astype(np.float32)
+    inv = np.argsort(perm)
+    np.testing.assert_array_equal(baselines.mutual_nearest_neighbour(d0, d1), inv)
+    m = baselines.flann_ratio_match(d0, d1, 0.7)
+    assert np.mean(m == inv) > 0.95 and np.all((m == inv) | (m == -1))
+
+
+def test_noise_levels_parse():
+    assert parse_noise_levels("dataset, 0.5/1") == [NoiseLevel("dataset"), NoiseLevel("0.5deg/1cm", 0.5, 1.0)]
+    for bad in ("1deg", "a/b", "-1/2", ""):
+        with pytest.raises(ValueError, match="--prior-noise"):
+            parse_noise_levels(bad)
+
+
+def test_unreadable_pair_is_counted_as_a_failure(tmp_path, rng):
+    img = (rng.uniform(0, 255, (120, 160)) > 128).astype(np.uint8) * 255
+    img = cv2.GaussianBlur(img, (5, 5), 1.5)
+    cv2.imwrite(str(tmp_path / "a.png"), img)
+    H = np.array([[1, 0, 3.0], [0, 1, -2.0], [0, 0, 1]])
+    pairs = [HomographyPair("a/ok", tmp_path / "a.png", None, H),
+             HomographyPair("a/broken", tmp_path / "a.png", tmp_path / "missing.png", H)]
+    ds = HomographyDataset(pairs, "homography", FeatureConfig(max_keypoints=64), tmp_path / "cache")
+    res = evaluate(baseline_methods(EvalConfig()), ds, EvalConfig(), progress=False)
+    assert res["pairs"] == 2 and res["homography_pairs"] == 2
+    assert len(res["failed_pairs"]) == 1 and "missing.png" in res["failed_pairs"][0]["reason"]
+    h = res["methods"]["mutual NN"]["homography"]
+    assert h["failures"] >= 1 and h["acc@3px"] <= 0.5   # the broken pair counts as a failure
+
+
+# ----------------------------------------------------------------------------- end to end
+
+def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
+    cache, run, out = tmp_path / "cache", tmp_path / "run", tmp_path / "eval"
+    r = cli("train.py", "--cache-dir", str(cache), "--synthetic-sequences", "3", "--synthetic-duration", "1",
+            "--keypoints", "64", "--max-pairs", "8", "--max-steps", "2", "--batch-size", "2", "--val-pairs", "4",
+            "--model-dim", "32", "--layers", "1", "--sinkhorn-iterations", "10", "--workdir", str(run),
+            "--no-progress")
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = cli("evaluate.py", "--ckpt", str(run), "--out", str(out), "--viz", "1", "--no-progress",
+            "--prior-noise", "dataset,1/2")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "| method |" in r.stdout and "mutual NN" in r.stdout
+    res = json.loads((out / "results.json").read_text())
+    assert res["split"] == "test" and res["dataset"] == "synthetic" and res["pairs"] == 8
+    assert set(res["methods"]) == {"run", "mutual NN", "FLANN ratio 0.7", "guided r=7px", "guided r=15px"}
+    for row in res["methods"].values():
+        assert 0 <= row["precision"] <= 1 and 0 <= row["recall"] <= 1 and len(row["pose_auc"]) == 3
+    # the synthetic world is sharp and its GT exact: descriptor matching works, the IMU-guided search better
+    assert res["methods"]["mutual NN"]["f1"] > 0.3
+    assert res["methods"]["guided r=7px"]["f1"] >= res["methods"]["mutual NN"]["f1"]
+    assert set(res["prior_noise"]) == {"dataset", "1deg/2cm"}
+    assert set(res["prior_noise"]["dataset"]) == {"run", "guided r=7px", "guided r=15px"}
+    assert res["methods"]["run"]["compile_s"] and res["methods"]["run"]["ms_median"] > 0
+    assert len(res["f1_curve"]["run"]["f1"]) == len(res["thresholds"])
+    for g in res["per_gap"].values():
+        assert g["gt_proxy_px"] is None or g["gt_proxy_px"] < 1.5  # exact synthetic GT is supported
+    for name in ("results.md", "pairs.jsonl", "f1_threshold.png", "prior_noise.png", "per_gap.png"):
+        assert (out / name).is_file(), name
+    pics = sorted(p.name for p in (out / "viz").iterdir())
+    assert any(p.startswith("attention_run__") for p in pics) and any(p.startswith("mutual_NN__") for p in pics)
+    assert len((out / "pairs.jsonl").read_text().splitlines()) == 8
+
+
+def test_evaluate_on_real_tum_and_hpatches_samples(tmp_path, shared_data):
+    ckpt = jaxglue.save(jaxglue.init(jaxglue.MatcherConfig(model_dim=32, layers=1, sinkhorn_iterations=20)),
+                        tmp_path / "untrained")
+    r = cli("evaluate.py", "--ckpt", str(ckpt), "--dataset", "tum", "--data-root", str(shared_data / "tum_fr1_rpy"),
+            "--split", "all", "--max-pairs-per-sequence", "6", "--cache-dir", str(tmp_path / "cache"),
+            "--out", str(tmp_path / "tum"), "--prior-noise", "dataset", "--no-progress")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((tmp_path / "tum" / "results.json").read_text())
+    assert res["pairs"] == 6 and not res["failed_pairs"]
+    mnn = res["methods"]["mutual NN"]
+    assert mnn["rotation_auc"][1] > 0.5          # real pairs, small gaps: rotation within 10 degrees
+    assert res["methods"]["untrained"]["f1"] < mnn["f1"]
+    proxies = [g["gt_proxy_px"] for g in res["per_gap"].values() if g["gt_proxy_px"] is not None]
+    assert proxies and all(0.2 < p < 20 for p in proxies)
+
+    r = cli("evaluate.py", "--ckpt", str(ckpt), "--dataset", "hpatches",
+            "--data-root", str(shared_data / "hpatches_v_churchill"), "--split", "all",
+            "--cache-dir", str(tmp_path / "cache"), "--out", str(tmp_path / "hp"), "--no-progress")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((tmp_path / "hp" / "results.json").read_text())
+    assert res["homography_pairs"] == 5 and res["pose_pairs"] == 0
+    h = res["methods"]["mutual NN"]["homography"]
+    assert h["median_corner_error_px"] < 5 and h["acc@5px"] >= 0.6
+    assert "Acc_H@3px" in (tmp_path / "hp" / "results.md").read_text()
+
+
+def test_evaluate_bad_input(tmp_path, shared_data):
+    r = cli("evaluate.py", "--ckpt", str(tmp_path / "nope"))
+    assert r.returncode == 2 and "--ckpt" in r.stderr and "does not exist" in r.stderr
+    (tmp_path / "notackpt").mkdir()
+    r = cli("evaluate.py", "--ckpt", str(tmp_path / "notackpt"))
+    assert r.returncode == 2 and "neither a jaxglue model folder" in r.stderr
+    ck = jaxglue.save(jaxglue.init(jaxglue.MatcherConfig(model_dim=32, layers=1)), tmp_path / "old")
+    meta = json.loads((ck / "jaxglue.json").read_text())
+    meta["format"] = 99
+    (ck / "jaxglue.json").write_text(json.dumps(meta))
+    r = cli("evaluate.py", "--ckpt", str(ck), "--dataset", "tum", "--data-root", str(tmp_path))
+    assert r.returncode == 2 and "format 99" in r.stderr
+    r = cli("evaluate.py", "--dataset", "tum")
+    assert r.returncode == 2 and "--data-root: required" in r.stderr
+    # a TUM sequence without groundtruth.txt has no pairs to evaluate
+    seq = tmp_path / "nogt" / "seq"
+    seq.mkdir(parents=True)
+    src = shared_data / "tum_fr1_rpy"
+    for name in ("rgb", "depth", "rgb.txt", "depth.txt", "associated.txt", "calibration.txt"):
+        if (src / name).exists():
+            (seq / name).symlink_to(src / name)
+    r = cli("evaluate.py", "--dataset", "tum", "--data-root", str(tmp_path / "nogt"), "--split", "all",
+            "--cache-dir", str(tmp_path / "cache"), "--out", str(tmp_path / "o"), "--no-progress")
+    assert r.returncode == 2 and "no pairs with ground truth in the all split" in r.stderr, r.stderr[-1000:]
+    r = cli("evaluate.py", "--dataset", "tum", "--data-root", str(src), "--cache-dir", str(tmp_path / "cache"),
+            "--out", str(tmp_path / "o2"), "--no-progress", "--max-pairs-per-sequence", "2")
+    assert r.returncode == 2 and "use --split all" in r.stderr
