@@ -53,7 +53,24 @@ def parse_args(argv=None) -> argparse.Namespace:
     r.add_argument("--resume", action="store_true", help="continue the run in --workdir exactly")
     r.add_argument("--init", default=None, help="start from a jaxglue checkpoint (e.g. converted SuperGlue weights)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    h = ap.add_argument_group("multi-host (one process per host; see README 'Training on several hosts')")
+    h.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize (cluster auto-detection, or the three flags below)")
+    h.add_argument("--coordinator", default=None, help="host:port of process 0")
+    h.add_argument("--num-processes", type=int, default=None)
+    h.add_argument("--process-id", type=int, default=None)
     return ap.parse_args(argv)
+
+
+def init_distributed(args) -> None:
+    """jax.distributed.initialize before any other JAX call; every process runs the same command."""
+    import jax
+
+    given = [args.coordinator, args.num_processes, args.process_id]
+    if any(g is not None for g in given) and not all(g is not None for g in given):
+        raise ValueError("--coordinator, --num-processes and --process-id: give all three, or none (auto-detect)")
+    jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                               process_id=args.process_id)
 
 
 def main(argv=None) -> int:
@@ -64,7 +81,12 @@ def main(argv=None) -> int:
     if args.resume and not args.workdir:
         print("error: --resume needs --workdir", file=sys.stderr)
         return 2
+    if args.distributed and not args.workdir:
+        print("error: --distributed needs --workdir (the same folder for every process)", file=sys.stderr)
+        return 2
     try:
+        if args.distributed:
+            init_distributed(args)
         descriptor_dim = {"sift": 128, "orb": 256}[args.extractor]
         mcfg = MatcherConfig(descriptor_dim=descriptor_dim, model_dim=args.model_dim, layers=args.layers,
                              heads=args.heads or (1 if args.prior != "none" else 4), attention=args.prior,

@@ -43,6 +43,17 @@ def atomic_replace(tmp: Path, final: Path) -> None:
         os.replace(tmp, final)
 
 
+def checkpointer() -> ocp.StandardCheckpointer:
+    """An orbax checkpointer that reads and writes from this process alone: jaxglue saves host
+    (NumPy) copies, and in a multi-process run only process 0 writes, so orbax must not wait
+    for the other processes at its barriers."""
+    if jax.process_count() == 1:
+        return ocp.StandardCheckpointer()
+    me = jax.process_index()
+    return ocp.StandardCheckpointer(
+        multiprocessing_options=ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me}))
+
+
 def save(params: MatcherParams, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> Path:
     """Write `params` (weights + config, plus JSON-able `extra` metadata) to the folder `path`."""
     from jaxglue import __version__
@@ -54,7 +65,7 @@ def save(params: MatcherParams, path: str | os.PathLike, extra: dict[str, Any] |
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
     try:
         variables = jax.tree.map(np.asarray, params.variables)
-        ckptr = ocp.StandardCheckpointer()
+        ckptr = checkpointer()
         ckptr.save(tmp / "variables", variables)
         ckptr.wait_until_finished()
         ckptr.close()
@@ -92,7 +103,7 @@ def load(path: str | os.PathLike) -> MatcherParams:
     meta = read_metadata(path)
     config = MatcherConfig.from_dict(meta["model"])
     abstract = jax.eval_shape(lambda: init_variables(config, jax.random.PRNGKey(0)))
-    ckptr = ocp.StandardCheckpointer()
+    ckptr = checkpointer()
     try:
         variables = ckptr.restore(path / "variables", abstract)
     except Exception as e:  # noqa: BLE001 - orbax raises many types for a mismatched tree

@@ -31,7 +31,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from jaxglue import checkpoint, losses
@@ -143,14 +142,65 @@ def make_eval_step(model_cfg: MatcherConfig, tcfg: TrainConfig) -> Callable:
 
 
 def device_mesh(devices=None) -> Mesh:
-    """1-D data-parallel mesh over `devices` (default: all local devices)."""
+    """1-D data-parallel mesh over `devices` (default: every device of every process)."""
     return Mesh(np.array(jax.devices() if devices is None else devices), ("data",))
 
 
 def shard(tree, mesh: Mesh, batch_axis: bool):
-    """Put a pytree on the mesh: split the leading (batch) axis, or replicate."""
+    """Put a pytree of host arrays on the mesh: split the leading (batch) axis over the
+    devices, or replicate. With several processes each passes its own slice of the batch
+    (:func:`process_slice`) and identical replicated values; JAX assembles the global array."""
     spec = NamedSharding(mesh, P("data") if batch_axis else P())
-    return jax.tree.map(lambda x: jax.device_put(x, spec), tree)
+    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(spec, np.asarray(x)), tree)
+
+
+def process_slice(tree, index: int | None = None, count: int | None = None):
+    """This process's share of a global batch (leading axis split evenly into `count` parts)."""
+    index = jax.process_index() if index is None else index
+    count = jax.process_count() if count is None else count
+    if count == 1:
+        return tree
+
+    def cut(x):
+        per = len(x) // count
+        return x[index * per:(index + 1) * per]
+
+    return jax.tree.map(cut, tree)
+
+
+def to_host(tree):
+    """NumPy copies of replicated device arrays (also of arrays spanning several processes)."""
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return np.asarray(x.addressable_data(0))
+        return np.asarray(x)
+
+    return jax.tree.map(one, tree)
+
+
+def gather(x) -> np.ndarray:
+    """The global value of a batch-sharded array on every process."""
+    if not isinstance(x, jax.Array) or x.is_fully_addressable:
+        return np.asarray(x)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
+def _barrier(name: str) -> None:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def _any_process(flag: bool) -> bool:
+    """True on every process when `flag` is True on any (stop decisions must agree)."""
+    if jax.process_count() == 1:
+        return flag
+    from jax.experimental import multihost_utils
+
+    return bool(np.any(multihost_utils.process_allgather(np.array([flag]))))
 
 
 # ----------------------------------------------------------------------------- datasets
@@ -286,7 +336,7 @@ def save_state(workdir: Path, state: TrainState, meta: dict) -> None:
     """Full training state for --resume, written atomically to workdir/state."""
     tmp = Path(tempfile.mkdtemp(prefix=".state.tmp-", dir=workdir))
     try:
-        ck = ocp.StandardCheckpointer()
+        ck = checkpoint.checkpointer()
         ck.save(tmp / "tree", jax.tree.map(np.asarray, {"variables": state.variables,
                                                         "opt_state": state.opt_state, "step": state.step}))
         ck.wait_until_finished()
@@ -304,7 +354,7 @@ def load_state(workdir: Path, template: TrainState) -> tuple[TrainState, dict]:
         raise TrainingError(f"--resume: no training state in {workdir} (state/meta.json missing)")
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
                             {"variables": template.variables, "opt_state": template.opt_state, "step": template.step})
-    ck = ocp.StandardCheckpointer()
+    ck = checkpoint.checkpointer()
     try:
         tree = ck.restore(path / "tree", abstract)
     except Exception as e:  # noqa: BLE001
@@ -353,8 +403,9 @@ def evaluate_split(eval_step, variables, ds, tcfg: TrainConfig, n: int, mesh: Me
         if real % mesh.size:  # pad the last batch to the device count (repeats, not counted)
             reps = mesh.size - real % mesh.size
             b = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], reps, 0)]), b)
-        per, m0 = eval_step(variables, shard(b, mesh, True))
-        per, m0 = np.asarray(per)[:real], np.asarray(m0)[:real]
+        # every process builds the whole (small) batch, feeds its slice and gathers the outputs
+        per, m0 = eval_step(variables, shard(process_slice(b), mesh, True))
+        per, m0 = gather(per)[:real], gather(m0)[:real]
         total += float(per.sum())
         count += real
         for k in range(real):
@@ -403,18 +454,28 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
     if init_from:
         init_params, mcfg = _initial_params(init_from, mcfg, log)
     cfgs = _configs_json(mcfg, dcfg, tcfg)
+    main = jax.process_index() == 0   # with several processes only process 0 writes and logs
+    if not main:
+        log, progress = (lambda *_: None), False
     _check_workdir(workdir, cfgs, resume)
+    _barrier("jaxglue-workdir-checked")  # before process 0 writes config.json
     if mcfg.descriptor_dim != {"sift": 128, "orb": 256}[dcfg.extractor]:
         raise TrainingError(f"model descriptor_dim {mcfg.descriptor_dim} does not match the {dcfg.extractor} "
                             f"descriptors ({ {'sift': 128, 'orb': 256}[dcfg.extractor] })")
     mesh = device_mesh()
     if tcfg.batch_size % mesh.size:
         raise TrainingError(f"--batch-size {tcfg.batch_size} must be a multiple of the {mesh.size} devices")
+    # process 0 renders / mines first; the others then read its caches (or build their own)
+    if not main:
+        _barrier("jaxglue-data")
     splits = build_splits(dcfg, log)
+    if main:
+        _barrier("jaxglue-data")
     val = splits["val"] if len(splits["val"]) else splits["train"]
     val = val.subset(min(tcfg.val_pairs, len(val)), tcfg.seed) if len(val) > tcfg.val_pairs else val
     log(f"pairs: {len(splits['train'])} train, {len(splits['val'])} val (using {len(val)}), "
-        f"{len(splits['test'])} test; {mesh.size} device(s)")
+        f"{len(splits['test'])} test; {mesh.size} device(s)"
+        + (f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""))
 
     tx = make_optimizer(tcfg)
     if init_params is not None:
@@ -423,13 +484,15 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
         variables = init_variables(mcfg, jax.random.PRNGKey(tcfg.seed))
     state = TrainState(variables, tx.init(variables), jnp.zeros((), jnp.int32))
     meta = {"epoch": 0, "batch_in_epoch": 0, "best_val": None, "bad_epochs": 0, "elapsed_s": 0.0}
-    workdir.mkdir(parents=True, exist_ok=True)
+    if main:
+        workdir.mkdir(parents=True, exist_ok=True)
     if resume:
         state, meta = load_state(workdir, state)
         log(f"resumed at step {int(state.step)}, epoch {meta['epoch']}, batch {meta['batch_in_epoch']}")
-    else:
+    elif main:
         (workdir / "config.json").write_text(json.dumps(cfgs, indent=2))
-    state = shard(state, mesh, False)
+    state = shard(to_host(state), mesh, False)
+    best_variables = checkpoint.load(workdir / "best").variables if resume and (workdir / "best").is_dir() else None
     train_step = make_train_step(mcfg, tcfg, tx)
     eval_step = make_eval_step(mcfg, tcfg)
 
@@ -453,7 +516,8 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
         while meta["epoch"] < tcfg.epochs:
             epoch = meta["epoch"]
             it = iterate_batches(splits["train"].example, len(splits["train"]), tcfg.batch_size, dcfg.keypoints,
-                                 shuffle=True, seed=tcfg.seed * 100003 + epoch)
+                                 shuffle=True, seed=tcfg.seed * 100003 + epoch,
+                                 part=(jax.process_index(), jax.process_count()))
             bar = tqdm(total=steps_per_epoch, initial=meta["batch_in_epoch"], desc=f"epoch {epoch}",
                        disable=not progress, dynamic_ncols=True)
             losses_epoch, t_epoch = [], time.perf_counter()
@@ -462,17 +526,19 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
                     continue  # resume inside an epoch: the order is a function of (seed, epoch)
                 t0 = time.perf_counter()
                 state, loss = train_step(state, shard(batch, mesh, True))
-                loss = float(loss)
+                loss = float(to_host(loss))
                 if not math.isfinite(loss):
-                    raise TrainingError(f"loss is {loss} at step {int(state.step)} (epoch {epoch}, batch {k}); "
+                    raise TrainingError(f"loss is {loss} at step {int(to_host(state.step))} (epoch {epoch}, batch {k}); "
                                         f"stopped; the last good checkpoint is {workdir / 'state'}")
                 losses_epoch.append(loss)
                 meta["batch_in_epoch"] = k + 1
                 bar.set_postfix(loss=f"{loss:.3f}", pairs_s=f"{tcfg.batch_size / (time.perf_counter() - t0):.1f}")
                 bar.update(1)
                 out_of_time = tcfg.max_minutes is not None and time.perf_counter() - t_start > 60 * tcfg.max_minutes
-                out_of_steps = tcfg.max_steps is not None and int(state.step) >= tcfg.max_steps
-                if stop["flag"] or out_of_time or out_of_steps:
+                out_of_steps = tcfg.max_steps is not None and int(to_host(state.step)) >= tcfg.max_steps
+                if _any_process(stop["flag"] or out_of_time or out_of_steps):
+                    stop["flag"] = _any_process(stop["flag"])
+                    out_of_time = _any_process(out_of_time)
                     reason = "interrupt" if stop["flag"] else ("time budget" if out_of_time else "max steps")
                     break
             bar.close()
@@ -481,25 +547,31 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
                 meta["epoch"], meta["batch_in_epoch"] = epoch + 1, 0
             # validation + checkpoints at every epoch end and whenever the run stops
             v = evaluate_split(eval_step, state.variables, val, tcfg, dcfg.keypoints, mesh)
-            params = MatcherParams(jax.tree.map(np.asarray, state.variables), mcfg)
+            host_state = to_host(state)
+            params = MatcherParams(host_state.variables, mcfg)
+            step = int(host_state.step)
             sig = sigmas(params)
             improved = meta["best_val"] is None or v["loss"] < meta["best_val"]
             if epoch_done:
                 meta["bad_epochs"] = 0 if improved else meta["bad_epochs"] + 1
             if improved:
                 meta["best_val"] = v["loss"]
-                checkpoint.save(params, workdir / "best", extra={"step": int(state.step), "val": v, "configs": cfgs})
-            checkpoint.save(params, workdir / "latest", extra={"step": int(state.step), "val": v, "configs": cfgs})
+                best_variables = params.variables
+                if main:
+                    checkpoint.save(params, workdir / "best", extra={"step": step, "val": v, "configs": cfgs})
             meta["elapsed_s"] = time.perf_counter() - t_start
-            save_state(workdir, jax.tree.map(np.asarray, state), meta)
-            row = {"epoch": epoch, "complete": epoch_done, "step": int(state.step),
+            if main:
+                checkpoint.save(params, workdir / "latest", extra={"step": step, "val": v, "configs": cfgs})
+                save_state(workdir, host_state, meta)
+            row = {"epoch": epoch, "complete": epoch_done, "step": step,
                    "train_loss": float(np.mean(losses_epoch)) if losses_epoch else None,
                    "val_loss": v["loss"], "val_precision": v["precision"], "val_recall": v["recall"],
                    "val_f1": v["f1"], "sigma": None if sig is None else np.asarray(sig).round(5).tolist(),
                    "epoch_s": round(time.perf_counter() - t_epoch, 1), "elapsed_s": round(meta["elapsed_s"], 1),
                    "pairs_per_s": round(len(losses_epoch) * tcfg.batch_size / max(time.perf_counter() - t_epoch, 1e-9), 2)}
-            with open(workdir / "log.jsonl", "a") as f:
-                f.write(json.dumps(row) + "\n")
+            if main:
+                with open(workdir / "log.jsonl", "a") as f:
+                    f.write(json.dumps(row) + "\n")
             log(f"epoch {epoch}: train {row['train_loss'] if row['train_loss'] is None else round(row['train_loss'], 4)} "
                 f"val {v['loss']:.4f} P {v['precision']:.3f} R {v['recall']:.3f} F1 {v['f1']:.3f}"
                 + ("" if sig is None else " sigma " + str([[float(f"{x:.3g}") for x in r] for r in np.asarray(sig)])))
@@ -511,18 +583,19 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGINT, old_handler)
-    plot_curves(workdir)
+    if main:
+        plot_curves(workdir)
     test = None
-    if len(splits["test"]) and (workdir / "best").is_dir():
-        best = checkpoint.load(workdir / "best")
-        test = {"model": evaluate_split(eval_step, shard(best.variables, mesh, False), splits["test"], tcfg,
+    if len(splits["test"]) and best_variables is not None:
+        test = {"model": evaluate_split(eval_step, shard(best_variables, mesh, False), splits["test"], tcfg,
                                         dcfg.keypoints, mesh),
                 "mutual_nn": mutual_nn_split(splits["test"], dcfg.keypoints)}
-        (workdir / "test.json").write_text(json.dumps(test, indent=2))
+        if main:
+            (workdir / "test.json").write_text(json.dumps(test, indent=2))
         m, b = test["model"], test["mutual_nn"]
         log(f"test split ({m['pairs']} pairs): model P {m['precision']:.3f} R {m['recall']:.3f} F1 {m['f1']:.3f} | "
             f"mutual NN P {b['precision']:.3f} R {b['recall']:.3f} F1 {b['f1']:.3f}")
-    summary = {"stopped": reason, "test": test, "steps": int(state.step), "epochs": meta["epoch"], "best_val_loss": meta["best_val"],
+    summary = {"stopped": reason, "test": test, "steps": int(to_host(state.step)), "epochs": meta["epoch"], "best_val_loss": meta["best_val"],
                "elapsed_s": round(time.perf_counter() - t_start, 1), "workdir": str(workdir)}
     log(f"done ({reason}): {summary['steps']} steps, best val loss {meta['best_val']}; best model in {workdir / 'best'}")
     return summary

@@ -175,3 +175,77 @@ def test_init_from_checkpoint_switches_on_the_prior(tmp_path, cache):
     assert tuned.config.attention == "probabilistic" and tuned.config.heads == 4
     with pytest.raises(TrainingError, match="--init: path: no checkpoint folder"):
         train(MODEL, data_cfg(cache), tcfg, tmp_path / "bad", init_from=str(tmp_path / "nope"), progress=False)
+
+
+TWO_PROCESSES = textwrap.dedent("""
+    import sys, json
+    import jax, numpy as np, optax
+    pid = int(sys.argv[1])
+    jax.distributed.initialize("localhost:{port}", num_processes=2, process_id=pid)
+    from jaxglue.model import MatcherConfig, init_variables
+    from jaxglue.training import (DataConfig, TrainConfig, TrainState, build_splits, device_mesh, make_train_step,
+                                  process_slice, shard, to_host, train)
+    from jaxglue.data.pairs import iterate_batches
+    assert jax.process_count() == 2 and jax.device_count() == 2 and jax.local_device_count() == 1
+    mcfg = MatcherConfig(descriptor_dim=128, model_dim=32, layers=1, sinkhorn_iterations=10)
+    dcfg = DataConfig(cache_dir={cache!r}, keypoints=64, synthetic_sequences=3, synthetic_duration_s=1.0, max_pairs=12)
+    splits = build_splits(dcfg, log=lambda *_: None)
+    batch = next(iterate_batches(splits["train"].example, len(splits["train"]), 4, 64, shuffle=False))
+    tx = optax.sgd(1e-3)
+    v = init_variables(mcfg, jax.random.PRNGKey(0))
+    mesh = device_mesh()
+    state = shard(TrainState(v, tx.init(v), np.zeros((), np.int32)), mesh, False)
+    state, loss = make_train_step(mcfg, TrainConfig(batch_size=4), tx)(state, shard(process_slice(batch), mesh, True))
+    if pid == 0:
+        np.savez({out!r}, loss=float(to_host(loss)), *[np.asarray(x) for x in jax.tree.leaves(to_host(state.variables))])
+    train(mcfg, dcfg, TrainConfig(batch_size=2, max_steps=3, val_pairs=4), {wd!r}, progress=False,
+          log=lambda *_: None)
+    print("OK", pid)
+""")
+
+
+def test_two_processes_match_one_process(cache, tmp_path):
+    """Multi-host data parallelism, on one machine: 2 processes x 1 CPU device (gloo collectives)."""
+    import socket
+
+    import optax
+
+    from jaxglue.data.pairs import iterate_batches
+    from jaxglue.model import init_variables
+    from jaxglue.training import TrainState, build_splits, device_mesh, make_train_step, shard
+
+    # the reference: one process, one device, same batch and SGD step
+    splits = build_splits(data_cfg(cache), log=lambda *_: None)   # also fills the cache for the workers
+    batch = next(iterate_batches(splits["train"].example, len(splits["train"]), 4, 64, shuffle=False))
+    tx = optax.sgd(1e-3)
+    v = init_variables(MODEL, jax.random.PRNGKey(0))
+    mesh = device_mesh(jax.devices()[:1])
+    state = shard(TrainState(v, tx.init(v), np.zeros((), np.int32)), mesh, False)
+    state, loss = make_train_step(MODEL, TrainConfig(batch_size=4), tx)(state, shard(batch, mesh, True))
+    ref = [np.asarray(x) for x in jax.tree.leaves(state.variables)]
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    script = TWO_PROCESSES.format(port=port, cache=str(cache), out=str(tmp_path / "step.npz"), wd=str(tmp_path / "mh"))
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": ""}
+    procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True, env=env) for i in range(2)]
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    for p, o in zip(procs, outs):
+        assert p.returncode == 0 and "OK" in o, o[-3000:]
+    got = np.load(tmp_path / "step.npz")
+    assert abs(float(got["loss"]) - float(loss)) < 1e-5
+    err = max(float(np.abs(got[f"arr_{k}"] - r).max()) for k, r in enumerate(ref))
+    assert err < 1e-6, err
+    # the 2-process train() run wrote one consistent run folder (process 0 only) ...
+    wd = tmp_path / "mh"
+    for name in ("config.json", "state/meta.json", "latest/jaxglue.json", "best/jaxglue.json", "log.jsonl"):
+        assert (wd / name).is_file(), name
+    rows = [json.loads(x) for x in (wd / "log.jsonl").read_text().splitlines()]
+    assert len(rows) == 1 and rows[0]["step"] == 3
+    # ... with the losses of the same run in one process on one device
+    run(tmp_path, cache, "single", 3)
+    single = json.loads((tmp_path / "single" / "log.jsonl").read_text().splitlines()[0])
+    np.testing.assert_allclose(rows[0]["train_loss"], single["train_loss"], rtol=1e-4)
+    np.testing.assert_allclose(rows[0]["val_loss"], single["val_loss"], rtol=1e-4)

@@ -360,11 +360,22 @@ def collate(examples: list) -> TrainingBatch:
 
 
 def iterate_batches(example, count: int, batch_size: int, n: int, shuffle: bool = True, seed: int = 0,
-                    drop_last: bool = True, prefetch: int = 2) -> Iterator[TrainingBatch]:
-    """Batches of `example(k, n)` for k in a (seeded) order, built in a background thread."""
+                    drop_last: bool = True, prefetch: int = 2, part: tuple[int, int] = (0, 1)
+                    ) -> Iterator[TrainingBatch]:
+    """Batches of `example(k, n)` for k in a (seeded) order, built in a background thread.
+
+    part = (index, count): yield only that contiguous share of every batch (multi-process
+    training: each process loads its slice of the global batch; batch_size % count == 0).
+    """
     order = np.random.default_rng(seed).permutation(count) if shuffle else np.arange(count)
     stop = len(order) - (len(order) % batch_size if drop_last else 0)
     chunks = [order[s:s + batch_size] for s in range(0, stop, batch_size)]
+    p, parts = part
+    if parts > 1:
+        if batch_size % parts:
+            raise ValueError(f"batch_size: {batch_size} is not divisible into {parts} process shares")
+        per = batch_size // parts
+        chunks = [c[p * per:(p + 1) * per] for c in chunks]
     q: queue.Queue = queue.Queue(maxsize=max(prefetch, 1))
     DONE = object()
 
