@@ -1,80 +1,334 @@
-"""Time ``jaxglue.match`` end to end (NumPy in, matches out) on this machine.
+"""Speed of ``jaxglue.match`` and of training on this machine (not a test: run it by hand).
 
-    python benchmarks/match_speed.py --keypoints 512 --layers 2 9 --repeats 20
+    python benchmarks/match_speed.py                       # everything below, ~10 min on 2 cores
+    python benchmarks/match_speed.py --only sweep --keypoints 512 --layers 2 9
+    python benchmarks/match_speed.py --out bench.json      # also write the results as JSON
 
-Reports, per configuration: compile time of the first call (separately), then the median and
-the 10th/90th percentiles of the wall time over `--repeats` calls after warm-up. Random
-keypoints/descriptors: the cost does not depend on their values. Writes JSON with --out.
+Sections (``--only`` picks some):
+
+* ``sweep``: median ms/pair of ``jaxglue.match`` end to end (NumPy in, matches out) after
+  warm-up, first-call (compile) time separately; one factor at a time around the reference
+  (N = 512, L = 2, probabilistic prior, 100 Sinkhorn iterations), or the full grid with
+  ``--grid``: N x L x attention x iterations.
+* ``breakdown``: the reference configuration split into host-side checks and padding,
+  host<->device transfer, GNN, score matrix, Sinkhorn and match extraction (each part jitted
+  and timed alone on device arrays); the machine's float32 matmul rate (a 2048^3 ``jnp.dot``)
+  measured in the same run and the GNN's achieved fraction of it, from a FLOP count.
+* ``batch``: throughput of ``jaxglue.match_batch`` for B = 1, 4, 8, 16 against B single calls.
+* ``train``: the training step (projection loss, Adam) at N = 512, L = 2, batch 8, pairs/s.
+* ``compile``: compilations of ``jaxglue.match`` over a sweep of keypoint counts (one per
+  bucket pair expected, none on repeats).
+* ``memory``: peak memory of a match at N = 2048 (XLA's buffer plan and the process's peak RSS,
+  measured in a fresh subprocess).
+
+Every time is a median over ``--repeats`` calls after 2 warm-up calls; inputs are random (the
+cost does not depend on the values). Compare numbers only within one run on one machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
+import subprocess
+import sys
 import time
 
 import numpy as np
 
 import jaxglue
 
+SIZE = (480, 640)
+SECTIONS = ("sweep", "breakdown", "batch", "train", "compile", "memory")
 
-def time_config(cfg: jaxglue.MatcherConfig, n: int, repeats: int, seed: int = 0) -> dict:
+
+def reference_config(**kw) -> jaxglue.MatcherConfig:
+    base = dict(descriptor_dim=256, model_dim=256, layers=2, heads=1, attention="probabilistic",
+                sinkhorn_iterations=100)
+    base.update(kw)
+    if base["attention"] == "none" and "heads" not in kw:
+        base["heads"] = 4  # the SuperGlue configuration
+    return jaxglue.MatcherConfig(**base)
+
+
+def random_pair(cfg: jaxglue.MatcherConfig, n: int, seed: int = 0):
     rng = np.random.default_rng(seed)
-    size = (480, 640)
-    params = jaxglue.init(cfg, seed)
-    kA = rng.uniform([0, 0], [639, 479], (n, 2))
-    kB = np.clip(kA + rng.normal(0, 3, (n, 2)), 0, 479)
+    kA = rng.uniform([0, 0], [639, 479], (n, 2)).astype(np.float32)
+    kB = np.clip(kA + rng.normal(0, 3, (n, 2)), 0, 479).astype(np.float32)
     dA = rng.normal(size=(n, cfg.descriptor_dim)).astype(np.float32)
-    dB = dA + 0.3 * rng.normal(size=dA.shape).astype(np.float32)
-    prior = None
-    if cfg.uses_prior:
-        prior = jaxglue.prior_from_homography(kA, kB, np.eye(3), size, size)
+    dB = (dA + 0.3 * rng.normal(size=dA.shape)).astype(np.float32)
+    prior = jaxglue.prior_from_homography(kA, kB, np.eye(3), SIZE, SIZE) if cfg.uses_prior else None
+    if prior is not None:
+        prior = jaxglue.Prior(*(np.asarray(x) for x in prior))
+    return (kA, kB), (dA, dB), prior
+
+
+def median_time(fn, repeats: int, warmup: int = 2) -> tuple[float, float]:
+    """(first call s, median of `repeats` later calls in ms); fn must block until done."""
     t0 = time.perf_counter()
-    jaxglue.match(params, (kA, kB), (dA, dB), prior, image_size=size)
+    fn()
     first = time.perf_counter() - t0
-    for _ in range(2):  # warm-up
-        jaxglue.match(params, (kA, kB), (dA, dB), prior, image_size=size)
+    for _ in range(warmup):
+        fn()
     ts = []
     for _ in range(repeats):
         t = time.perf_counter()
-        jaxglue.match(params, (kA, kB), (dA, dB), prior, image_size=size)
+        fn()
         ts.append(time.perf_counter() - t)
-    ms = 1e3 * np.array(ts)
-    return {"keypoints": n, "layers": cfg.layers, "heads": cfg.heads, "attention": cfg.attention,
-            "model_dim": cfg.model_dim, "descriptor_dim": cfg.descriptor_dim,
-            "sinkhorn_iterations": cfg.sinkhorn_iterations,
-            "first_call_s": round(first, 3), "compile_s_approx": round(first - np.median(ts), 3),
-            "median_ms": round(float(np.median(ms)), 2), "p10_ms": round(float(np.percentile(ms, 10)), 2),
-            "p90_ms": round(float(np.percentile(ms, 90)), 2), "repeats": repeats}
+    return first, 1e3 * float(np.median(ts))
+
+
+# ----------------------------------------------------------------------------- sections
+
+def sweep(args) -> list[dict]:
+    ref = dict(n=512, layers=2, attention="probabilistic", iters=100)
+    if args.grid:
+        combos = list(itertools.product(args.keypoints, args.layers, args.attention, args.iterations))
+    else:  # one factor at a time around the reference
+        combos = {(ref["n"], ref["layers"], ref["attention"], ref["iters"])}
+        combos |= {(n, ref["layers"], ref["attention"], ref["iters"]) for n in args.keypoints}
+        combos |= {(ref["n"], L, a, ref["iters"]) for L in args.layers for a in args.attention}
+        combos |= {(ref["n"], ref["layers"], ref["attention"], it) for it in args.iterations}
+        combos = sorted(combos, key=lambda c: (c[2], c[1], c[0], c[3]))
+    rows = []
+    for n, L, mode, iters in combos:
+        cfg = reference_config(layers=L, attention=mode, sinkhorn_iterations=iters)
+        params = jaxglue.init(cfg, 0)
+        kpts, desc, prior = random_pair(cfg, n)
+        first, ms = median_time(lambda: jaxglue.match(params, kpts, desc, prior, image_size=SIZE), args.repeats)
+        row = {"keypoints": n, "layers": L, "attention": mode, "heads": cfg.heads, "sinkhorn_iterations": iters,
+               "median_ms": round(ms, 2), "first_call_s": round(first, 2)}
+        rows.append(row)
+        print(f"  N={n:5d} L={L} {mode:13s} heads={cfg.heads} iters={iters:3d}: {ms:8.1f} ms/pair  "
+              f"(first call {first:.2f} s)", flush=True)
+    return rows
+
+
+def gnn_flops(cfg: jaxglue.MatcherConfig, n: int, m: int) -> dict:
+    """Multiply-add FLOPs (2 per MAC) of the matmuls of one forward pass."""
+    D = cfg.model_dim
+    per_image_step = lambda a, b: 2 * a * D * D * 3 + 2 * a * b * D * 2 + 2 * a * D * D + 2 * a * (2 * D) * (2 * D) \
+        + 2 * a * (2 * D) * D  # q/k/v, logits + messages, merge, MLP 2D->2D->D
+    gnn = cfg.layers * (per_image_step(n, n) + per_image_step(m, m) + per_image_step(n, m) + per_image_step(m, n))
+    enc = 0
+    if cfg.descriptor_dim != D:
+        enc += 2 * (n + m) * cfg.descriptor_dim * D
+    if cfg.keypoint_encoder:
+        dims = (3, *cfg.keypoint_encoder_layers, D)
+        enc += sum(2 * (n + m) * a * b for a, b in zip(dims[:-1], dims[1:]))
+    final = 2 * (n + m) * D * D + 2 * n * m * D  # final projection + score matrix
+    return {"gnn": gnn, "encoders": enc, "final_and_scores": final, "total": gnn + enc + final}
+
+
+def matmul_rate(repeats: int, size: int = 2048) -> float:
+    import jax
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.PRNGKey(0), (size, size), jnp.float32)
+    b = jax.random.normal(jax.random.PRNGKey(1), (size, size), jnp.float32)
+    f = jax.jit(jnp.dot)
+    _, ms = median_time(lambda: f(a, b).block_until_ready(), repeats)
+    return 2 * size**3 / (ms / 1e3)
+
+
+def breakdown(args) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from jaxglue.api import _match_padded, pad_pair
+    from jaxglue.model import extract_matches, forward
+    from jaxglue.sinkhorn import log_optimal_transport, optimal_transport_scaling
+
+    n, R = 512, args.repeats
+    cfg = reference_config()
+    params = jaxglue.init(cfg, 0)
+    kpts, desc, prior = random_pair(cfg, n)
+    _, t_match = median_time(lambda: jaxglue.match(params, kpts, desc, prior, image_size=SIZE), R)
+    _, t_pad = median_time(lambda: pad_pair(params, kpts, desc, prior, image_size=SIZE), R)
+    batch, _ = pad_pair(params, kpts, desc, prior, image_size=SIZE)
+    _, t_put = median_time(lambda: jax.block_until_ready(jax.device_put(batch)), R)
+    dev = jax.device_put(batch)
+    run_padded = lambda: jax.block_until_ready(_match_padded(params, dev, False))
+    _, t_padded = median_time(run_padded, R)
+    fwd = jax.jit(forward)
+    _, t_fwd = median_time(lambda: fwd(params, dev).block_until_ready(), R)
+    log_P = fwd(params, dev)
+    ext = jax.jit(extract_matches, static_argnums=3)
+    _, t_ext = median_time(lambda: jax.block_until_ready(ext(log_P, dev.mask0, dev.mask1, 0.2)), R)
+    D = cfg.model_dim
+    f0 = jax.random.normal(jax.random.PRNGKey(0), (1, n, D))
+    f1 = jax.random.normal(jax.random.PRNGKey(1), (1, n, D))
+    W = jax.random.normal(jax.random.PRNGKey(2), (D, D)) / 16
+    score = jax.jit(lambda a, b: jnp.einsum("bnd,bmd->bnm", a @ W, b @ W) / 16.0)
+    _, t_score = median_time(lambda: score(f0, f1).block_until_ready(), R)
+    S = score(f0, f1) * 0.05
+    ot = jax.jit(optimal_transport_scaling, static_argnums=2)
+    _, t_sink = median_time(lambda: ot(S, 1.0, cfg.sinkhorn_iterations, dev.mask0, dev.mask1).block_until_ready(), R)
+    ot_log = jax.jit(log_optimal_transport, static_argnums=2)
+    _, t_sink_log = median_time(lambda: ot_log(S, 1.0, cfg.sinkhorn_iterations, dev.mask0, dev.mask1)
+                                .block_until_ready(), R)
+    t_gnn = t_fwd - t_sink - t_score
+    rate = matmul_rate(R)
+    fl = gnn_flops(cfg, n, n)
+    out = {"keypoints": n, "match_ms": t_match, "checks_and_padding_ms": t_pad, "host_to_device_ms": t_put,
+           "device_forward_and_extract_ms": t_padded, "forward_ms": t_fwd, "gnn_ms": t_gnn,
+           "score_matrix_ms": t_score, "sinkhorn_ms": t_sink, "sinkhorn_log_domain_ms": t_sink_log,
+           "extract_ms": t_ext, "overhead_ms": t_match - t_padded,
+           "sinkhorn_fraction_of_match": t_sink / t_match, "matmul_gflops": rate / 1e9,
+           "flops": fl, "gnn_gflops_achieved": (fl["gnn"] + fl["encoders"]) / (t_gnn / 1e3) / 1e9}
+    out["gnn_fraction_of_matmul_rate"] = out["gnn_gflops_achieved"] / out["matmul_gflops"]
+    out["floor_ms"] = fl["total"] / rate * 1e3
+    for k in ("match_ms", "checks_and_padding_ms", "host_to_device_ms", "device_forward_and_extract_ms",
+              "forward_ms", "gnn_ms", "score_matrix_ms", "sinkhorn_ms", "sinkhorn_log_domain_ms", "extract_ms",
+              "overhead_ms"):
+        print(f"  {k:32s} {out[k]:8.2f}")
+    print(f"  matmul rate {rate / 1e9:.0f} GFLOP/s (2048^3 jnp.dot); forward {fl['total'] / 1e9:.2f} GFLOP "
+          f"(GNN {fl['gnn'] / 1e9:.2f}), floor {out['floor_ms']:.1f} ms; GNN achieves "
+          f"{out['gnn_gflops_achieved']:.0f} GFLOP/s = {100 * out['gnn_fraction_of_matmul_rate']:.0f} % of the rate; "
+          f"Sinkhorn = {100 * out['sinkhorn_fraction_of_match']:.1f} % of match", flush=True)
+    return out
+
+
+def batch_throughput(args) -> list[dict]:
+    import jax
+
+    from jaxglue.api import pad_pair
+
+    cfg = reference_config()
+    params = jaxglue.init(cfg, 0)
+    kpts, desc, prior = random_pair(cfg, 512)
+    _, single = median_time(lambda: jaxglue.match(params, kpts, desc, prior, image_size=SIZE), args.repeats)
+    one, _ = pad_pair(params, kpts, desc, prior, image_size=SIZE)
+    rows = []
+    for B in (1, 4, 8, 16):
+        batch = jax.tree.map(lambda x: np.repeat(x, B, 0), one)
+        run = lambda: jax.block_until_ready(jaxglue.match_batch(params, batch).matches0)
+        first, ms = median_time(run, max(3, args.repeats // 2))
+        rows.append({"batch": B, "ms_per_call": ms, "pairs_per_s": B / (ms / 1e3),
+                     "speedup_vs_single_calls": B * single / ms, "first_call_s": first})
+        print(f"  B={B:2d}: {ms:8.1f} ms/call, {B / (ms / 1e3):6.1f} pairs/s, "
+              f"{B * single / ms:.2f}x the throughput of {B} single calls ({single:.1f} ms each)", flush=True)
+    return rows
+
+
+def train_step(args) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from jaxglue.data.pairs import TrainingBatch
+    from jaxglue.model import MatcherConfig, PairBatch, init_variables
+    from jaxglue.training import TrainConfig, TrainState, make_optimizer, make_train_step
+
+    B, n = 8, 512
+    mcfg = MatcherConfig()  # training default: SIFT 128-d descriptors, D = 256, L = 2
+    tcfg = TrainConfig(batch_size=B)
+    rng = np.random.default_rng(0)
+    k0 = rng.uniform([0, 0], [639, 479], (B, n, 2)).astype(np.float32)
+    k1 = np.clip(k0 + rng.normal(0, 2, k0.shape), 0, 479).astype(np.float32)
+    d = rng.normal(size=(B, n, 128)).astype(np.float32)
+    prior = jaxglue.prior_from_homography(k0[0], k1[0], np.eye(3), SIZE, SIZE)
+    prior = jaxglue.Prior(*(np.repeat(np.asarray(x)[None], B, 0) for x in prior))
+    ones, mask = np.ones((B, n), np.float32), np.ones((B, n), bool)
+    size = np.tile(np.array(SIZE, np.float32), (B, 1))
+    pairs = PairBatch(k0, k1, d, d + 0.1, ones, ones, mask, mask, size, size, prior)
+    gt = np.tile(np.arange(n, dtype=np.int32), (B, 1))
+    dist = np.full((B, n, n), np.inf, np.float32)
+    dist[:, np.arange(n), np.arange(n)] = 1.0
+    batch = jax.device_put(TrainingBatch(pairs, gt, gt, dist))
+    tx = make_optimizer(tcfg)
+    v = init_variables(mcfg, jax.random.PRNGKey(0))
+    state = {"s": TrainState(v, tx.init(v), jnp.zeros((), jnp.int32))}
+    step = make_train_step(mcfg, tcfg, tx)
+
+    def run():
+        state["s"], loss = step(state["s"], batch)
+        loss.block_until_ready()
+
+    first, ms = median_time(run, max(3, args.repeats // 3))
+    out = {"batch": B, "keypoints": n, "layers": mcfg.layers, "step_ms": ms, "pairs_per_s": B / (ms / 1e3),
+           "compile_s": first}
+    print(f"  train step N={n} L={mcfg.layers} B={B}: {ms:.0f} ms = {out['pairs_per_s']:.1f} pairs/s "
+          f"(first call {first:.1f} s)", flush=True)
+    return out
+
+
+def compile_counts(args) -> dict:
+    from jaxglue.api import _match_padded, bucket_size
+
+    cfg = reference_config(sinkhorn_iterations=20)
+    params = jaxglue.init(cfg, 0)
+    counts = (100, 200, 250, 300, 400, 500, 512, 600, 700, 1000, 1024, 300, 100)
+    before = _match_padded._cache_size()
+    for n in counts:
+        kpts, desc, prior = random_pair(cfg, n, seed=n)
+        jaxglue.match(params, kpts, desc, prior, image_size=SIZE)
+    compiled = _match_padded._cache_size() - before
+    buckets = len({bucket_size(n) for n in counts})
+    print(f"  {len(counts)} calls with keypoint counts {counts}: {compiled} compilations, "
+          f"{buckets} distinct buckets", flush=True)
+    return {"counts": counts, "compilations": compiled, "buckets": buckets}
+
+
+MEMORY_CHILD = """
+import json, resource, numpy as np, jax, jaxglue, sys
+sys.path.insert(0, {here!r})
+from match_speed import SIZE, random_pair, reference_config
+from jaxglue.api import _match_padded, pad_pair
+cfg = reference_config()
+params = jaxglue.init(cfg, 0)
+kpts, desc, prior = random_pair(cfg, 2048)
+batch, _ = pad_pair(params, kpts, desc, prior, image_size=SIZE)
+compiled = _match_padded.lower(params, batch, False).compile()
+ma = compiled.memory_analysis()
+jaxglue.match(params, kpts, desc, prior, image_size=SIZE)
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps({{"keypoints": 2048, "xla_temp_mb": ma.temp_size_in_bytes / 2**20,
+                  "xla_argument_mb": ma.argument_size_in_bytes / 2**20,
+                  "xla_output_mb": ma.output_size_in_bytes / 2**20, "peak_rss_mb": peak}}))
+"""
+
+
+def memory(args) -> dict:
+    here = os.path.dirname(os.path.abspath(__file__))
+    r = subprocess.run([sys.executable, "-c", MEMORY_CHILD.format(here=here)], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(r.stderr[-2000:])
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    print(f"  N=2048: XLA temporaries {out['xla_temp_mb']:.0f} MB, arguments {out['xla_argument_mb']:.0f} MB, "
+          f"peak RSS of the process {out['peak_rss_mb']:.0f} MB", flush=True)
+    return out
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--keypoints", type=int, nargs="+", default=[512])
-    ap.add_argument("--layers", type=int, nargs="+", default=[2, 9])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    ap.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS))
+    ap.add_argument("--keypoints", type=int, nargs="+", default=[256, 512, 1024, 2048])
+    ap.add_argument("--layers", type=int, nargs="+", default=[1, 2, 3, 9])
     ap.add_argument("--attention", nargs="+", default=["probabilistic", "none"])
-    ap.add_argument("--sinkhorn-iterations", type=int, default=100)
-    ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--out", help="write results as JSON here")
+    ap.add_argument("--iterations", type=int, nargs="+", default=[20, 50, 100])
+    ap.add_argument("--grid", action="store_true", help="sweep the full grid instead of one factor at a time")
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--out", help="write the results as JSON here")
     args = ap.parse_args()
-    rows = []
-    for n in args.keypoints:
-        for L in args.layers:
-            for mode in args.attention:
-                cfg = jaxglue.MatcherConfig(descriptor_dim=256, model_dim=256, layers=L,
-                                            heads=1 if mode != "none" else 4, attention=mode,
-                                            sinkhorn_iterations=args.sinkhorn_iterations)
-                r = time_config(cfg, n, args.repeats)
-                rows.append(r)
-                print(f"N={n:5d} L={L} {mode:13s} heads={r['heads']} D=256 iters={cfg.sinkhorn_iterations}: "
-                      f"median {r['median_ms']:7.1f} ms  (p10 {r['p10_ms']:.1f}, p90 {r['p90_ms']:.1f}; "
-                      f"first call {r['first_call_s']:.2f} s)", flush=True)
+    import jax
+
+    meta = {"machine": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
+            "jax": jax.__version__, "jaxglue": jaxglue.__version__, "repeats": args.repeats,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "time": time.strftime("%Y-%m-%d %H:%M:%S")}
+    results: dict = {"meta": meta}
+    fns = {"sweep": sweep, "breakdown": breakdown, "batch": batch_throughput, "train": train_step,
+           "compile": compile_counts, "memory": memory}
+    for name in SECTIONS:
+        if name in args.only:
+            print(f"[{name}]", flush=True)
+            results[name] = fns[name](args)
     if args.out:
-        meta = {"machine": platform.platform(), "cpus": os.cpu_count(), "jax": __import__("jax").__version__}
         with open(args.out, "w") as f:
-            json.dump({"meta": meta, "results": rows}, f, indent=2)
+            json.dump(results, f, indent=2)
+        print(f"written {args.out}")
 
 
 if __name__ == "__main__":
