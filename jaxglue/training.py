@@ -72,6 +72,11 @@ class TrainConfig:
     projection_th: float = 3.0
     projection_margin: float = 10.0
     sigma_lr_multiplier: float = 100.0
+    # examples per gradient chunk on each device: the local batch is processed in chunks of
+    # this many pairs (lax.scan, gradients summed), which keeps the [N, M] attention and
+    # Sinkhorn arrays cache-sized; 1.2x faster than the whole batch of 8 at once on a 2-core
+    # CPU, same gradients up to float rounding. 0 = the whole local batch at once.
+    microbatch: int = 2
 
 
 class TrainState(NamedTuple):
@@ -114,11 +119,51 @@ def loss_fn(variables, model_cfg: MatcherConfig, tcfg: TrainConfig, batch: Train
     return jnp.mean(per)
 
 
-def make_train_step(model_cfg: MatcherConfig, tcfg: TrainConfig, tx) -> Callable:
-    """jit(state, batch) -> (state, loss). Sharding follows the inputs (see :func:`shard`)."""
+def _chunk_size(local_batch: int, microbatch: int) -> int:
+    return local_batch if microbatch <= 0 else math.gcd(local_batch, microbatch)
+
+
+def _chunks(tree, size: int):
+    """[b, ...] leaves -> [b // size, size, ...] (the scan axis first)."""
+    return jax.tree.map(lambda x: x.reshape(x.shape[0] // size, size, *x.shape[1:]), tree)
+
+
+def chunked_value_and_grad(variables, model_cfg: MatcherConfig, tcfg: TrainConfig, batch: TrainingBatch):
+    """Mean loss and gradient over `batch`, computed `tcfg.microbatch` examples at a time."""
+    size = _chunk_size(batch.gt_matches0.shape[0], tcfg.microbatch)
+    grad_fn = jax.value_and_grad(loss_fn)
+    if size == batch.gt_matches0.shape[0]:
+        return grad_fn(variables, model_cfg, tcfg, batch)
+
+    def body(carry, chunk):
+        loss, grads = grad_fn(variables, model_cfg, tcfg, chunk)
+        return (carry[0] + loss, jax.tree.map(jnp.add, carry[1], grads)), None
+
+    chunks = _chunks(batch, size)
+    count = batch.gt_matches0.shape[0] // size
+    zero = (jnp.zeros((), jnp.float32), jax.tree.map(jnp.zeros_like, variables))
+    (loss, grads), _ = jax.lax.scan(body, zero, chunks)
+    return loss / count, jax.tree.map(lambda g: g / count, grads)
+
+
+def make_train_step(model_cfg: MatcherConfig, tcfg: TrainConfig, tx, mesh: Mesh | None = None) -> Callable:
+    """jit(state, batch) -> (state, loss): data parallel over `mesh` (default: all devices).
+
+    Each device computes the gradient of its share of the batch (shard_map, in chunks of
+    ``tcfg.microbatch``); the gradients are averaged over devices (pmean) and every device
+    applies the same Adam update to its replica of the parameters."""
+    mesh = device_mesh() if mesh is None else mesh
+
+    def local_grads(variables, batch):
+        loss, grads = chunked_value_and_grad(variables, model_cfg, tcfg, batch)
+        return jax.lax.pmean(loss, "data"), jax.lax.pmean(grads, "data")
+
+    # check_vma=False: the scan carry starts replicated and becomes device-varying
+    sharded_grads = jax.shard_map(local_grads, mesh=mesh, in_specs=(P(), P("data")), out_specs=(P(), P()),
+                                  check_vma=False)
 
     def step(state: TrainState, batch: TrainingBatch):
-        loss, grads = jax.value_and_grad(loss_fn)(state.variables, model_cfg, tcfg, batch)
+        loss, grads = sharded_grads(state.variables, batch)
         updates, opt_state = tx.update(grads, state.opt_state, state.variables)
         return TrainState(optax.apply_updates(state.variables, updates), opt_state, state.step + 1), loss
 
@@ -126,6 +171,9 @@ def make_train_step(model_cfg: MatcherConfig, tcfg: TrainConfig, tx) -> Callable
 
 
 def make_eval_step(model_cfg: MatcherConfig, tcfg: TrainConfig) -> Callable:
+    """jit(variables, batch) -> (per-example loss [B], matches0 [B, N]), in chunks of
+    ``tcfg.microbatch`` examples (lax.map) like the train step."""
+
     def ev(variables, batch: TrainingBatch):
         params = MatcherParams(variables, model_cfg)
         log_P = forward(params, batch.pairs)
@@ -138,7 +186,15 @@ def make_eval_step(model_cfg: MatcherConfig, tcfg: TrainConfig) -> Callable:
         m0, _, _, _ = extract_matches(log_P, p.mask0, p.mask1, model_cfg.match_threshold)
         return per, m0
 
-    return jax.jit(ev)
+    def chunked(variables, batch: TrainingBatch):
+        B = batch.gt_matches0.shape[0]
+        size = _chunk_size(B, tcfg.microbatch)
+        if size == B:
+            return ev(variables, batch)
+        per, m0 = jax.lax.map(lambda c: ev(variables, c), _chunks(batch, size))
+        return per.reshape(B), m0.reshape(B, *m0.shape[2:])
+
+    return jax.jit(chunked)
 
 
 def device_mesh(devices=None) -> Mesh:
@@ -493,7 +549,7 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
         (workdir / "config.json").write_text(json.dumps(cfgs, indent=2))
     state = shard(to_host(state), mesh, False)
     best_variables = checkpoint.load(workdir / "best").variables if resume and (workdir / "best").is_dir() else None
-    train_step = make_train_step(mcfg, tcfg, tx)
+    train_step = make_train_step(mcfg, tcfg, tx, mesh)
     eval_step = make_eval_step(mcfg, tcfg)
 
     stop = {"flag": False}

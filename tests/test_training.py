@@ -113,7 +113,7 @@ TWO_DEVICES = textwrap.dedent("""
         mesh = device_mesh(devices)
         v = init_variables(mcfg, jax.random.PRNGKey(0))
         state = shard(TrainState(v, tx.init(v), np.zeros((), np.int32)), mesh, False)
-        step = make_train_step(mcfg, tcfg, tx)
+        step = make_train_step(mcfg, tcfg, tx, mesh)
         b = shard(batch, mesh, True)
         assert len(b.pairs.kpts0.sharding.device_set) == len(devices)
         state, loss = step(state, b)
@@ -221,7 +221,7 @@ def test_two_processes_match_one_process(cache, tmp_path):
     v = init_variables(MODEL, jax.random.PRNGKey(0))
     mesh = device_mesh(jax.devices()[:1])
     state = shard(TrainState(v, tx.init(v), np.zeros((), np.int32)), mesh, False)
-    state, loss = make_train_step(MODEL, TrainConfig(batch_size=4), tx)(state, shard(batch, mesh, True))
+    state, loss = make_train_step(MODEL, TrainConfig(batch_size=4), tx, mesh)(state, shard(batch, mesh, True))
     ref = [np.asarray(x) for x in jax.tree.leaves(state.variables)]
 
     with socket.socket() as s:
@@ -249,3 +249,23 @@ def test_two_processes_match_one_process(cache, tmp_path):
     single = json.loads((tmp_path / "single" / "log.jsonl").read_text().splitlines()[0])
     np.testing.assert_allclose(rows[0]["train_loss"], single["train_loss"], rtol=1e-4)
     np.testing.assert_allclose(rows[0]["val_loss"], single["val_loss"], rtol=1e-4)
+
+
+def test_chunked_gradient_equals_whole_batch_gradient(cache):
+    """TrainConfig.microbatch changes the schedule, not the numbers."""
+    from jaxglue.data.pairs import iterate_batches
+    from jaxglue.model import init_variables
+    from jaxglue.training import build_splits, chunked_value_and_grad
+
+    splits = build_splits(data_cfg(cache), log=lambda *_: None)
+    batch = next(iterate_batches(splits["train"].example, len(splits["train"]), 4, 64, shuffle=False))
+    v = init_variables(MODEL, jax.random.PRNGKey(1))
+    ref_loss, ref = chunked_value_and_grad(v, MODEL, TrainConfig(microbatch=0), batch)
+    for mb in (1, 2, 3):  # 3 does not divide 4: chunks of gcd(4, 3) = 1
+        loss, g = chunked_value_and_grad(v, MODEL, TrainConfig(microbatch=mb), batch)
+        np.testing.assert_allclose(float(loss), float(ref_loss), rtol=1e-5)
+        top = max(float(np.abs(b).max()) for b in jax.tree.leaves(ref))
+        for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(ref)):
+            # float32 summation order only; some leaves (key biases) have an exactly-zero gradient
+            scale = max(float(np.abs(b).max()), 1e-3 * top)
+            assert float(np.abs(a - b).max()) <= 1e-4 * scale
