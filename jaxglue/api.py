@@ -57,9 +57,23 @@ def bucket_size(n: int) -> int:
     return int(np.ceil(n / 1024) * 1024)
 
 
+# pairs per forward pass inside match_batch: on a CPU a whole batch's [B, N, M] attention and
+# Sinkhorn arrays fall out of cache and run slower than the same pairs one at a time (lax.map)
+BATCH_CHUNK = 2
+
+
+def _forward_chunked(params: MatcherParams, batch: PairBatch, chunk: int):
+    B = batch.kpts0.shape[0]
+    if B <= chunk or B % chunk:
+        return forward(params, batch)
+    chunks = jax.tree.map(lambda x: x.reshape(B // chunk, chunk, *x.shape[1:]), batch)
+    log_P = jax.lax.map(lambda b: forward(params, b), chunks)
+    return log_P.reshape(B, *log_P.shape[2:])
+
+
 @partial(jax.jit, static_argnames=("with_log_assignment",))
 def _match_padded(params: MatcherParams, batch: PairBatch, with_log_assignment: bool):
-    log_P = forward(params, batch)
+    log_P = _forward_chunked(params, batch, BATCH_CHUNK)
     m0, m1, s0, s1 = extract_matches(log_P, batch.mask0, batch.mask1, params.config.match_threshold)
     return m0, m1, s0, s1, (log_P if with_log_assignment else None)
 
