@@ -141,6 +141,13 @@ def draw_attention(params, pair, prior, pred0, valid0, img0, img1, path: Path, q
     return path
 
 
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    _plt().close(fig)
+    return Path(path)
+
+
 def plot_f1_curve(res: dict, threshold: float, path: Path) -> Path:
     """F1 over the confidence threshold for the models; baselines as horizontal lines."""
     plt = _plt()
@@ -154,10 +161,7 @@ def plot_f1_curve(res: dict, threshold: float, path: Path) -> Path:
     ax.axvline(threshold, color="grey", lw=0.8)
     ax.set(xlabel="match confidence threshold", ylabel="F1", ylim=(0, 1), title="F1 over threshold")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return Path(path)
+    return _save(fig, path)
 
 
 def plot_prior_noise(res: dict, path: Path) -> Path:
@@ -175,10 +179,7 @@ def plot_prior_noise(res: dict, path: Path) -> Path:
     ax.set_xticks(range(len(levels)), levels, rotation=20, fontsize=8)
     ax.set(xlabel="prior error (rotation / translation)", ylabel="F1", ylim=(0, 1), title="robustness to the prior")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return Path(path)
+    return _save(fig, path)
 
 
 def plot_per_gap(res: dict, support_px: float, path: Path) -> Path:
@@ -197,7 +198,4 @@ def plot_per_gap(res: dict, support_px: float, path: Path) -> Path:
     ax2.set_ylabel("GT error proxy (px)")
     ax.legend(fontsize=7, loc="lower left")
     ax.set_title("per frame gap")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return Path(path)
+    return _save(fig, path)
