@@ -390,7 +390,7 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
 
 def save_state(workdir: Path, state: TrainState, meta: dict) -> None:
     """Full training state for --resume, written atomically to workdir/state."""
-    tmp = Path(tempfile.mkdtemp(prefix=".state.tmp-", dir=workdir))
+    tmp = Path(tempfile.mkdtemp(prefix=".state.tmp-", dir=Path(workdir).absolute()))
     try:
         ck = checkpoint.checkpointer()
         ck.save(tmp / "tree", jax.tree.map(np.asarray, {"variables": state.variables,
@@ -405,7 +405,7 @@ def save_state(workdir: Path, state: TrainState, meta: dict) -> None:
 
 
 def load_state(workdir: Path, template: TrainState) -> tuple[TrainState, dict]:
-    path = workdir / "state"
+    path = Path(workdir).absolute() / "state"
     if not (path / "meta.json").is_file():
         raise TrainingError(f"--resume: no training state in {workdir} (state/meta.json missing)")
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
@@ -505,7 +505,7 @@ def _initial_params(path: str, requested: MatcherConfig, log) -> tuple[MatcherPa
 def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Path, resume: bool = False,
           init_from: str | None = None, progress: bool = True, log=print) -> dict:
     """Train; returns a summary (best validation loss, steps, times). Raises TrainingError."""
-    workdir = Path(workdir)
+    workdir = Path(workdir).absolute()  # orbax needs absolute paths
     init_params = None
     if init_from:
         init_params, mcfg = _initial_params(init_from, mcfg, log)

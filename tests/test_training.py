@@ -3,6 +3,7 @@ data parallelism on 2 fake CPU devices, Ctrl-C, and bad input."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -54,6 +55,18 @@ def test_run_writes_checkpoints_logs_and_plot(tmp_path, cache):
     params = jaxglue.load(wd / "best")
     assert params.config == MODEL
     assert not [p for p in wd.iterdir() if p.name.startswith(".")]  # no temporary leftovers
+
+
+def test_relative_workdir(tmp_path, cache, monkeypatch):
+    """`python train.py` uses a relative default workdir (runs/...); orbax needs absolute paths."""
+    monkeypatch.chdir(tmp_path)
+    run(tmp_path, cache, "unused", 1)  # warm the cache; the next run writes under a relative path
+    tcfg = TrainConfig(batch_size=2, max_steps=1, val_pairs=4)
+    train(MODEL, data_cfg(cache), tcfg, "runs/rel", progress=False, log=lambda *_: None)
+    assert (tmp_path / "runs" / "rel" / "state" / "meta.json").is_file()
+    train(MODEL, data_cfg(cache), dataclasses.replace(tcfg, max_steps=2), "runs/rel", resume=True,
+          progress=False, log=lambda *_: None)
+    assert json.loads((tmp_path / "runs" / "rel" / "log.jsonl").read_text().splitlines()[-1])["step"] == 2
 
 
 def test_resume_continues_exactly_and_runs_are_deterministic(tmp_path, cache):
