@@ -96,6 +96,7 @@ class EvalConfig:
     prior_noise: tuple[NoiseLevel, ...] = (NoiseLevel("dataset"),)
     gt_support_px: float = 1.5             # a gap's GT is "supported" below this proxy error
     viz: int = 0                           # pictures per method
+    timing_pairs: int = 10                 # pairs re-timed back to back (see evaluate)
     seed: int = 0
 
 
@@ -257,7 +258,7 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
         raise EvaluationError(f"method names must be unique, got {names}")
     viz_idx = set(np.linspace(0, len(dataset) - 1, cfg.viz).round().astype(int).tolist()) if cfg.viz and len(dataset) else set()
     seen_buckets: dict[str, set] = {m.name: set() for m in methods}
-    records = []
+    records, timing = [], []
     for k in tqdm(range(len(dataset)), desc="pairs", disable=not progress, dynamic_ncols=True):
         try:
             pair = dataset.eval_pair(k)
@@ -308,9 +309,29 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
                     _draw(pair, m, m_at, priors[0], Path(out_dir) / "viz", log)
             rec["methods"][m.name] = out
         records.append(rec)
+        if len(timing) < cfg.timing_pairs:
+            timing.append((pair, priors[0]))
     for name, reason in getattr(dataset, "failures", []):
         records.append({"index": None, "name": name, "failed": reason})
-    return summarise(records, [m.name for m in methods], [m.name for m in methods if m.uses_prior], cfg)
+    res = summarise(records, [m.name for m in methods], [m.name for m in methods if m.uses_prior], cfg)
+    for m in methods:
+        res["methods"][m.name]["ms_median"] = back_to_back_ms(m, timing)
+    return res
+
+
+def back_to_back_ms(m: Method, pairs: list, repeats: int = 3) -> float | None:
+    """Median ms per pair of `m` called back to back on `pairs` (already compiled). Inside the
+    evaluation loop every call follows RANSAC and NumPy work whose BLAS threads still spin on
+    the same cores, which inflated the model's time by 40-60 % on a 2-core CPU; this is the
+    number a matcher in a SLAM loop sees."""
+    ts = []
+    for pair, pp in pairs:
+        m.run(pair, pp)  # warm (and compile a bucket first seen here)
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            m.run(pair, pp)
+            ts.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(ts)) if ts else None
 
 
 def _draw(pair: EvalPair, m: Method, m0, pp: PairPrior, folder: Path, log) -> None:
@@ -366,7 +387,8 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
         c = sum((MatchCounts(*p["levels"][level0]) for p in per), MatchCounts(0, 0, 0))
         row: dict = {"precision": c.precision, "recall": c.recall, "f1": c.f1, "tp": c.tp, "fp": c.fp, "fn": c.fn,
                      "matches_mean": float(np.mean([p["num_matches"] for p in per])) if per else 0.0,
-                     "ms_median": _median([p.get("ms") for p in per]),
+                     "ms_median": _median([p.get("ms") for p in per]),   # replaced by evaluate()
+                     "ms_in_loop_median": _median([p.get("ms") for p in per]),
                      "compile_s": [round(p["compile_s"], 3) for p in per if "compile_s" in p]}
         if res["pose_pairs"]:
             pp = [r["methods"][name] for r in pose]
@@ -447,6 +469,9 @@ def markdown_table(res: dict, cfg: EvalConfig) -> str:
                      f"random fill), {kp['gt_matches_mean']:.0f} GT matches per pair")
         notes.append(f"prior: {', '.join(res['prior_sources'])}; building it took {_f(res['prior_ms_median'], 1)} ms "
                      f"per pair (not in ms/pair)")
+    loop = {n: r.get("ms_in_loop_median") for n, r in res["methods"].items()}
+    notes.append(f"ms/pair: median of back-to-back calls on the first {cfg.timing_pairs} pairs (inside the "
+                 f"evaluation loop: " + ", ".join(f"{n} {_f(v, 1)}" for n, v in loop.items()) + ")")
     compile_s = {n: r["compile_s"] for n, r in res["methods"].items() if r["compile_s"]}
     if compile_s:
         notes.append("compile (first call per keypoint bucket, s): "
