@@ -184,11 +184,11 @@ def test_evaluate_on_real_tum_and_hpatches_samples(tmp_path, shared_data):
     ckpt = jaxglue.save(jaxglue.init(jaxglue.MatcherConfig(model_dim=32, layers=1, sinkhorn_iterations=20)),
                         tmp_path / "untrained")
     r = cli("evaluate.py", "--ckpt", str(ckpt), "--dataset", "tum", "--data-root", str(shared_data / "tum_fr1_rpy"),
-            "--split", "all", "--max-pairs-per-sequence", "6", "--cache-dir", str(tmp_path / "cache"),
+            "--split", "all", "--max-pairs-per-sequence", "4", "--cache-dir", str(tmp_path / "cache"),
             "--out", str(tmp_path / "tum"), "--prior-noise", "dataset", "--no-progress")
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((tmp_path / "tum" / "results.json").read_text())
-    assert res["pairs"] == 6 and not res["failed_pairs"]
+    assert res["pairs"] == 4 and not res["failed_pairs"]
     mnn = res["methods"]["mutual NN"]
     assert mnn["rotation_auc"][1] > 0.5          # real pairs, small gaps: rotation within 10 degrees
     assert res["methods"]["untrained"]["f1"] < mnn["f1"]

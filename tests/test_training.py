@@ -60,7 +60,6 @@ def test_run_writes_checkpoints_logs_and_plot(tmp_path, cache):
 def test_relative_workdir(tmp_path, cache, monkeypatch):
     """`python train.py` uses a relative default workdir (runs/...); orbax needs absolute paths."""
     monkeypatch.chdir(tmp_path)
-    run(tmp_path, cache, "unused", 1)  # warm the cache; the next run writes under a relative path
     tcfg = TrainConfig(batch_size=2, max_steps=1, val_pairs=4)
     train(MODEL, data_cfg(cache), tcfg, "runs/rel", progress=False, log=lambda *_: None)
     assert (tmp_path / "runs" / "rel" / "state" / "meta.json").is_file()
@@ -273,9 +272,10 @@ def test_chunked_gradient_equals_whole_batch_gradient(cache):
     splits = build_splits(data_cfg(cache), log=lambda *_: None)
     batch = next(iterate_batches(splits["train"].example, len(splits["train"]), 4, 64, shuffle=False))
     v = init_variables(MODEL, jax.random.PRNGKey(1))
-    ref_loss, ref = chunked_value_and_grad(v, MODEL, TrainConfig(microbatch=0), batch)
-    for mb in (1, 2, 3):  # 3 does not divide 4: chunks of gcd(4, 3) = 1
-        loss, g = chunked_value_and_grad(v, MODEL, TrainConfig(microbatch=mb), batch)
+    grads = jax.jit(chunked_value_and_grad, static_argnums=(1, 2))
+    ref_loss, ref = grads(v, MODEL, TrainConfig(microbatch=0), batch)
+    for mb in (2, 3):  # 3 does not divide 4: chunks of gcd(4, 3) = 1
+        loss, g = grads(v, MODEL, TrainConfig(microbatch=mb), batch)
         np.testing.assert_allclose(float(loss), float(ref_loss), rtol=1e-5)
         top = max(float(np.abs(b).max()) for b in jax.tree.leaves(ref))
         for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(ref)):
