@@ -12,6 +12,10 @@ The functional core, in pipeline order:
   log-space optimal transport; :mod:`jaxglue.model` composes them into the Flax matcher.
 * :mod:`jaxglue.losses` - matching and projection losses.
 
+Around it: :mod:`jaxglue.training` (``train.py``), :mod:`jaxglue.evaluation` (``evaluate.py``)
+with :mod:`jaxglue.estimation` (RANSAC pose / homography and their errors, AUC),
+:mod:`jaxglue.baselines` (mutual NN, FLANN ratio test, guided search) and :mod:`jaxglue.viz`.
+
 Entry points: ``jaxglue.init(config, key)``, ``jaxglue.load(path)``,
 ``jaxglue.match(params, kpts, desc, prior, image_size=...)``.
 """

@@ -106,17 +106,20 @@ def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
                                  labels)
 
 
-def loss_fn(variables, model_cfg: MatcherConfig, tcfg: TrainConfig, batch: TrainingBatch) -> jax.Array:
-    log_P = forward(MatcherParams(variables, model_cfg), batch.pairs)
+def per_example_loss(log_P: jax.Array, tcfg: TrainConfig, batch: TrainingBatch) -> jax.Array:
+    """[B] loss of each pair under ``tcfg.loss``."""
     p = batch.pairs
     if tcfg.loss == "projection":
-        per = losses.projection_loss(log_P, batch.dist, batch.gt_matches0, batch.gt_matches1, p.mask0, p.mask1,
-                                     tcfg.projection_th, tcfg.projection_margin)
-    elif tcfg.loss == "matching":
-        per = losses.matching_loss(log_P, batch.gt_matches0, batch.gt_matches1, p.mask0, p.mask1)
-    else:
-        raise ValueError(f"TrainConfig.loss: expected 'projection' or 'matching', got {tcfg.loss!r}")
-    return jnp.mean(per)
+        return losses.projection_loss(log_P, batch.dist, batch.gt_matches0, batch.gt_matches1, p.mask0, p.mask1,
+                                      tcfg.projection_th, tcfg.projection_margin)
+    if tcfg.loss == "matching":
+        return losses.matching_loss(log_P, batch.gt_matches0, batch.gt_matches1, p.mask0, p.mask1)
+    raise ValueError(f"TrainConfig.loss: expected 'projection' or 'matching', got {tcfg.loss!r}")
+
+
+def loss_fn(variables, model_cfg: MatcherConfig, tcfg: TrainConfig, batch: TrainingBatch) -> jax.Array:
+    log_P = forward(MatcherParams(variables, model_cfg), batch.pairs)
+    return jnp.mean(per_example_loss(log_P, tcfg, batch))
 
 
 def _chunk_size(local_batch: int, microbatch: int) -> int:
@@ -175,16 +178,9 @@ def make_eval_step(model_cfg: MatcherConfig, tcfg: TrainConfig) -> Callable:
     ``tcfg.microbatch`` examples (lax.map) like the train step."""
 
     def ev(variables, batch: TrainingBatch):
-        params = MatcherParams(variables, model_cfg)
-        log_P = forward(params, batch.pairs)
-        p = batch.pairs
-        if tcfg.loss == "projection":
-            per = losses.projection_loss(log_P, batch.dist, batch.gt_matches0, batch.gt_matches1, p.mask0,
-                                         p.mask1, tcfg.projection_th, tcfg.projection_margin)
-        else:
-            per = losses.matching_loss(log_P, batch.gt_matches0, batch.gt_matches1, p.mask0, p.mask1)
-        m0, _, _, _ = extract_matches(log_P, p.mask0, p.mask1, model_cfg.match_threshold)
-        return per, m0
+        log_P = forward(MatcherParams(variables, model_cfg), batch.pairs)
+        m0, _, _, _ = extract_matches(log_P, batch.pairs.mask0, batch.pairs.mask1, model_cfg.match_threshold)
+        return per_example_loss(log_P, tcfg, batch), m0
 
     def chunked(variables, batch: TrainingBatch):
         B = batch.gt_matches0.shape[0]
