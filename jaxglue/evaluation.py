@@ -155,9 +155,9 @@ def pair_prior(pair: EvalPair, level: NoiseLevel, rng: np.random.Generator) -> P
     k0, k1 = pair.feats0.kpts, pair.feats1.kpts
     if pair.kind == "homography":
         H = pair.H_prior if level.name == "dataset" else _homography_with_error(pair, level, rng)
-        pred = _apply_h(H, k0)
-        return PairPrior(_np_prior(prior_from_homography(k0, k1, H, pair.size0, pair.size1)), pred,
-                         np.all(np.isfinite(pred), 1), None)
+        pred, ok = geometry.warp_points_homography(np.asarray(k0, np.float32), np.asarray(H, np.float32))
+        return PairPrior(_np_prior(prior_from_homography(k0, k1, H, pair.size0, pair.size1)), np.asarray(pred),
+                         np.asarray(ok), None)
     T = pair.T_prior if level.name == "dataset" else pose_with_error(pair.T_gt, level.rot_deg,
                                                                       level.trans_cm / 100, rng)
     f32 = partial(np.asarray, dtype=np.float32)
@@ -185,13 +185,6 @@ def _homography_with_error(pair: EvalPair, level: NoiseLevel, rng) -> np.ndarray
 
 def _np_prior(pr: Prior) -> Prior:
     return Prior(*(np.asarray(x) for x in pr))
-
-
-def _apply_h(H, pts) -> np.ndarray:
-    p = np.c_[np.asarray(pts, np.float64), np.ones(len(pts))] @ np.asarray(H, np.float64).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = p[:, :2] / p[:, 2:]
-    return np.where(p[:, 2:] > 1e-12, out, np.nan).astype(np.float32)
 
 
 def _warp(kpts, z, K0, K1, T) -> tuple[np.ndarray, np.ndarray]:
@@ -387,7 +380,6 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
         c = sum((MatchCounts(*p["levels"][level0]) for p in per), MatchCounts(0, 0, 0))
         row: dict = {"precision": c.precision, "recall": c.recall, "f1": c.f1, "tp": c.tp, "fp": c.fp, "fn": c.fn,
                      "matches_mean": float(np.mean([p["num_matches"] for p in per])) if per else 0.0,
-                     "ms_median": _median([p.get("ms") for p in per]),   # replaced by evaluate()
                      "ms_in_loop_median": _median([p.get("ms") for p in per]),
                      "compile_s": [round(p["compile_s"], 3) for p in per if "compile_s" in p]}
         if res["pose_pairs"]:

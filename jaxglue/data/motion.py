@@ -77,17 +77,6 @@ def perturbed_relative_pose(T_AB: np.ndarray, dt: float, rng: np.random.Generato
     return out
 
 
-def _rodrigues(phi: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula in float64 NumPy (host-side helper): rotation vector [3] -> [3, 3]."""
-    phi = np.asarray(phi, np.float64)
-    th = np.linalg.norm(phi)
-    if th < 1e-12:
-        return np.eye(3)
-    k = phi / th
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
-
-
 def pose_with_error(T_AB: np.ndarray, rot_deg: float, trans_m: float, rng: np.random.Generator) -> np.ndarray:
     """T_AB with an error of exactly `rot_deg` degrees of rotation (about a random axis, applied
     on the left) and `trans_m` metres of translation (random direction): a controlled prior
@@ -96,7 +85,7 @@ def pose_with_error(T_AB: np.ndarray, rot_deg: float, trans_m: float, rng: np.ra
         v = rng.normal(size=3)
         return v / np.linalg.norm(v)
 
-    dR = _rodrigues(np.radians(rot_deg) * unit())
+    dR = np.asarray(geometry.so3_exp((np.radians(rot_deg) * unit()).astype(np.float32)), np.float64)
     out = np.array(T_AB, np.float64)
     out[:3, :3] = dR @ out[:3, :3]
     out[:3, 3] = out[:3, 3] + trans_m * unit()
