@@ -24,6 +24,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--ckpt", action="append", default=[],
                     help="training run folder (its best/ model) or model folder; repeat to compare several")
+    ap.add_argument("--compute-dtype", nargs="+", choices=("float32", "bfloat16"), default=None,
+                    help="run every checkpoint with these matrix-product dtypes, one row each "
+                         "(default: as saved; bfloat16 is the fast CPU path, see README 'Speed')")
     d = ap.add_argument_group("data (default: the first checkpoint's training data)")
     d.add_argument("--dataset", default=None,
                    help="synthetic | eth3d | tum | interiornet | hpatches | homography, or several joined by commas")
@@ -67,7 +70,7 @@ def main(argv=None) -> int:
         overrides = {"dataset": args.dataset, "data_root": args.data_root, "cache_dir": args.cache_dir,
                      "keypoints": args.keypoints, "max_pairs": args.max_pairs_per_sequence}
         res, paths = evaluate_checkpoints(args.ckpt, overrides, args.split, args.limit, cfg, out,
-                                          progress=not args.no_progress)
+                                          progress=not args.no_progress, compute_dtypes=args.compute_dtype)
     except (EvaluationError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -33,6 +33,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     m.add_argument("--model-dim", type=int, default=256)
     m.add_argument("--keypoint-encoder", action=argparse.BooleanOptionalAction, default=True)
     m.add_argument("--sinkhorn-iterations", type=int, default=100)
+    m.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default="float32",
+                   help="matrix-product dtype: bfloat16 = mixed precision (float32 weights, bf16 "
+                        "products on the CPU's AMX/AVX512-BF16 units), ~2x faster here; see README 'Speed'")
     m.add_argument("--sigma-init", type=float, default=1e-3,
                    help="initial prior width sigma (normalised units; 10 px in 640 px is d2 = 2.4e-4)")
     t = ap.add_argument_group("training")
@@ -91,7 +94,7 @@ def main(argv=None) -> int:
         mcfg = MatcherConfig(descriptor_dim=descriptor_dim, model_dim=args.model_dim, layers=args.layers,
                              heads=args.heads or (1 if args.prior != "none" else 4), attention=args.prior,
                              keypoint_encoder=args.keypoint_encoder, sinkhorn_iterations=args.sinkhorn_iterations,
-                             sigma_init=args.sigma_init)
+                             sigma_init=args.sigma_init, compute_dtype=args.compute_dtype)
         dcfg = DataConfig(dataset=args.dataset, data_root=args.data_root, cache_dir=args.cache_dir,
                           keypoints=args.keypoints, extractor=args.extractor, max_pairs=args.max_pairs,
                           synthetic_sequences=args.synthetic_sequences, synthetic_duration_s=args.synthetic_duration,

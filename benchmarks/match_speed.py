@@ -35,6 +35,7 @@ import platform
 import subprocess
 import sys
 import time
+from functools import partial
 
 import numpy as np
 
@@ -46,7 +47,7 @@ SECTIONS = ("sweep", "breakdown", "batch", "train", "compile", "memory")
 
 def reference_config(**kw) -> jaxglue.MatcherConfig:
     base = dict(descriptor_dim=256, model_dim=256, layers=2, heads=1, attention="probabilistic",
-                sinkhorn_iterations=100)
+                sinkhorn_iterations=100, compute_dtype="float32")
     base.update(kw)
     if base["attention"] == "none" and "heads" not in kw:
         base["heads"] = 4  # the SuperGlue configuration
@@ -93,15 +94,15 @@ def sweep(args) -> list[dict]:
         combos |= {(ref["n"], ref["layers"], ref["attention"], it) for it in args.iterations}
         combos = sorted(combos, key=lambda c: (c[2], c[1], c[0], c[3]))
     rows = []
-    for n, L, mode, iters in combos:
-        cfg = reference_config(layers=L, attention=mode, sinkhorn_iterations=iters)
+    for (n, L, mode, iters), dtype in itertools.product(combos, args.compute_dtype):
+        cfg = reference_config(layers=L, attention=mode, sinkhorn_iterations=iters, compute_dtype=dtype)
         params = jaxglue.init(cfg, 0)
         kpts, desc, prior = random_pair(cfg, n)
         first, ms = median_time(lambda: jaxglue.match(params, kpts, desc, prior, image_size=SIZE), args.repeats)
         row = {"keypoints": n, "layers": L, "attention": mode, "heads": cfg.heads, "sinkhorn_iterations": iters,
-               "median_ms": round(ms, 2), "first_call_s": round(first, 2)}
+               "compute_dtype": dtype, "median_ms": round(ms, 2), "first_call_s": round(first, 2)}
         rows.append(row)
-        print(f"  N={n:5d} L={L} {mode:13s} heads={cfg.heads} iters={iters:3d}: {ms:8.1f} ms/pair  "
+        print(f"  N={n:5d} L={L} {mode:13s} heads={cfg.heads} iters={iters:3d} {dtype:8s}: {ms:8.1f} ms/pair  "
               f"(first call {first:.2f} s)", flush=True)
     return rows
 
@@ -122,18 +123,24 @@ def gnn_flops(cfg: jaxglue.MatcherConfig, n: int, m: int) -> dict:
     return {"gnn": gnn, "encoders": enc, "final_and_scores": final, "total": gnn + enc + final}
 
 
-def matmul_rate(repeats: int, size: int = 2048) -> float:
+def matmul_rate(repeats: int, size: int = 2048, dtype: str = "float32") -> float:
+    """FLOP/s of a size^3 `jnp.dot` with `dtype` inputs (float32 accumulation for bfloat16)."""
     import jax
     import jax.numpy as jnp
 
-    a = jax.random.normal(jax.random.PRNGKey(0), (size, size), jnp.float32)
-    b = jax.random.normal(jax.random.PRNGKey(1), (size, size), jnp.float32)
-    f = jax.jit(jnp.dot)
+    a = jax.random.normal(jax.random.PRNGKey(0), (size, size), dtype)
+    b = jax.random.normal(jax.random.PRNGKey(1), (size, size), dtype)
+    f = jax.jit(partial(jnp.dot, preferred_element_type=jnp.float32))
     _, ms = median_time(lambda: f(a, b).block_until_ready(), repeats)
     return 2 * size**3 / (ms / 1e3)
 
 
 def breakdown(args) -> dict:
+    """{compute dtype: breakdown} for each --compute-dtype."""
+    return {dtype: breakdown_one(args, dtype) for dtype in args.compute_dtype}
+
+
+def breakdown_one(args, dtype: str) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -142,7 +149,8 @@ def breakdown(args) -> dict:
     from jaxglue.sinkhorn import log_optimal_transport, optimal_transport_scaling
 
     n, R = 512, args.repeats
-    cfg = reference_config()
+    print(f"  compute dtype {dtype}:")
+    cfg = reference_config(compute_dtype=dtype)
     params = jaxglue.init(cfg, 0)
     kpts, desc, prior = random_pair(cfg, n)
     _, t_match = median_time(lambda: jaxglue.match(params, kpts, desc, prior, image_size=SIZE), R)
@@ -170,9 +178,9 @@ def breakdown(args) -> dict:
     _, t_sink_log = median_time(lambda: ot_log(S, 1.0, cfg.sinkhorn_iterations, dev.mask0, dev.mask1)
                                 .block_until_ready(), R)
     t_gnn = t_fwd - t_sink - t_score
-    rate = matmul_rate(R)
+    rate = matmul_rate(R, dtype=dtype)
     fl = gnn_flops(cfg, n, n)
-    out = {"keypoints": n, "match_ms": t_match, "checks_and_padding_ms": t_pad, "host_to_device_ms": t_put,
+    out = {"keypoints": n, "compute_dtype": dtype, "match_ms": t_match, "checks_and_padding_ms": t_pad, "host_to_device_ms": t_put,
            "device_forward_and_extract_ms": t_padded, "forward_ms": t_fwd, "gnn_ms": t_gnn,
            "score_matrix_ms": t_score, "sinkhorn_ms": t_sink, "sinkhorn_log_domain_ms": t_sink_log,
            "extract_ms": t_ext, "overhead_ms": t_match - t_padded,
@@ -184,7 +192,7 @@ def breakdown(args) -> dict:
               "forward_ms", "gnn_ms", "score_matrix_ms", "sinkhorn_ms", "sinkhorn_log_domain_ms", "extract_ms",
               "overhead_ms"):
         print(f"  {k:32s} {out[k]:8.2f}")
-    print(f"  matmul rate {rate / 1e9:.0f} GFLOP/s (2048^3 jnp.dot); forward {fl['total'] / 1e9:.2f} GFLOP "
+    print(f"  {dtype} matmul rate {rate / 1e9:.0f} GFLOP/s (2048^3 jnp.dot); forward {fl['total'] / 1e9:.2f} GFLOP "
           f"(GNN {fl['gnn'] / 1e9:.2f}), floor {out['floor_ms']:.1f} ms; GNN achieves "
           f"{out['gnn_gflops_achieved']:.0f} GFLOP/s = {100 * out['gnn_fraction_of_matmul_rate']:.0f} % of the rate; "
           f"Sinkhorn = {100 * out['sinkhorn_fraction_of_match']:.1f} % of match", flush=True)
@@ -192,13 +200,20 @@ def breakdown(args) -> dict:
 
 
 def batch_throughput(args) -> list[dict]:
+    rows = []
+    for dtype in args.compute_dtype:
+        cfg = reference_config(compute_dtype=dtype)
+        rows += batch_throughput_one(args, jaxglue.init(cfg, 0))
+    return rows
+
+
+def batch_throughput_one(args, params) -> list[dict]:
     import jax
 
     from jaxglue.api import pad_pair
 
-    cfg = reference_config()
-    params = jaxglue.init(cfg, 0)
-    kpts, desc, prior = random_pair(cfg, 512)
+    dtype = params.config.compute_dtype
+    kpts, desc, prior = random_pair(params.config, 512)
     _, single = median_time(lambda: jaxglue.match(params, kpts, desc, prior, image_size=SIZE), args.repeats)
     one, _ = pad_pair(params, kpts, desc, prior, image_size=SIZE)
     rows = []
@@ -206,14 +221,18 @@ def batch_throughput(args) -> list[dict]:
         batch = jax.tree.map(lambda x: np.repeat(x, B, 0), one)
         run = lambda: jax.block_until_ready(jaxglue.match_batch(params, batch).matches0)
         first, ms = median_time(run, max(3, args.repeats // 2))
-        rows.append({"batch": B, "ms_per_call": ms, "pairs_per_s": B / (ms / 1e3),
+        rows.append({"batch": B, "compute_dtype": dtype, "ms_per_call": ms, "pairs_per_s": B / (ms / 1e3),
                      "speedup_vs_single_calls": B * single / ms, "first_call_s": first})
-        print(f"  B={B:2d}: {ms:8.1f} ms/call, {B / (ms / 1e3):6.1f} pairs/s, "
+        print(f"  {dtype:8s} B={B:2d}: {ms:8.1f} ms/call, {B / (ms / 1e3):6.1f} pairs/s, "
               f"{B * single / ms:.2f}x the throughput of {B} single calls ({single:.1f} ms each)", flush=True)
     return rows
 
 
-def train_step(args) -> dict:
+def train_step(args) -> list[dict]:
+    return [train_step_one(args, dtype) for dtype in args.compute_dtype]
+
+
+def train_step_one(args, dtype: str) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -222,7 +241,7 @@ def train_step(args) -> dict:
     from jaxglue.training import TrainConfig, TrainState, make_optimizer, make_train_step
 
     B, n = 8, 512
-    mcfg = MatcherConfig()  # training default: SIFT 128-d descriptors, D = 256, L = 2
+    mcfg = MatcherConfig(compute_dtype=dtype)  # training default: SIFT 128-d, D = 256, L = 2
     tcfg = TrainConfig(batch_size=B)
     rng = np.random.default_rng(0)
     k0 = rng.uniform([0, 0], [639, 479], (B, n, 2)).astype(np.float32)
@@ -247,9 +266,9 @@ def train_step(args) -> dict:
         loss.block_until_ready()
 
     first, ms = median_time(run, max(3, args.repeats // 3))
-    out = {"batch": B, "keypoints": n, "layers": mcfg.layers, "step_ms": ms, "pairs_per_s": B / (ms / 1e3),
+    out = {"batch": B, "keypoints": n, "layers": mcfg.layers, "compute_dtype": dtype, "step_ms": ms, "pairs_per_s": B / (ms / 1e3),
            "compile_s": first}
-    print(f"  train step N={n} L={mcfg.layers} B={B}: {ms:.0f} ms = {out['pairs_per_s']:.1f} pairs/s "
+    print(f"  train step N={n} L={mcfg.layers} B={B} {dtype}: {ms:.0f} ms = {out['pairs_per_s']:.1f} pairs/s "
           f"(first call {first:.1f} s)", flush=True)
     return out
 
@@ -309,6 +328,8 @@ def main() -> None:
     ap.add_argument("--layers", type=int, nargs="+", default=[1, 2, 3, 9])
     ap.add_argument("--attention", nargs="+", default=["probabilistic", "none"])
     ap.add_argument("--iterations", type=int, nargs="+", default=[20, 50, 100])
+    ap.add_argument("--compute-dtype", nargs="+", choices=("float32", "bfloat16"), default=["float32", "bfloat16"],
+                    help="matrix-product dtypes to measure (sweep, breakdown, batch, train)")
     ap.add_argument("--grid", action="store_true", help="sweep the full grid instead of one factor at a time")
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--out", help="write the results as JSON here")

@@ -20,6 +20,8 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
+from jaxglue.precision import bmm
+
 Array = jax.Array
 Mode = Literal["none", "direct", "probabilistic"]
 MODES: tuple[str, ...] = ("none", "direct", "probabilistic")
@@ -39,7 +41,8 @@ def merge_heads(x: Array) -> Array:
 
 
 def attention_logits(q: Array, k: Array, mode: Mode, d2: Array | None = None,
-                     prior_valid: Array | None = None, sigma: Array | float | None = None) -> Array:
+                     prior_valid: Array | None = None, sigma: Array | float | None = None,
+                     compute_dtype: str = "float32") -> Array:
     """Attention logits with the prior.
 
     Args:
@@ -48,12 +51,14 @@ def attention_logits(q: Array, k: Array, mode: Mode, d2: Array | None = None,
       d2: [B, N, M] squared normalised prior distances (shared by all heads); None = no prior.
       prior_valid: [B, N] bool, rows of d2 that carry information (default: all).
       sigma: prior width (> 0), a scalar.
+      compute_dtype: dtype of the q.k product's inputs (accumulated in float32).
 
     Returns:
-      logits: [B, H, N, M] (before key masking and softmax).
+      logits: [B, H, N, M] float32 (before key masking and softmax).
     """
     dh = q.shape[-1]
-    logits = jnp.einsum("bhnd,bhmd->bhnm", q, k) / jnp.sqrt(jnp.asarray(dh, q.dtype))
+    logits = bmm(q, k, compute_dtype, transpose_b=True)  # "bhnd,bhmd->bhnm"
+    logits = logits / jnp.sqrt(jnp.asarray(dh, logits.dtype))
     if mode == "none" or d2 is None:
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -70,19 +75,22 @@ def attention_logits(q: Array, k: Array, mode: Mode, d2: Array | None = None,
 
 def attend(q: Array, k: Array, v: Array, key_mask: Array, mode: Mode = "none",
            d2: Array | None = None, prior_valid: Array | None = None,
-           sigma: Array | float | None = None) -> tuple[Array, Array]:
+           sigma: Array | float | None = None,
+           compute_dtype: str = "float32") -> tuple[Array, Array]:
     """Masked multi-head attention with the prior.
 
     Args:
       q: [B, H, N, dh]; k, v: [B, H, M, dh]; key_mask: [B, M] bool (False = padding).
       mode, d2, prior_valid, sigma: see :func:`attention_logits`.
+      compute_dtype: dtype of both products' inputs (the softmax is float32).
 
     Returns:
-      messages: [B, H, N, dh] = sum_j alpha_ij v_j;  alpha: [B, H, N, M].
+      messages: [B, H, N, dh] float32 = sum_j alpha_ij v_j;  alpha: [B, H, N, M] float32.
     """
-    logits = attention_logits(q, k, mode, d2, prior_valid, sigma)
+    logits = attention_logits(q, k, mode, d2, prior_valid, sigma, compute_dtype)
     logits = jnp.where(key_mask[:, None, None, :], logits, MASKED)
     alpha = jax.nn.softmax(logits, axis=-1)
     any_key = jnp.any(key_mask, -1)[:, None, None, None]
     alpha = jnp.where(any_key, alpha, 0.0)
-    return jnp.einsum("bhnm,bhmd->bhnd", alpha, v), alpha
+    messages = bmm(alpha, v, compute_dtype)  # "bhnm,bhmd->bhnd"
+    return messages, alpha

@@ -30,7 +30,7 @@ import math
 import time
 from functools import partial
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import Callable, NamedTuple, Sequence
 
 import jax
 import numpy as np
@@ -606,13 +606,36 @@ def evaluation_pairs(dcfg, split: str, limit: int | None, log=print):
     return ds
 
 
+def with_compute_dtypes(loaded: list[tuple[str, MatcherParams, dict]], ckpts: list[str],
+                        compute_dtypes: Sequence[str] | None):
+    """Each checkpoint once per requested compute dtype (None = as saved); rows get a
+    " [bfloat16]"-style suffix when the dtype is not the saved one. Returns (loaded, ckpts)."""
+    if not compute_dtypes:
+        return loaded, ckpts
+    out, paths = [], []
+    for (name, params, meta), c in zip(loaded, ckpts):
+        for dt in dict.fromkeys(compute_dtypes):
+            try:
+                p = params.with_compute_dtype(dt)
+            except ValueError as e:
+                raise EvaluationError(f"--compute-dtype: {e}") from e
+            out.append((name if dt == params.config.compute_dtype else f"{name} [{dt}]", p, meta))
+            paths.append(c)
+    return out, paths
+
+
 def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, limit: int | None,
-                         cfg: EvalConfig, out_dir: Path, progress: bool = True, log=print) -> tuple[dict, dict]:
-    """The whole ``evaluate.py`` job: load, build pairs, run, write. Returns (results, paths)."""
+                         cfg: EvalConfig, out_dir: Path, progress: bool = True, log=print,
+                         compute_dtypes: Sequence[str] | None = None) -> tuple[dict, dict]:
+    """The whole ``evaluate.py`` job: load, build pairs, run, write. Returns (results, paths).
+
+    compute_dtypes: run every checkpoint in each of these matrix-product dtypes (one row each);
+    None = each in the dtype it was saved with.
+    """
     from jaxglue import __version__
     from jaxglue.features import DESCRIPTOR_DIM
 
-    loaded = [resolve_checkpoint(c) for c in ckpts]
+    loaded, ckpts = with_compute_dtypes([resolve_checkpoint(c) for c in ckpts], ckpts, compute_dtypes)
     names = [n for n, _, _ in loaded]
     names = [n if names.count(n) == 1 else f"{n} [{k}]" for k, n in enumerate(names)]
     dcfg = data_config_for([m for _, _, m in loaded], data_overrides)

@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxglue.attention import MODES, attend, merge_heads, split_heads
+from jaxglue.precision import COMPUTE_DTYPES, dense_dot_general
 from jaxglue.prior import Prior
 from jaxglue.sinkhorn import NEG, log_optimal_transport, optimal_transport_scaling
 
@@ -55,6 +56,11 @@ class MatcherConfig:
     sigma_init: float = 1e-3
     direct_sigma: float = 0.1          # direct: fixed sigma (paper)
     bin_score_init: float = 1.0
+    # dtype of the GNN's matrix-product inputs. "bfloat16" runs them on the CPU's bf16 units
+    # (AMX / AVX512-BF16: ~2-3x the float32 GEMM rate here) with float32 accumulation; the
+    # residual stream, LayerNorm, softmax, prior, score matrix and Sinkhorn stay float32.
+    # Not bit-compatible with float32 (log P differs by ~1e-2): an opt-in, see README "Speed".
+    compute_dtype: str = "float32"
 
     def __post_init__(self):
         def need(cond, field, what):
@@ -70,6 +76,7 @@ class MatcherConfig:
         need(self.mlp_norm in NORMS, "mlp_norm", f"one of {NORMS}")
         need(self.sinkhorn_iterations >= 1, "sinkhorn_iterations", "at least 1")
         need(self.sinkhorn_mode in ("scaling", "log"), "sinkhorn_mode", "'scaling' or 'log'")
+        need(self.compute_dtype in COMPUTE_DTYPES, "compute_dtype", f"one of {COMPUTE_DTYPES}")
         need(0.0 <= self.match_threshold < 1.0, "match_threshold", "a value in [0, 1)")
         need(self.sigma_init > 0, "sigma_init", "a positive number")
         need(self.direct_sigma > 0, "direct_sigma", "a positive number")
@@ -122,20 +129,48 @@ class MatcherParams:
     variables: Any
     config: MatcherConfig = flax.struct.field(pytree_node=False)
 
+    def with_compute_dtype(self, compute_dtype: str) -> "MatcherParams":
+        """The same weights run with another matrix-product dtype ("float32" | "bfloat16").
+
+        Weights are float32 in every case, so a model trained in one dtype runs in the other.
+        """
+        return MatcherParams(self.variables, dataclasses.replace(self.config, compute_dtype=compute_dtype))
+
 
 # ----------------------------------------------------------------------------- modules
+
+def dense(features: int, name: str, compute_dtype: str = "float32", out_dtype=None,
+          **kw) -> nn.Dense:
+    """nn.Dense whose product runs with `compute_dtype` inputs and an `out_dtype` result.
+
+    float32 is plain nn.Dense. Otherwise the product is :func:`jaxglue.precision.dot_general`
+    (bf16 inputs, float32 accumulation, bf16 gradient products) and the float32 bias is added
+    in `out_dtype` (default float32). Parameters stay float32 under the same names, so
+    checkpoints are shared.
+    """
+    if compute_dtype == "float32":
+        return nn.Dense(features, name=name, **kw)
+    out_dtype = out_dtype or jnp.float32
+
+    def promote(x, kernel, bias, dtype=None):  # casts happen inside the product
+        return x, kernel, None if bias is None else bias.astype(out_dtype)
+
+    return nn.Dense(features, name=name, promote_dtype=promote,
+                    dot_general=dense_dot_general(compute_dtype, out_dtype), **kw)
+
 
 class MLP(nn.Module):
     """Dense -> [norm] -> ReLU ... -> Dense; the last bias starts at 0 (as SuperGlue)."""
 
     features: Sequence[int]
     norm: str = "layer"
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
         for i, f in enumerate(self.features):
             last = i == len(self.features) - 1
-            x = nn.Dense(f, name=f"dense_{i}", bias_init=nn.initializers.zeros)(x)
+            x = dense(f, f"dense_{i}", self.compute_dtype, bias_init=nn.initializers.zeros)(x)
             if not last:
                 if self.norm == "layer":
                     x = nn.LayerNorm(name=f"norm_{i}")(x)
@@ -163,16 +198,18 @@ class AttentionalStep(nn.Module):
         """f0: [B, N, D], f1: [B, M, D]; d2_0 are the prior rows of image 0's queries
         ([B, N, N] self / [B, N, M] cross), d2_1 likewise. Returns updated (f0, f1)."""
         cfg = self.config
-        D, H = cfg.model_dim, cfg.heads
-        q_proj, k_proj, v_proj = (nn.Dense(D, name=n) for n in ("q", "k", "v"))
-        merge = nn.Dense(D, name="merge")
-        mlp = MLP((2 * D, D), cfg.mlp_norm, name="mlp")
+        D, H, cdt = cfg.model_dim, cfg.heads, cfg.compute_dtype
+        # float32 results even where only a bf16 product follows: XLA:CPU's bf16 GEMM produces
+        # float32 (a bf16-result product falls back to a float32 GEMM, 4x slower)
+        q_proj, k_proj, v_proj = (dense(D, n, cdt) for n in ("q", "k", "v"))
+        merge = dense(D, "merge", cdt)
+        mlp = MLP((2 * D, D), cfg.mlp_norm, cdt, name="mlp")
 
         q0, k0, v0 = (split_heads(p(f0), H) for p in (q_proj, k_proj, v_proj))
         q1, k1, v1 = (split_heads(p(f1), H) for p in (q_proj, k_proj, v_proj))
         src0, src1 = ((k1, v1, mask1), (k0, v0, mask0)) if cross else ((k0, v0, mask0), (k1, v1, mask1))
-        m0, a0 = attend(q0, src0[0], src0[1], src0[2], cfg.attention, d2_0, valid_0, sigma)
-        m1, a1 = attend(q1, src1[0], src1[1], src1[2], cfg.attention, d2_1, valid_1, sigma)
+        m0, a0 = attend(q0, src0[0], src0[1], src0[2], cfg.attention, d2_0, valid_0, sigma, cdt)
+        m1, a1 = attend(q1, src1[0], src1[1], src1[2], cfg.attention, d2_1, valid_1, sigma, cdt)
         self.sow("intermediates", "attention0", a0)
         self.sow("intermediates", "attention1", a1)
         delta0 = mlp(jnp.concatenate([f0, merge(merge_heads(m0))], -1))
@@ -190,10 +227,11 @@ class Matcher(nn.Module):
         cfg = self.config
         f0, f1 = batch.desc0, batch.desc1
         if cfg.descriptor_dim != cfg.model_dim:
-            proj = nn.Dense(cfg.model_dim, name="input_proj")
+            proj = dense(cfg.model_dim, "input_proj", cfg.compute_dtype)
             f0, f1 = proj(f0), proj(f1)
         if cfg.keypoint_encoder:
-            kenc = MLP((*cfg.keypoint_encoder_layers, cfg.model_dim), cfg.mlp_norm, name="kenc")
+            kenc = MLP((*cfg.keypoint_encoder_layers, cfg.model_dim), cfg.mlp_norm, cfg.compute_dtype,
+                       name="kenc")
             x0 = jnp.concatenate([normalize_for_encoder(batch.kpts0, batch.size0), batch.scores0[..., None]], -1)
             x1 = jnp.concatenate([normalize_for_encoder(batch.kpts1, batch.size1), batch.scores1[..., None]], -1)
             f0, f1 = f0 + kenc(x0.astype(f0.dtype)), f1 + kenc(x1.astype(f1.dtype))
@@ -218,6 +256,8 @@ class Matcher(nn.Module):
             f0, f1 = AttentionalStep(cfg, name=f"layers_{2 * layer + 1}")(
                 f0, f1, batch.mask0, batch.mask1, True, **kw_cross)
 
+        # the score matrix stays float32 in every compute dtype: |S| reaches tens, and bf16's
+        # 3 significant digits there would move log P by ~0.1
         final = nn.Dense(cfg.model_dim, name="final_proj")
         m0, m1 = final(f0), final(f1)
         scores = jnp.einsum("bnd,bmd->bnm", m0, m1) / jnp.sqrt(jnp.asarray(cfg.model_dim, m0.dtype))

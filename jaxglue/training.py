@@ -434,7 +434,13 @@ def _check_workdir(workdir: Path, cfgs: dict, resume: bool) -> None:
                             f"or choose another --workdir (nothing was overwritten)")
     skip = {"epochs", "patience", "max_minutes", "max_steps"}  # may change on resume
     for part in ("model", "data", "train"):
-        a = {k: v for k, v in old.get(part, {}).items() if k not in skip}
+        saved = old.get(part, {})
+        if part == "model":  # fields added since the run was written take their defaults
+            try:
+                saved = json.loads(json.dumps(dataclasses.asdict(MatcherConfig.from_dict(saved))))
+            except (TypeError, ValueError):
+                pass  # reported as a difference below
+        a = {k: v for k, v in saved.items() if k not in skip}
         b = {k: v for k, v in json.loads(json.dumps(cfgs[part])).items() if k not in skip}
         if a != b:
             diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
@@ -487,6 +493,7 @@ def _initial_params(path: str, requested: MatcherConfig, log) -> tuple[MatcherPa
         params = checkpoint.load(path)
     except ValueError as e:
         raise TrainingError(f"--init: {e}") from e
+    params = params.with_compute_dtype(requested.compute_dtype)  # a run setting, not architecture
     if not params.config.uses_prior and requested.uses_prior:
         params = with_prior(params, requested.attention, requested.sigma_init)
         log(f"--init: {path} has no prior; switched to attention={requested.attention!r} for fine-tuning")
