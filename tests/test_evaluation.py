@@ -153,22 +153,27 @@ def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
     r = cli("train.py", "--cache-dir", str(cache), "--synthetic-sequences", "3", "--synthetic-duration", "1",
             "--keypoints", "64", "--max-pairs", "8", "--max-steps", "2", "--batch-size", "2", "--val-pairs", "4",
             "--model-dim", "32", "--layers", "1", "--sinkhorn-iterations", "10", "--workdir", str(run),
-            "--no-progress")
+            "--compute-dtype", "bfloat16", "--no-progress")
     assert r.returncode == 0, r.stderr[-2000:]
+    assert jaxglue.load(run / "best").config.compute_dtype == "bfloat16"
+    # the bf16-trained weights also run in float32: one row per requested dtype
     r = cli("evaluate.py", "--ckpt", str(run), "--out", str(out), "--viz", "1", "--no-progress",
-            "--prior-noise", "dataset,1/2")
+            "--prior-noise", "dataset,1/2", "--compute-dtype", "bfloat16", "float32")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| method |" in r.stdout and "mutual NN" in r.stdout
     res = json.loads((out / "results.json").read_text())
     assert res["split"] == "test" and res["dataset"] == "synthetic" and res["pairs"] == 8
-    assert set(res["methods"]) == {"run", "mutual NN", "FLANN ratio 0.7", "guided r=7px", "guided r=15px"}
+    assert set(res["methods"]) == {"run", "run [float32]", "mutual NN", "FLANN ratio 0.7", "guided r=7px",
+                                   "guided r=15px"}
+    assert res["checkpoints"]["run [float32]"]["model"]["compute_dtype"] == "float32"
+    assert abs(res["methods"]["run"]["f1"] - res["methods"]["run [float32]"]["f1"]) < 0.1
     for row in res["methods"].values():
         assert 0 <= row["precision"] <= 1 and 0 <= row["recall"] <= 1 and len(row["pose_auc"]) == 3
     # the synthetic world is sharp and its GT exact: descriptor matching works, the IMU-guided search better
     assert res["methods"]["mutual NN"]["f1"] > 0.3
     assert res["methods"]["guided r=7px"]["f1"] >= res["methods"]["mutual NN"]["f1"]
     assert set(res["prior_noise"]) == {"dataset", "1deg/2cm"}
-    assert set(res["prior_noise"]["dataset"]) == {"run", "guided r=7px", "guided r=15px"}
+    assert set(res["prior_noise"]["dataset"]) == {"run", "run [float32]", "guided r=7px", "guided r=15px"}
     assert res["methods"]["run"]["compile_s"] and res["methods"]["run"]["ms_median"] > 0
     assert len(res["f1_curve"]["run"]["f1"]) == len(res["thresholds"])
     for g in res["per_gap"].values():
