@@ -7,6 +7,7 @@ and config, none on repeated calls.
 
 from __future__ import annotations
 
+import math
 from functools import partial
 from typing import NamedTuple, Sequence
 
@@ -58,14 +59,17 @@ def bucket_size(n: int) -> int:
 
 
 # pairs per forward pass inside match_batch: on a CPU a whole batch's [B, N, M] attention and
-# Sinkhorn arrays fall out of cache and run slower than the same pairs one at a time (lax.map)
-BATCH_CHUNK = 2
+# Sinkhorn arrays fall out of cache and run slower than a few pairs at a time (lax.map).
+# B = 8, N = 512 (benchmarks/NOTES.md): chunks of 4 give 1.5x the throughput of single calls
+# with bf16 products, 1.1-1.2x in float32; chunks of 8 (the whole batch) are slowest.
+BATCH_CHUNK = 4
 
 
 def _forward_chunked(params: MatcherParams, batch: PairBatch, chunk: int):
     B = batch.kpts0.shape[0]
-    if B <= chunk or B % chunk:
+    if B <= chunk:
         return forward(params, batch)
+    chunk = math.gcd(B, chunk)  # the largest chunk <= `chunk` that divides B (lax.map needs equal chunks)
     chunks = jax.tree.map(lambda x: x.reshape(B // chunk, chunk, *x.shape[1:]), batch)
     log_P = jax.lax.map(lambda b: forward(params, b), chunks)
     return log_P.reshape(B, *log_P.shape[2:])

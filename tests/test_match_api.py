@@ -146,7 +146,10 @@ def test_one_compilation_per_bucket(rng):
 
 
 def test_batched_equals_single(params, rng):
-    pairs = [make_pair(rng, 30 + i, 28 + 2 * i) for i in range(3)]
+    # 6 pairs: more than api.BATCH_CHUNK, so the forward runs in lax.map chunks of gcd(6, 4) = 2
+    B = 6
+    assert B > api.BATCH_CHUNK and B % api.BATCH_CHUNK
+    pairs = [make_pair(rng, 30 + i, 28 + 2 * i) for i in range(B)]
     singles = [jaxglue.match(params, (a, b), (c, d), pr, image_size=SIZE, return_log_assignment=True)
                for a, b, c, d, pr in pairs]
     N, M = 64, 64
@@ -164,9 +167,9 @@ def test_batched_equals_single(params, rng):
                   stack(lambda p: padded(np.asarray(p[4].valid_A), N)), stack(lambda p: padded(np.asarray(p[4].valid_B), M)))
     batch = model.PairBatch(stack(lambda p: padded(p[0], N)), stack(lambda p: padded(p[1], M)),
                             stack(lambda p: padded(p[2], N)), stack(lambda p: padded(p[3], M)),
-                            np.ones((3, N)), np.ones((3, M)),
+                            np.ones((B, N)), np.ones((B, M)),
                             stack(lambda p: np.arange(N) < len(p[0])), stack(lambda p: np.arange(M) < len(p[1])),
-                            np.array([SIZE] * 3, float), np.array([SIZE] * 3, float), prior)
+                            np.array([SIZE] * B, float), np.array([SIZE] * B, float), prior)
     batch = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if x.dtype.kind == "f" else jnp.asarray(x), batch)
     out = jaxglue.match_batch(params, batch, with_log_assignment=True)
     for b, (s, p) in enumerate(zip(singles, pairs)):
