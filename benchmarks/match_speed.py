@@ -1,10 +1,12 @@
 """Speed of ``jaxglue.match`` and of training on this machine (not a test: run it by hand).
 
-    python benchmarks/match_speed.py                       # everything below, ~10 min on 2 cores
+    python benchmarks/match_speed.py                       # everything below, ~20 min on 2 cores
+    python benchmarks/match_speed.py --compute-dtype float32 --only breakdown   # one dtype, ~1 min
     python benchmarks/match_speed.py --only sweep --keypoints 512 --layers 2 9
     python benchmarks/match_speed.py --out bench.json      # also write the results as JSON
 
-Sections (``--only`` picks some):
+Sections (``--only`` picks some); sweep, breakdown, batch and train run once per
+``--compute-dtype`` (default: float32 and bfloat16, see ``jaxglue.precision``):
 
 * ``sweep``: median ms/pair of ``jaxglue.match`` end to end (NumPy in, matches out) after
   warm-up, first-call (compile) time separately; one factor at a time around the reference
@@ -12,8 +14,8 @@ Sections (``--only`` picks some):
   ``--grid``: N x L x attention x iterations.
 * ``breakdown``: the reference configuration split into host-side checks and padding,
   host<->device transfer, GNN, score matrix, Sinkhorn and match extraction (each part jitted
-  and timed alone on device arrays); the machine's float32 matmul rate (a 2048^3 ``jnp.dot``)
-  measured in the same run and the GNN's achieved fraction of it, from a FLOP count.
+  and timed alone on device arrays); the machine's matmul rate in that dtype (a 2048^3
+  ``jnp.dot``) measured in the same run and the GNN's achieved fraction of it, from a FLOP count.
 * ``batch``: throughput of ``jaxglue.match_batch`` for B = 1, 4, 8, 16 against B single calls.
 * ``train``: the training step (projection loss, Adam) at N = 512, L = 2, batch 8, pairs/s.
 * ``compile``: compilations of ``jaxglue.match`` over a sweep of keypoint counts (one per

@@ -11,6 +11,8 @@ The functional core, in pipeline order:
 * :mod:`jaxglue.attention`, :mod:`jaxglue.sinkhorn` - attention with the log-prior and the
   log-space optimal transport; :mod:`jaxglue.model` composes them into the Flax matcher.
 * :mod:`jaxglue.losses` - matching and projection losses.
+* :mod:`jaxglue.precision` - the matrix products in float32 or bf16 (mixed precision, with
+  gradients that stay on the CPU's bf16 units): ``MatcherConfig.compute_dtype``.
 
 Around it: :mod:`jaxglue.training` (``train.py``), :mod:`jaxglue.evaluation` (``evaluate.py``)
 with :mod:`jaxglue.estimation` (RANSAC pose / homography and their errors, AUC),
@@ -20,7 +22,7 @@ Entry points: ``jaxglue.init(config, key)``, ``jaxglue.load(path)``,
 ``jaxglue.match(params, kpts, desc, prior, image_size=...)``.
 """
 
-from jaxglue import attention, checks, geometry, imu, losses, prior, sinkhorn
+from jaxglue import attention, checks, geometry, imu, losses, precision, prior, sinkhorn
 from jaxglue.api import BUCKETS, MatchResult, init, match, match_batch
 from jaxglue.checkpoint import load, save
 from jaxglue.imu import Preintegrated, preintegrate, preintegrate_with_covariance
@@ -31,7 +33,7 @@ from jaxglue.prior import (Prior, prior_from_depth, prior_from_epipolar, prior_f
 __version__ = "0.1.0"
 
 __all__ = [
-    "attention", "checks", "geometry", "imu", "losses", "prior", "sinkhorn",
+    "attention", "checks", "geometry", "imu", "losses", "precision", "prior", "sinkhorn",
     "BUCKETS", "MatchResult", "init", "match", "match_batch", "load", "save",
     "Matcher", "MatcherConfig", "MatcherParams", "PairBatch",
     "Preintegrated", "preintegrate", "preintegrate_with_covariance",
