@@ -185,6 +185,7 @@ def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
     assert len((out / "pairs.jsonl").read_text().splitlines()) == 8
 
 
+@pytest.mark.slow  # ~45 s (two evaluate.py runs with SIFT on real images); python -m pytest -m slow
 def test_evaluate_on_real_tum_and_hpatches_samples(tmp_path, shared_data):
     ckpt = jaxglue.save(jaxglue.init(jaxglue.MatcherConfig(model_dim=32, layers=1, sinkhorn_iterations=20)),
                         tmp_path / "untrained")

@@ -12,7 +12,7 @@ import pytest
 
 import jaxglue
 from jaxglue import precision
-from jaxglue.model import MatcherConfig, forward, init_variables
+from jaxglue.model import MatcherConfig, init_variables
 from jaxglue.training import TrainConfig, chunked_value_and_grad
 
 
@@ -122,8 +122,9 @@ def test_bf16_training_gradient_points_like_float32(rng):
     from jaxglue.model import PairBatch
     from jaxglue.prior import Prior
 
-    cfg = MatcherConfig(descriptor_dim=64, model_dim=64, layers=1, sinkhorn_iterations=20)
-    (kA, kB), (dA, dB), pr, size = structured_pair(rng, n=64)
+    cfg = MatcherConfig(descriptor_dim=32, model_dim=32, layers=1, sinkhorn_iterations=20,
+                        keypoint_encoder_layers=(16, 32))
+    (kA, kB), (dA, dB), pr, size = structured_pair(rng, n=48, C=32)
     f32 = lambda x: jnp.asarray(x, jnp.float32)[None]
     n = len(kA)
     pairs = PairBatch(f32(kA), f32(kB), f32(dA), f32(dB), jnp.ones((1, n)), jnp.ones((1, n)),
@@ -141,7 +142,4 @@ def test_bf16_training_gradient_points_like_float32(rng):
     assert np.isfinite(b).all() and all(x.dtype == jnp.float32 for x in jax.tree.leaves(g16))
     assert abs(float(l16) - float(l32)) < 0.02 * abs(float(l32))
     assert a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) > 0.99
-    # forward in bf16 differs from float32 (the path is really taken)
-    lp32 = forward(jaxglue.MatcherParams(v, cfg), pairs)
-    lp16 = forward(jaxglue.MatcherParams(v, dataclasses.replace(cfg, compute_dtype="bfloat16")), pairs)
-    assert float(jnp.abs(lp16 - lp32).max()) > 1e-6
+    assert np.abs(a - b).max() > 1e-4 * np.abs(a).max()  # and the bf16 path was really taken
