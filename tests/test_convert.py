@@ -147,12 +147,13 @@ def test_imported_model_fine_tunes_with_prior(rng, tmp_path):
 
     opt = optax.adam(1e-3)
     variables, state = params.variables, opt.init(params.variables)
-    first = float(loss_fn(variables))
+    loss_and_grad = jax.jit(jax.value_and_grad(loss_fn))  # one compile, not op-by-op dispatch
+    first = float(loss_and_grad(variables)[0])
     for _ in range(5):
-        g = jax.grad(loss_fn)(variables)
+        _, g = loss_and_grad(variables)
         upd, state = opt.update(g, state)
         variables = optax.apply_updates(variables, upd)
-    last = float(loss_fn(variables))
+    last = float(loss_and_grad(variables)[0])
     assert last < 0.95 * first, (first, last)
     assert not np.allclose(variables["params"]["log_sigma"], params.variables["params"]["log_sigma"])
     # the converted checkpoint round-trips through save/load

@@ -230,7 +230,7 @@ def test_gradients_finite_and_sigma_trains(mode, heads, rng):
         lp = model.forward(jaxglue.MatcherParams(variables, cfg), batch)
         return losses.matching_loss(lp, gt, gt, batch.mask0, batch.mask1).mean()
 
-    g = jax.grad(loss_fn)(p.variables)
+    g = jax.jit(jax.grad(loss_fn))(p.variables)  # jit: one compile instead of op-by-op dispatch
     leaves = jax.tree.leaves(g)
     assert all(np.isfinite(np.asarray(x)).all() for x in leaves)
     if mode == "probabilistic":
