@@ -59,7 +59,8 @@ class MatcherConfig:
     # dtype of the GNN's matrix-product inputs. "bfloat16" runs them on the CPU's bf16 units
     # (AMX / AVX512-BF16: ~2-3x the float32 GEMM rate here) with float32 accumulation; the
     # residual stream, LayerNorm, softmax, prior, score matrix and Sinkhorn stay float32.
-    # Not bit-compatible with float32 (log P differs by ~1e-2): an opt-in, see README "Speed".
+    # Not bit-compatible with float32 (99.6 % of matches identical, single probabilities of
+    # ambiguous keypoints move by up to ~0.5; F1 within 0.001): an opt-in, see README "Speed".
     compute_dtype: str = "float32"
 
     def __post_init__(self):
@@ -139,24 +140,16 @@ class MatcherParams:
 
 # ----------------------------------------------------------------------------- modules
 
-def dense(features: int, name: str, compute_dtype: str = "float32", out_dtype=None,
-          **kw) -> nn.Dense:
-    """nn.Dense whose product runs with `compute_dtype` inputs and an `out_dtype` result.
+def dense(features: int, name: str, compute_dtype: str = "float32", **kw) -> nn.Dense:
+    """nn.Dense whose product runs with `compute_dtype` inputs and a float32 result.
 
-    float32 is plain nn.Dense. Otherwise the product is :func:`jaxglue.precision.dot_general`
-    (bf16 inputs, float32 accumulation, bf16 gradient products) and the float32 bias is added
-    in `out_dtype` (default float32). Parameters stay float32 under the same names, so
-    checkpoints are shared.
+    float32 is plain nn.Dense. Otherwise the product is :func:`jaxglue.precision.matmul`
+    (bf16 inputs, float32 accumulation, bf16 gradient products) plus the float32 bias.
+    Parameters stay float32 under the same names, so checkpoints are shared.
     """
     if compute_dtype == "float32":
         return nn.Dense(features, name=name, **kw)
-    out_dtype = out_dtype or jnp.float32
-
-    def promote(x, kernel, bias, dtype=None):  # casts happen inside the product
-        return x, kernel, None if bias is None else bias.astype(out_dtype)
-
-    return nn.Dense(features, name=name, promote_dtype=promote,
-                    dot_general=dense_dot_general(compute_dtype, out_dtype), **kw)
+    return nn.Dense(features, name=name, dot_general=dense_dot_general(compute_dtype), **kw)
 
 
 class MLP(nn.Module):
@@ -199,8 +192,7 @@ class AttentionalStep(nn.Module):
         ([B, N, N] self / [B, N, M] cross), d2_1 likewise. Returns updated (f0, f1)."""
         cfg = self.config
         D, H, cdt = cfg.model_dim, cfg.heads, cfg.compute_dtype
-        # float32 results even where only a bf16 product follows: XLA:CPU's bf16 GEMM produces
-        # float32 (a bf16-result product falls back to a float32 GEMM, 4x slower)
+        # q, k, v are float32 even though only bf16 products read them (see precision.matmul)
         q_proj, k_proj, v_proj = (dense(D, n, cdt) for n in ("q", "k", "v"))
         merge = dense(D, "merge", cdt)
         mlp = MLP((2 * D, D), cfg.mlp_norm, cdt, name="mlp")

@@ -31,18 +31,19 @@ def _check(compute_dtype: str) -> None:
         raise ValueError(f"compute_dtype: expected one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
 
 
-def matmul(x: Array, w: Array, compute_dtype: str = "float32", out_dtype=None) -> Array:
+def matmul(x: Array, w: Array, compute_dtype: str = "float32") -> Array:
     """x [..., K] @ w [K, F] -> [..., F], products in `compute_dtype`.
 
     "float32" is the plain product in the inputs' own dtype (float64 under x64); "bfloat16"
-    returns `out_dtype` (default float32; bfloat16 when the result only feeds another product).
+    has bf16 inputs and a float32 result (a bf16 *result* would make XLA:CPU fall back to a
+    float32 GEMM, 4x slower).
     """
     _check(compute_dtype)
     if compute_dtype == "float32":
-        return lax.dot_general(x, w, (((x.ndim - 1,), (0,)), ((), ())), preferred_element_type=out_dtype)
+        return lax.dot_general(x, w, (((x.ndim - 1,), (0,)), ((), ())))
     cdt = jnp.dtype(compute_dtype)
     # the casts sit outside the custom VJP: their transposes return float32 cotangents
-    return _lp_matmul(x.astype(cdt), w.astype(cdt), jnp.dtype(out_dtype or jnp.float32))
+    return _lp_matmul(x.astype(cdt), w.astype(cdt))
 
 
 def bmm(a: Array, b: Array, compute_dtype: str = "float32", transpose_b: bool = False) -> Array:
@@ -76,16 +77,16 @@ def _f32_dot(a, b, dims, dtype):
     return lax.dot_general(a, b, dims, preferred_element_type=jnp.float32).astype(dtype)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _lp_matmul(x, w, out_dtype):
-    return lax.dot_general(x, w, (((x.ndim - 1,), (0,)), ((), ())), preferred_element_type=out_dtype)
+@jax.custom_vjp
+def _lp_matmul(x, w):
+    return lax.dot_general(x, w, (((x.ndim - 1,), (0,)), ((), ())), preferred_element_type=jnp.float32)
 
 
-def _lp_matmul_fwd(x, w, out_dtype):
-    return _lp_matmul(x, w, out_dtype), (x, w)
+def _lp_matmul_fwd(x, w):
+    return _lp_matmul(x, w), (x, w)
 
 
-def _lp_matmul_bwd(out_dtype, res, g):
+def _lp_matmul_bwd(res, g):
     x, w = res
     g = g.astype(x.dtype)
     dx = _f32_dot(g, w, (((g.ndim - 1,), (1,)), ((), ())), x.dtype)           # g @ w^T
@@ -119,7 +120,7 @@ def _lp_bmm_bwd(transpose_b, res, g):
 _lp_bmm.defvjp(_lp_bmm_fwd, _lp_bmm_bwd)
 
 
-def dense_dot_general(compute_dtype: str, out_dtype=None):
+def dense_dot_general(compute_dtype: str):
     """A ``dot_general`` for ``nn.Dense(dot_general=...)``: :func:`matmul` (Flax passes the
     standard dense dimension numbers and `precision`, which is unused)."""
     _check(compute_dtype)
@@ -128,6 +129,6 @@ def dense_dot_general(compute_dtype: str, out_dtype=None):
         del precision, preferred_element_type
         if dimension_numbers != (((x.ndim - 1,), (0,)), ((), ())):
             raise ValueError(f"dense_dot_general: expected dense dimension numbers, got {dimension_numbers}")
-        return matmul(x, kernel, compute_dtype, out_dtype)
+        return matmul(x, kernel, compute_dtype)
 
     return dg
