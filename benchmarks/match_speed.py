@@ -330,7 +330,8 @@ def main() -> None:
     ap.add_argument("--layers", type=int, nargs="+", default=[1, 2, 3, 9])
     ap.add_argument("--attention", nargs="+", default=["probabilistic", "none"])
     ap.add_argument("--iterations", type=int, nargs="+", default=[20, 50, 100])
-    ap.add_argument("--compute-dtype", nargs="+", choices=("float32", "bfloat16"), default=["float32", "bfloat16"],
+    ap.add_argument("--compute-dtype", nargs="+", choices=jaxglue.precision.COMPUTE_DTYPES,
+                    default=list(jaxglue.precision.COMPUTE_DTYPES),
                     help="matrix-product dtypes to measure (sweep, breakdown, batch, train)")
     ap.add_argument("--grid", action="store_true", help="sweep the full grid instead of one factor at a time")
     ap.add_argument("--repeats", type=int, default=15)
