@@ -38,6 +38,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     d.add_argument("--max-pairs-per-sequence", type=int, default=None,
                    help="pairs mined per sequence (default: the paper's per dataset)")
     d.add_argument("--limit", type=int, default=None, help="evaluate at most this many pairs (evenly spaced)")
+    d.add_argument("--test-frames", default=None,
+                   help="test frames of one-sequence datasets, NAME=START:END (default: the checkpoint's, else the last 20 %%)")
+    d.add_argument("--refine-gt", action=argparse.BooleanOptionalAction, default=None,
+                   help="refine each pair's GT pose (default: as the checkpoint was trained)")
     m = ap.add_argument_group("metrics")
     m.add_argument("--threshold", type=float, default=0.2, help="model match confidence for P/R/F1 and geometry")
     m.add_argument("--guided-radius", type=float, nargs="+", default=[7.0, 15.0],
@@ -49,6 +53,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="a frame gap's GT counts as supported when its error proxy is at most this")
     o = ap.add_argument_group("output")
     o.add_argument("--out", default=None, help="output folder (default: runs/eval-<time>)")
+    m.add_argument("--without-prior", action=argparse.BooleanOptionalAction, default=True,
+                   help="also run every prior model with prior=None (its own row)")
     o.add_argument("--viz", type=int, default=0, help="pictures per method (match pictures; attention for prior models)")
     o.add_argument("--seed", type=int, default=0, help="RANSAC / FLANN / prior-noise seed")
     o.add_argument("--no-progress", action="store_true")
@@ -65,10 +71,11 @@ def main(argv=None) -> int:
     try:
         cfg = EvalConfig(threshold=args.threshold, guided_radii=tuple(args.guided_radius),
                          prior_noise=tuple(parse_noise_levels(args.prior_noise)), gt_support_px=args.gt_support_px,
-                         viz=args.viz, seed=args.seed)
+                         viz=args.viz, without_prior=args.without_prior, seed=args.seed)
         out = Path(args.out or f"runs/eval-{datetime.now():%Y%m%d-%H%M%S}")
         overrides = {"dataset": args.dataset, "data_root": args.data_root, "cache_dir": args.cache_dir,
-                     "keypoints": args.keypoints, "max_pairs": args.max_pairs_per_sequence}
+                     "keypoints": args.keypoints, "max_pairs": args.max_pairs_per_sequence,
+                     "test_frames": args.test_frames, "refine_gt": args.refine_gt}
         res, paths = evaluate_checkpoints(args.ckpt, overrides, args.split, args.limit, cfg, out,
                                           progress=not args.no_progress, compute_dtypes=args.compute_dtype)
     except (EvaluationError, ValueError) as e:

@@ -24,14 +24,31 @@ def parse_args(argv=None) -> argparse.Namespace:
     d.add_argument("--keypoints", type=int, default=512, help="keypoints per image (random fill when fewer)")
     d.add_argument("--extractor", choices=("sift", "orb"), default="sift")
     d.add_argument("--max-pairs", type=int, default=None, help="pairs per sequence (default: the paper's per dataset)")
+    d.add_argument("--max-eval-pairs", type=int, default=None,
+                   help="pairs per sequence in the validation and test splits (default: as --max-pairs)")
     d.add_argument("--synthetic-sequences", type=int, default=6)
     d.add_argument("--synthetic-duration", type=float, default=8.0, help="seconds per synthetic sequence")
+    d.add_argument("--texture-dir", default=None,
+                   help="folder of photographs mixed into the synthetic world's textures (read offline)")
+    d.add_argument("--prior-noise-deg", type=float, default=2.0,
+                   help="training prior = GT pose + U(0, this) degrees of rotation error (new draw every epoch)")
+    d.add_argument("--prior-noise-cm", type=float, default=4.0,
+                   help="... + U(0, this) cm of translation error; 0 and 0 = the pairs' own (IMU / perturbed) priors")
+    d.add_argument("--test-frames", default=None,
+                   help="test frames of one-sequence datasets, NAME=START:END items (e.g. 'tum=450:540'); "
+                        "default: the last 20 %% of the frames")
+    d.add_argument("--guard-frames", type=int, default=30, help="frames dropped between test and train/val frames")
+    d.add_argument("--refine-gt", action="store_true",
+                   help="re-estimate each pair's GT pose from correspondences near the GT prediction (TUM mocap)")
     m = ap.add_argument_group("model")
     m.add_argument("--prior", choices=("none", "direct", "probabilistic"), default="probabilistic")
     m.add_argument("--layers", type=int, default=2, help="each layer = one self and one cross step")
     m.add_argument("--heads", type=int, default=None, help="attention heads (default: 1 with a prior, 4 without)")
     m.add_argument("--model-dim", type=int, default=256)
     m.add_argument("--keypoint-encoder", action=argparse.BooleanOptionalAction, default=True)
+    m.add_argument("--keypoint-scores", choices=("ignored", "detector"), default="ignored",
+                   help="the encoder's score input: ignored (always 1; any detector works) or the detector's "
+                        "scores (then jaxglue.match requires scores=)")
     m.add_argument("--sinkhorn-iterations", type=int, default=100)
     m.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default="float32",
                    help="matrix-product dtype: bfloat16 = mixed precision (float32 weights, bf16 "
@@ -93,12 +110,16 @@ def main(argv=None) -> int:
         descriptor_dim = {"sift": 128, "orb": 256}[args.extractor]
         mcfg = MatcherConfig(descriptor_dim=descriptor_dim, model_dim=args.model_dim, layers=args.layers,
                              heads=args.heads or (1 if args.prior != "none" else 4), attention=args.prior,
-                             keypoint_encoder=args.keypoint_encoder, sinkhorn_iterations=args.sinkhorn_iterations,
+                             keypoint_encoder=args.keypoint_encoder, keypoint_scores=args.keypoint_scores,
+                             sinkhorn_iterations=args.sinkhorn_iterations,
                              sigma_init=args.sigma_init, compute_dtype=args.compute_dtype)
         dcfg = DataConfig(dataset=args.dataset, data_root=args.data_root, cache_dir=args.cache_dir,
                           keypoints=args.keypoints, extractor=args.extractor, max_pairs=args.max_pairs,
+                          max_eval_pairs=args.max_eval_pairs,
                           synthetic_sequences=args.synthetic_sequences, synthetic_duration_s=args.synthetic_duration,
-                          seed=args.seed)
+                          synthetic_texture_dir=args.texture_dir, prior_noise_deg=args.prior_noise_deg,
+                          prior_noise_cm=args.prior_noise_cm, test_frames=args.test_frames,
+                          guard_frames=args.guard_frames, refine_gt=args.refine_gt, seed=args.seed)
         budget = args.max_minutes if args.max_minutes is not None else (10.0 if args.dataset == "synthetic" else None)
         tcfg = TrainConfig(loss=args.loss, lr=args.lr, batch_size=args.batch_size, epochs=args.epochs,
                            patience=args.patience, max_minutes=budget, max_steps=args.max_steps,

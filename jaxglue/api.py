@@ -179,7 +179,9 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
         ``attention="none"`` refuses a prior.
       image_size: keyword, (H, W) of both images, or ((H_A, W_A), (H_B, W_B)): keypoints are
         normalised by it and checked to lie (nearly) inside the image.
-      scores: optional (scores_A [N_A], scores_B [N_B]) detection scores; default 1.
+      scores: (scores_A [N_A], scores_B [N_B]) detection scores. Required by models with
+        ``config.keypoint_scores == "detector"``; unused by "ignored" models (the default),
+        whose encoder sees 1 for every keypoint in training and here alike.
       return_log_assignment: also return the [N_A + 1, N_B + 1] log assignment.
 
     Returns:
@@ -234,6 +236,10 @@ def pad_pair(params: MatcherParams, kpts, desc, prior: Prior | None = None, *, i
     _check_inside("kpts[0]", kA, size_A)
     _check_inside("kpts[1]", kB, size_B)
     if scores is None:
+        if cfg.keypoint_encoder and cfg.keypoint_scores == "detector":
+            raise ValueError("scores: this model was trained with detector scores (MatcherConfig.keypoint_scores="
+                             "'detector'); pass scores=(scores_A, scores_B) normalised as in training "
+                             "(jaxglue.features: response / max response of the image)")
         sA, sB = np.ones(len(kA), np.float32), np.ones(len(kB), np.float32)
     else:
         sA, sB = (np.asarray(s, np.float32) for s in _pair("scores", scores))

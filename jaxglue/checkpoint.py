@@ -29,6 +29,27 @@ from jaxglue.model import MatcherConfig, MatcherParams, init_variables
 FORMAT = 1
 META = "jaxglue.json"
 
+# weights that ship inside the package (jaxglue/weights/<name>/, a saved model folder each):
+# jaxglue.load(name) reads them; "pretrained" is the default model
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+PRETRAINED = {
+    "pretrained": "sift-prior-l2",
+    "sift-prior-l2": "sift-prior-l2",
+}
+
+
+def resolve(path: str | os.PathLike) -> Path:
+    """A folder path, or the folder of a shipped model name (:data:`PRETRAINED`) when no such
+    path exists. ValueError for a name whose weights are not installed."""
+    p = Path(path)
+    if p.exists() or str(path) not in PRETRAINED:
+        return p
+    folder = WEIGHTS_DIR / PRETRAINED[str(path)]
+    if not (folder / META).is_file():
+        raise ValueError(f"path: the shipped model {str(path)!r} is not installed (expected {folder}); "
+                         f"reinstall jaxglue or pass a checkpoint folder")
+    return folder
+
 
 def atomic_replace(tmp: Path, final: Path) -> None:
     """Move the complete folder `tmp` to `final`, replacing an existing one by renames only
@@ -81,7 +102,7 @@ def save(params: MatcherParams, path: str | os.PathLike, extra: dict[str, Any] |
 
 def read_metadata(path: str | os.PathLike) -> dict:
     """The JSON metadata of a saved model; ValueError if `path` is not a jaxglue checkpoint."""
-    path = Path(path)
+    path = resolve(path)
     meta_file = path / META
     if not path.is_dir():
         raise ValueError(f"path: no checkpoint folder at {path}")
@@ -98,8 +119,9 @@ def read_metadata(path: str | os.PathLike) -> dict:
 
 
 def load(path: str | os.PathLike) -> MatcherParams:
-    """Load weights and config saved by :func:`save` (or by ``train.py``)."""
-    path = Path(path).absolute()
+    """Load weights and config saved by :func:`save` (or by ``train.py``), or a shipped model
+    by name: ``load("pretrained")`` (see :data:`PRETRAINED`)."""
+    path = resolve(path).absolute()
     meta = read_metadata(path)
     config = MatcherConfig.from_dict(meta["model"])
     abstract = jax.eval_shape(lambda: init_variables(config, jax.random.PRNGKey(0)))

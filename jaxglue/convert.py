@@ -107,7 +107,7 @@ def from_superglue(state_dict: Mapping[str, np.ndarray], heads: int = 4,
         raise ValueError(f"heads: {heads} does not divide the descriptor dim {D}")
     kenc_layers = tuple(_get(sd, f"kenc.encoder.{i}.weight").shape[0] for i in convs[:-1])
     config = MatcherConfig(descriptor_dim=D, model_dim=D, layers=len(gnn) // 2, heads=heads,
-                           attention="none", keypoint_encoder=bool(convs),
+                           attention="none", keypoint_encoder=bool(convs), keypoint_scores="detector",
                            keypoint_encoder_layers=kenc_layers or (32, 64, 128, 256), mlp_norm="none",
                            sinkhorn_iterations=sinkhorn_iterations, match_threshold=match_threshold)
     params: dict = {}

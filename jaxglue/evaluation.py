@@ -32,7 +32,6 @@ from functools import partial
 from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
 
-import jax
 import numpy as np
 
 from jaxglue import baselines, estimation, geometry
@@ -42,7 +41,7 @@ from jaxglue.data.motion import pose_with_error
 from jaxglue.data.pairs import EvalPair
 from jaxglue.metrics import MatchCounts, match_counts
 from jaxglue.model import MatcherParams
-from jaxglue.prior import Prior, prior_from_homography, prior_from_warps
+from jaxglue.prior import Prior, keypoint_depth_warps, prior_from_homography
 
 THRESHOLDS = tuple(round(0.05 * k, 2) for k in range(20))   # F1-curve confidence thresholds
 
@@ -96,6 +95,7 @@ class EvalConfig:
     prior_noise: tuple[NoiseLevel, ...] = (NoiseLevel("dataset"),)
     gt_support_px: float = 1.5             # a gap's GT is "supported" below this proxy error
     viz: int = 0                           # pictures per method
+    without_prior: bool = True             # also run every prior model with prior=None (own row)
     timing_pairs: int = 10                 # pairs re-timed back to back (see evaluate)
     seed: int = 0
 
@@ -121,17 +121,20 @@ class Method(NamedTuple):
     params: MatcherParams | None = None
 
 
-def model_method(name: str, params: MatcherParams) -> Method:
+def model_method(name: str, params: MatcherParams, use_prior: bool = True) -> Method:
+    """A checkpoint as a method; use_prior=False runs a prior model with ``prior=None`` (no
+    motion estimate: the SLAM case of a lost or missing IMU)."""
     # threshold 0 once; any threshold t is then "score > t" (extract_matches is mutual-then-threshold)
     p0 = MatcherParams(params.variables, dataclasses.replace(params.config, match_threshold=0.0))
+    with_prior = use_prior and params.config.uses_prior
 
     def run(pair: EvalPair, pp: PairPrior | None):
-        prior = pp.prior if (pp is not None and params.config.uses_prior) else None
+        prior = pp.prior if (pp is not None and with_prior) else None
         r = match(p0, (pair.feats0.kpts, pair.feats1.kpts), (pair.feats0.desc, pair.feats1.desc), prior,
                   image_size=(pair.size0, pair.size1), scores=(pair.feats0.scores, pair.feats1.scores))
         return r.matches0, r.matching_scores0
 
-    return Method(name, run, params.config.uses_prior, params)
+    return Method(name, run, with_prior, params)
 
 
 def baseline_methods(cfg: EvalConfig) -> list[Method]:
@@ -161,18 +164,9 @@ def pair_prior(pair: EvalPair, level: NoiseLevel, rng: np.random.Generator) -> P
     T = pair.T_prior if level.name == "dataset" else pose_with_error(pair.T_gt, level.rot_deg,
                                                                       level.trans_cm / 100, rng)
     f32 = partial(np.asarray, dtype=np.float32)
-    pr, w0, v0 = _depth_prior(f32(k0), f32(k1), f32(pair.z0), f32(pair.z1), f32(pair.K0), f32(pair.K1), f32(T),
-                              f32(np.linalg.inv(T)), f32(pair.size0), f32(pair.size1))
+    pr, w0, v0 = keypoint_depth_warps(f32(k0), f32(pair.z0), f32(k1), f32(pair.z1), f32(pair.K0), f32(pair.K1),
+                                      f32(T), f32(pair.size0), f32(pair.size1))
     return PairPrior(_np_prior(pr), np.asarray(w0), np.asarray(v0), T)
-
-
-@jax.jit
-def _depth_prior(k0, k1, z0, z1, K0, K1, T, T_inv, size0, size1):
-    # one compiled function per keypoint count: eager JAX would spend ~30 ms per pair dispatching
-    w0, _, v0 = geometry.warp_points_with_depth(k0, z0, K0, K1, T)
-    w1, _, v1 = geometry.warp_points_with_depth(k1, z1, K1, K0, T_inv)
-    v0, v1 = v0 & (z0 > 0), v1 & (z1 > 0)
-    return prior_from_warps(k0, k1, w0, v0, w1, v1, size0, size1), w0, v0
 
 
 def _homography_with_error(pair: EvalPair, level: NoiseLevel, rng) -> np.ndarray:
@@ -215,18 +209,24 @@ def homography_result(pair: EvalPair, m0: np.ndarray, cfg: EvalConfig) -> dict:
     return {"corner_err": estimation.homography_error(H, pair.H_gt, pair.size0)}
 
 
-def gt_error_proxy(pair: EvalPair, cfg: EvalConfig) -> list[float]:
-    """Reprojection errors (px) under the GT pose of the RANSAC-inlier mutual-NN matches."""
+def gt_error_proxy(pair: EvalPair, cfg: EvalConfig) -> tuple[list[float], list[float]]:
+    """Reprojection errors (px) of the RANSAC-inlier mutual-NN matches under the GT pose the
+    labels use, and under the dataset's own GT pose (the same list unless GT was refined)."""
     m0 = baselines.mutual_nearest_neighbour(pair.feats0.desc, pair.feats1.desc)
     i, p0, p1 = _matched(pair, m0)
     est = estimation.estimate_relative_pose(p0, p1, pair.K0, pair.K1, cfg.ransac_px, cfg.ransac_conf, cfg.seed)
     if est is None:
-        return []
+        return [], []
     keep = est.inliers & (pair.z0[i] > 0)
     if not keep.any():
-        return []
-    w, ok = _warp(p0[keep], pair.z0[i][keep], pair.K0, pair.K1, pair.T_gt)
-    return np.linalg.norm(w[ok] - p1[keep][ok], axis=1).astype(float).tolist()
+        return [], []
+
+    def errors(T):
+        w, ok = _warp(p0[keep], pair.z0[i][keep], pair.K0, pair.K1, T)
+        return np.linalg.norm(w[ok] - p1[keep][ok], axis=1).astype(float).tolist()
+
+    used = errors(pair.T_gt)
+    return used, (used if pair.T_gt_raw is None else errors(pair.T_gt_raw))
 
 
 # ----------------------------------------------------------------------------- the run
@@ -266,7 +266,8 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
         priors = [pair_prior(pair, lv, _level_seed(cfg, k, li)) for li, lv in enumerate(cfg.prior_noise)]
         rec["prior_ms"] = 1e3 * (time.perf_counter() - t0) / len(priors)
         if pair.kind == "pose":
-            rec["gt_proxy_px"] = gt_error_proxy(pair, cfg)
+            rec["gt_proxy_px"], rec["gt_proxy_raw_px"] = gt_error_proxy(pair, cfg)
+            rec["gt_refined"] = pair.T_gt_raw is not None
         for m in methods:
             out: dict = {"levels": {}}
             levels = list(enumerate(cfg.prior_noise)) if m.uses_prior else [(0, cfg.prior_noise[0])]
@@ -339,7 +340,7 @@ def _draw(pair: EvalPair, m: Method, m0, pp: PairPrior, folder: Path, log) -> No
     stem = pair.name.replace("/", "_")
     viz.draw_matches(img0, img1, pair.feats0.kpts, pair.feats1.kpts, m0, pair.gt_matches0,
                      folder / f"{_slug(m.name)}__{stem}.png", f"{m.name}: {pair.name}")
-    if m.params is not None and m.params.config.uses_prior:
+    if m.params is not None and m.uses_prior:
         viz.draw_attention(m.params, pair, pp.prior, pp.pred0, pp.valid0, img0, img1,
                            folder / f"attention_{_slug(m.name)}__{stem}.png")
 
@@ -413,8 +414,11 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
     for g in gaps:
         rs = [r for r in pose if r["gap"] == g]
         proxy = [e for r in rs for e in r["gt_proxy_px"]]
+        raw = [e for r in rs for e in r.get("gt_proxy_raw_px", r["gt_proxy_px"])]
         med = float(np.median(proxy)) if proxy else None
         entry = {"pairs": len(rs), "gt_proxy_px": med, "gt_proxy_matches": len(proxy),
+                 "gt_proxy_unrefined_px": float(np.median(raw)) if raw else None,
+                 "gt_refined_pairs": int(sum(r.get("gt_refined", False) for r in rs)),
                  "supported": bool(med is not None and med <= cfg.gt_support_px), "f1": {}, "rotation_auc": {}}
         for name in methods:
             c = sum((MatchCounts(*r["methods"][name]["levels"][level0]) for r in rs), MatchCounts(0, 0, 0))
@@ -478,10 +482,11 @@ def markdown_table(res: dict, cfg: EvalConfig) -> str:
         out.append("F1 by prior quality (GT pose + rotation/translation error):\n\n" + "\n".join(rows))
     if res["per_gap"]:
         names = list(res["methods"])
-        rows = [f"| gap | pairs | GT proxy px | supported | {' | '.join(f'F1 {n}' for n in names)} |",
-                "|" + "---|" * (4 + len(names))]
+        rows = [f"| gap | pairs | GT proxy px (unrefined) | refined | supported | "
+                f"{' | '.join(f'F1 {n}' for n in names)} |", "|" + "---|" * (5 + len(names))]
         for g, e in res["per_gap"].items():
-            rows.append(f"| {g} | {e['pairs']} | {_f(e['gt_proxy_px'], 2)} | {'yes' if e['supported'] else 'no'} | "
+            rows.append(f"| {g} | {e['pairs']} | {_f(e['gt_proxy_px'], 2)} ({_f(e.get('gt_proxy_unrefined_px'), 2)}) | "
+                        f"{e.get('gt_refined_pairs', 0)} | {'yes' if e['supported'] else 'no'} | "
                         + " | ".join(_f(e["f1"][n]) for n in names) + " |")
         out.append(f"Per frame gap (GT proxy: median reprojection error of RANSAC-inlier mutual-NN matches under the "
                    f"GT pose; supported = at most {cfg.gt_support_px:g} px):\n\n" + "\n".join(rows))
@@ -534,9 +539,13 @@ def resolve_checkpoint(path: str | Path) -> tuple[str, MatcherParams, dict]:
     run folder (its best/ model, else latest/). EvaluationError with what was expected."""
     from jaxglue import checkpoint
 
-    p = Path(path)
+    try:
+        p = checkpoint.resolve(path)  # a folder, or a shipped model name ("pretrained")
+    except ValueError as e:
+        raise EvaluationError(f"--ckpt: {e}") from e
     if not p.exists():
-        raise EvaluationError(f"--ckpt: {p} does not exist")
+        raise EvaluationError(f"--ckpt: {p} does not exist (nor is it a shipped model: "
+                              f"{', '.join(checkpoint.PRETRAINED)})")
     if not (p / checkpoint.META).is_file():
         for sub in ("best", "latest"):
             if (p / sub / checkpoint.META).is_file():
@@ -550,7 +559,7 @@ def resolve_checkpoint(path: str | Path) -> tuple[str, MatcherParams, dict]:
         params = checkpoint.load(p)
     except ValueError as e:
         raise EvaluationError(f"--ckpt: {e}") from e
-    name = p.parent.name if p.name in ("best", "latest") else p.name
+    name = p.parent.name if p.name in ("best", "latest") else (str(path) if str(path) in checkpoint.PRETRAINED else p.name)
     if p.name == "latest":
         name += "/latest"
     return name, params, meta
@@ -594,8 +603,8 @@ def evaluation_pairs(dcfg, split: str, limit: int | None, log=print):
     if len(parts) > 1:
         ds.failures = [f for part in parts for f in part.failures]
     if len(ds) == 0 and not ds.failures:
-        hint = (" (datasets with fewer than 3 sequences put all of them in the training split: use --split all)"
-                if split != "all" else "")
+        hint = (" (datasets with fewer than 3 sequences are split by frames: the last 20 % or --test-frames "
+                "are the test split; --split all evaluates every pair)" if split != "all" else "")
         raise EvaluationError(f"no pairs with ground truth in the {split} split of {dcfg.dataset}{hint}; pairs need "
                               f"GT poses and depth (overlap >= 0.3, >= 50 GT matches) or homographies")
     if limit is not None and len(ds) > limit:
@@ -648,7 +657,11 @@ def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, lim
     log(f"evaluating {len(ds)} {split} pairs of {dcfg.dataset}"
         + (f" ({len(ds.failures)} unreadable)" if getattr(ds, "failures", None) else "")
         + f" with {len(names)} checkpoint(s) and {len(cfg.guided_radii) + 2} baselines")
-    methods = [model_method(n, p) for n, (_, p, _) in zip(names, loaded)] + baseline_methods(cfg)
+    methods = [model_method(n, p) for n, (_, p, _) in zip(names, loaded)]
+    if cfg.without_prior:
+        methods += [model_method(f"{n} prior=None", p, use_prior=False)
+                    for n, (_, p, _) in zip(names, loaded) if p.config.uses_prior]
+    methods += baseline_methods(cfg)
     res = evaluate(methods, ds, cfg, out_dir, progress, log)
     meta = {"jaxglue_version": __version__, "dataset": dcfg.dataset, "split": split,
             "data": dataclasses.asdict(dcfg),

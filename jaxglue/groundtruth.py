@@ -21,9 +21,11 @@ From depth and pose (``gt_from_depth``; SuperGlue/glue-factory protocol):
 
 from __future__ import annotations
 
+import math
 from functools import partial
 from typing import NamedTuple
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -179,3 +181,105 @@ def gt_from_homography(kpts0, kpts1, H_01, size0, size1, pos_th: float = 3.0,
     m0, m1, dist = _gt_h(jnp.asarray(k0), jnp.asarray(k1), jnp.asarray(H_01, jnp.float32),
                          jnp.asarray(size0, jnp.float32), jnp.asarray(size1, jnp.float32), pos_th, neg_th)
     return GroundTruth(np.asarray(m0), np.asarray(m1), np.asarray(dist))
+
+
+# ----------------------------------------------------------------------------- GT refinement
+
+class RefineConfig(NamedTuple):
+    """Settings of :func:`refine_relative_pose` (pixels, degrees, metres).
+
+    search_px: a candidate correspondence must land within this distance of its GT prediction
+      (the GT pose is trusted to this level; TUM's mocap error is ~0.4-1.3 deg = 4-12 px).
+    ransac_px: PnP-RANSAC inlier threshold.  min_inliers: fewer inliers keep the GT pose.
+    max_rot_deg, max_trans_m: a refined pose farther than this from the GT is rejected (the
+      refinement corrects the GT, it must not replace it).
+    """
+
+    search_px: float = 12.0
+    ransac_px: float = 2.0
+    min_inliers: int = 30
+    max_rot_deg: float = 2.0
+    max_trans_m: float = 0.05
+
+
+class Refinement(NamedTuple):
+    """Result of :func:`refine_relative_pose`: T_01 [4, 4] (refined, or the input GT when not
+    accepted), accepted, inliers, and the median reprojection error (px) of the inliers
+    under the GT pose (err_before) and under T_01 (err_after); reason says why not accepted."""
+
+    T_01: np.ndarray
+    accepted: bool
+    inliers: int
+    err_before: float
+    err_after: float
+    reason: str
+
+
+def _reprojection(X0: np.ndarray, T: np.ndarray, K1: np.ndarray) -> np.ndarray:
+    X1 = X0 @ T[:3, :3].T + T[:3, 3]
+    z = np.maximum(X1[:, 2:3], 1e-9)
+    return (X1[:, :2] / z) * np.array([K1[0, 0], K1[1, 1]]) + np.array([K1[0, 2], K1[1, 2]])
+
+
+def refine_relative_pose(kpts0, z0, kpts1, matches0, K0, K1, T_01,
+                         cfg: RefineConfig = RefineConfig()) -> Refinement:
+    """Re-estimate a pair's relative pose from correspondences that agree with the GT pose.
+
+    For datasets whose GT poses are a few pixels off (TUM's motion capture: 0.4-1.3 deg on
+    some pairs), labels at 3 px become unreliable. This corrects the pose per pair:
+
+    1. candidates: the given correspondences (e.g. mutual-NN descriptor matches) whose first
+       keypoint has depth and whose GT warp lands within ``cfg.search_px`` of the second;
+    2. PnP-RANSAC (3-D points from depth in image 0, pixels in image 1, started at the GT
+       pose) with threshold ``cfg.ransac_px``, then Levenberg-Marquardt on the inliers;
+    3. accepted only with at least ``cfg.min_inliers`` inliers, within ``cfg.max_rot_deg`` /
+       ``cfg.max_trans_m`` of the GT, and with a lower median inlier reprojection error than
+       the GT pose gives on the same inliers. Otherwise the GT pose is returned unchanged.
+
+    Args:
+      kpts0: [N, 2], kpts1: [M, 2] pixels.  z0: [N] z-depth at kpts0 in metres (0 = none).
+      matches0: [N] candidate index into kpts1 or -1.  K0, K1: [3, 3].
+      T_01: [4, 4] GT motion (X_1 = R X_0 + t).
+
+    Returns:
+      :class:`Refinement` (NumPy, float64 pose).
+    """
+    k0, k1 = _check_pair(kpts0, kpts1)
+    z0 = np.asarray(z0, np.float64)
+    m0 = np.asarray(matches0)
+    checks.check_shape("z0", z0, (len(k0),))
+    checks.check_shape("matches0", m0, (len(k0),))
+    checks.check_intrinsics("K0", K0)
+    checks.check_intrinsics("K1", K1)
+    checks.check_pose("T_01", T_01)
+    T_gt, K0, K1 = (np.asarray(x, np.float64) for x in (T_01, K0, K1))
+    i = np.nonzero((m0 >= 0) & (z0 > 0))[0]
+    if len(i) < cfg.min_inliers:
+        return Refinement(T_gt, False, 0, math.nan, math.nan, f"{len(i)} candidates with depth")
+    p0, p1 = k0[i].astype(np.float64), k1[m0[i]].astype(np.float64)
+    X0 = np.concatenate([(p0 - K0[:2, 2]) / np.diag(K0)[:2], np.ones((len(i), 1))], 1) * z0[i, None]
+    near = np.linalg.norm(_reprojection(X0, T_gt, K1) - p1, axis=1) < cfg.search_px
+    if near.sum() < cfg.min_inliers:
+        return Refinement(T_gt, False, 0, math.nan, math.nan, f"{int(near.sum())} candidates near the GT prediction")
+    X0, p1 = X0[near], p1[near]
+    rvec, _ = cv2.Rodrigues(T_gt[:3, :3])
+    tvec = T_gt[:3, 3].reshape(3, 1).copy()
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(X0, p1, K1, None, rvec.copy(), tvec, useExtrinsicGuess=True,
+                                             iterationsCount=200, reprojectionError=cfg.ransac_px,
+                                             confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or inl is None or len(inl) < cfg.min_inliers:
+        return Refinement(T_gt, False, 0 if inl is None else len(inl), math.nan, math.nan, "PnP-RANSAC failed")
+    inl = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(X0[inl], p1[inl], K1, None, rvec, tvec)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    before = float(np.median(np.linalg.norm(_reprojection(X0[inl], T_gt, K1) - p1[inl], axis=1)))
+    after = float(np.median(np.linalg.norm(_reprojection(X0[inl], T, K1) - p1[inl], axis=1)))
+    dR = T[:3, :3] @ T_gt[:3, :3].T
+    rot = math.degrees(math.acos(float(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0))))
+    trans = float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3]))
+    if rot > cfg.max_rot_deg or trans > cfg.max_trans_m:
+        return Refinement(T_gt, False, len(inl), before, before, f"refined pose {rot:.2f} deg / {100 * trans:.1f} cm from GT")
+    if not after < before:
+        return Refinement(T_gt, False, len(inl), before, before, "no improvement")
+    return Refinement(T, True, len(inl), before, after, "")

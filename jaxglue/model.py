@@ -34,6 +34,7 @@ from jaxglue.sinkhorn import NEG, log_optimal_transport, optimal_transport_scali
 
 Array = jax.Array
 NORMS = ("layer", "none")
+KEYPOINT_SCORES = ("ignored", "detector")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +48,11 @@ class MatcherConfig:
     attention: str = "probabilistic"   # "none" | "direct" | "probabilistic"
     keypoint_encoder: bool = True      # MLP of normalised (x, y, score) added to descriptors
     keypoint_encoder_layers: tuple[int, ...] = (32, 64, 128, 256)  # SuperGlue's
+    # what the keypoint encoder's score input is, the same in training and in jaxglue.match:
+    # "ignored" = always 1 (any detector works as is; scores passed to match are not used),
+    # "detector" = the detection scores, which match then requires (jaxglue.features gives
+    # response / max response per image; SuperPoint its heatmap value; imported SuperGlue)
+    keypoint_scores: str = "ignored"
     mlp_norm: str = "layer"            # "layer" (LayerNorm) | "none" (e.g. BatchNorm folded)
     sinkhorn_iterations: int = 100
     sinkhorn_mode: str = "scaling"     # "scaling" (fast, matrix-vector) | "log" (reference)
@@ -75,6 +81,7 @@ class MatcherConfig:
              f"a divisor of model_dim={self.model_dim}")
         need(self.attention in MODES, "attention", f"one of {MODES}")
         need(self.mlp_norm in NORMS, "mlp_norm", f"one of {NORMS}")
+        need(self.keypoint_scores in KEYPOINT_SCORES, "keypoint_scores", f"one of {KEYPOINT_SCORES}")
         need(self.sinkhorn_iterations >= 1, "sinkhorn_iterations", "at least 1")
         need(self.sinkhorn_mode in ("scaling", "log"), "sinkhorn_mode", "'scaling' or 'log'")
         need(self.compute_dtype in COMPUTE_DTYPES, "compute_dtype", f"one of {COMPUTE_DTYPES}")
@@ -93,6 +100,9 @@ class MatcherConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "MatcherConfig":
         known = {f.name for f in dataclasses.fields(cls)}
+        d = dict(d)
+        # written before the field existed: those models were trained on detector scores
+        d.setdefault("keypoint_scores", "detector")
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"MatcherConfig: unknown fields {sorted(unknown)} "
@@ -224,8 +234,11 @@ class Matcher(nn.Module):
         if cfg.keypoint_encoder:
             kenc = MLP((*cfg.keypoint_encoder_layers, cfg.model_dim), cfg.mlp_norm, cfg.compute_dtype,
                        name="kenc")
-            x0 = jnp.concatenate([normalize_for_encoder(batch.kpts0, batch.size0), batch.scores0[..., None]], -1)
-            x1 = jnp.concatenate([normalize_for_encoder(batch.kpts1, batch.size1), batch.scores1[..., None]], -1)
+            s0, s1 = batch.scores0, batch.scores1
+            if cfg.keypoint_scores == "ignored":
+                s0, s1 = jnp.ones_like(s0), jnp.ones_like(s1)
+            x0 = jnp.concatenate([normalize_for_encoder(batch.kpts0, batch.size0), s0[..., None]], -1)
+            x1 = jnp.concatenate([normalize_for_encoder(batch.kpts1, batch.size1), s1[..., None]], -1)
             f0, f1 = f0 + kenc(x0.astype(f0.dtype)), f1 + kenc(x1.astype(f1.dtype))
 
         pr = batch.prior if cfg.uses_prior else None

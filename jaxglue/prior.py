@@ -270,3 +270,55 @@ def prior_from_epipolar(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_
     d2_AB, valid_A = epipolar_sqdist(kpts_A, kpts_B, K_A, K_B, T_AB, size_B, min_baseline)
     d2_BA, valid_B = epipolar_sqdist(kpts_B, kpts_A, K_B, K_A, T_BA, size_A, min_baseline)
     return _assemble(kpts_A, kpts_B, d2_AB, valid_A, d2_BA, valid_B, size_A, size_B)
+
+
+@jax.jit
+def keypoint_depth_warps(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB, size_A, size_B):
+    """Compiled core of :func:`prior_from_keypoint_depth` (no input checks).
+
+    Returns (Prior, kpts_AB [N_A, 2], valid_A [N_A]): the prior and A's predicted positions in
+    B, which guided-search baselines need as well. One compilation per keypoint count; the
+    eager version spends ~30 ms per pair dispatching small ops.
+    """
+    kpts_AB, _, valid_A = warp_points_with_depth(kpts_A, z_A, K_A, K_B, T_AB)
+    kpts_BA, _, valid_B = warp_points_with_depth(kpts_B, z_B, K_B, K_A, se3_inverse(T_AB))
+    valid_A, valid_B = valid_A & (z_A > 0), valid_B & (z_B > 0)
+    prior = _assemble(kpts_A, kpts_B, cross_sqdist(kpts_AB, valid_A, kpts_B, size_B), valid_A,
+                      cross_sqdist(kpts_BA, valid_B, kpts_A, size_A), valid_B, size_A, size_B)
+    return prior, kpts_AB, valid_A
+
+
+def prior_from_keypoint_depth(kpts_A: Array, z_A: Array, kpts_B: Array, z_B: Array | None,
+                              K_A: Array, K_B: Array, T_AB: Array, size_A, size_B) -> Prior:
+    """The paper's prior from depth known at the keypoints (SLAM map points, stereo, or a
+    depth map sampled once): warp with z and the estimated motion T_AB.
+
+    Args:
+      kpts_A: [N_A, 2], kpts_B: [N_B, 2] pixels.
+      z_A: [N_A], z_B: [N_B] z-depth of each keypoint in metres, 0 = unknown (that row is
+        uninformative); z_B = None when only A's depths are known.
+      K_A, K_B: [3, 3].  T_AB: [4, 4] estimated motion, X_B = R X_A + t.
+      size_A, size_B: (H, W) of the images.
+
+    Returns:
+      Prior (same as :func:`prior_from_depth` with the depth maps sampled at the keypoints).
+    """
+    dims: dict = {}
+    kpts_A = _check_kpts("kpts_A", kpts_A, dims, "N_A")
+    kpts_B = _check_kpts("kpts_B", kpts_B, dims, "N_B")
+    dtype = kpts_A.dtype
+    z_A = jnp.asarray(z_A, dtype)
+    checks.check_shape("z_A", z_A, ("N_A",), dims)
+    checks.check_finite("z_A", z_A)
+    z_B = jnp.zeros(kpts_B.shape[0], dtype) if z_B is None else jnp.asarray(z_B, dtype)
+    checks.check_shape("z_B", z_B, ("N_B",), dims)
+    checks.check_finite("z_B", z_B)
+    if checks.is_concrete(z_A) and (np.any(np.asarray(z_A) < 0) or np.any(np.asarray(z_B) < 0)):
+        raise ValueError("z_A / z_B: depths must be >= 0 (0 = unknown)")
+    checks.check_intrinsics("K_A", K_A)
+    checks.check_intrinsics("K_B", K_B)
+    checks.check_pose("T_AB", T_AB)
+    _check_size("size_A", size_A)
+    _check_size("size_B", size_B)
+    K_A, K_B, T_AB, sA, sB = (jnp.asarray(v, dtype) for v in (K_A, K_B, T_AB, size_A, size_B))
+    return keypoint_depth_warps(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB, sA, sB)[0]

@@ -53,9 +53,51 @@ class DataConfig:
     extractor: str = "sift"
     synthetic_sequences: int = 6
     synthetic_duration_s: float = 8.0
+    synthetic_texture_dir: str | None = None  # photographs mixed into the synthetic textures
     max_pairs: int | None = None      # per sequence; None = the paper's per-dataset value
+    max_eval_pairs: int | None = None  # per sequence in val / test (None = as max_pairs)
     homography_noise_px: float = 10.0
+    # training prior = GT pose + U(0, deg) rotation / U(0, cm) translation error, a new draw
+    # per epoch (validation: one fixed draw); 0 and 0 = the pairs' own priors
+    prior_noise_deg: float = 2.0
+    prior_noise_cm: float = 4.0
+    # one-sequence datasets (or those named here) are split by frames: "name=START:END" items
+    # give the test frames, comma-separated (default: the last 20 %); see pairs.frame_splits
+    test_frames: str | None = None
+    guard_frames: int = 30            # frames dropped between test and the other splits
+    refine_gt: bool = False           # re-estimate GT poses per pair (groundtruth.refine_relative_pose)
     seed: int = 0
+
+    def __post_init__(self):
+        if self.prior_noise_deg < 0 or self.prior_noise_cm < 0:
+            raise ValueError("DataConfig.prior_noise_deg / prior_noise_cm: expected >= 0")
+        if self.guard_frames < 0:
+            raise ValueError(f"DataConfig.guard_frames: expected >= 0, got {self.guard_frames}")
+        parse_test_frames(self.test_frames)
+
+    @property
+    def prior_noise(self) -> tuple[float, float] | None:
+        """(max rotation deg, max translation m) of the training prior error, or None."""
+        if self.prior_noise_deg == 0 and self.prior_noise_cm == 0:
+            return None
+        return self.prior_noise_deg, self.prior_noise_cm / 100.0
+
+
+def parse_test_frames(text: str | None) -> dict[str, tuple[int, int]]:
+    """ "tum=450:540,eth3d=300:373" -> {"tum": (450, 540), ...} (half-open frame ranges)."""
+    out: dict[str, tuple[int, int]] = {}
+    for item in (x.strip() for x in (text or "").split(",")):
+        if not item:
+            continue
+        try:
+            name, rng = item.split("=")
+            a, b = (int(v) for v in rng.split(":"))
+        except ValueError:
+            raise ValueError(f"--test-frames: expected NAME=START:END items (e.g. 'tum=450:540'), got {item!r}") from None
+        if name not in DATASETS or not 0 <= a < b:
+            raise ValueError(f"--test-frames: {item!r}: expected a dataset name of {DATASETS} and 0 <= START < END")
+        out[name] = (a, b)
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -280,9 +322,9 @@ class ConcatDataset:
         i = int(np.searchsorted(self.offsets, k, side="right") - 1)
         return self.parts[i], k - int(self.offsets[i])
 
-    def example(self, k: int, n: int):
+    def example(self, k: int, n: int, draw: int | None = None):
         part, kk = self._locate(k)
-        return part.example(kk, n)
+        return part.example(kk, n, draw=draw)
 
     def eval_pair(self, k: int):
         part, kk = self._locate(k)
@@ -300,8 +342,8 @@ class Subset:
     def __len__(self) -> int:
         return len(self.idx)
 
-    def example(self, k: int, n: int):
-        return self.base.example(int(self.idx[k]), n)
+    def example(self, k: int, n: int, draw: int | None = None):
+        return self.base.example(int(self.idx[k]), n, draw=draw)
 
     def eval_pair(self, k: int):
         return self.base.eval_pair(int(self.idx[k]))
@@ -317,7 +359,7 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
     from jaxglue.data import (HomographyDataset, estimate_gravity, random_pairs_from_folder, read_eth3d,
                               read_hpatches, read_interiornet, read_tum)
     from jaxglue.data import synthetic as syn
-    from jaxglue.data.pairs import PairConfig, PairDataset, split_sequences
+    from jaxglue.data.pairs import PairConfig, PairDataset, frame_splits, split_sequences
     from jaxglue.features import FeatureConfig
 
     names = [n.strip() for n in dcfg.dataset.split(",") if n.strip()]
@@ -346,7 +388,7 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
             continue
         if name == "synthetic":
             scfg = syn.SyntheticConfig(sequences=dcfg.synthetic_sequences, duration_s=dcfg.synthetic_duration_s,
-                                       seed=dcfg.seed)
+                                       texture_dir=dcfg.synthetic_texture_dir, seed=dcfg.seed)
             out = cache / "synthetic" / f"seed{dcfg.seed}"
             t0 = time.perf_counter()
             paths = syn.generate(out, scfg, progress=lambda i, m: log(
@@ -363,18 +405,33 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
             for s in seqs:
                 if s.imu is not None and s.gravity_world is None and s.gt_t is not None:
                     s.gravity_world = estimate_gravity(s)
-        sp = split_sequences([s.name for s in seqs])
-        for split, members in sp.items():
-            for s in seqs:
-                if s.name in members and split in which:
-                    kw = _default_pairs(name, s)
-                    if dcfg.max_pairs is not None:
-                        kw["max_pairs"] = dcfg.max_pairs
-                    t0 = time.perf_counter()
-                    ds = PairDataset([s], name, feat, PairConfig(seed=dcfg.seed, **kw), cache)
-                    if time.perf_counter() - t0 > 2:
-                        log(f"{name}/{s.name}: {len(ds)} {split} pairs ({time.perf_counter() - t0:.0f} s)")
-                    splits[split].append(ds)
+        test_frames = parse_test_frames(dcfg.test_frames)
+        by_frames = len(seqs) < 3 or name in test_frames
+        sp = split_sequences([s.name for s in seqs]) if not by_frames else None
+        for s in seqs:
+            base = _default_pairs(name, s)
+            if dcfg.max_pairs is not None:
+                base["max_pairs"] = dcfg.max_pairs
+            if by_frames:
+                ranges = frame_splits(len(s), test_frames.get(name), guard=dcfg.guard_frames, val_guard=base["max_gap"])
+            for split in which:
+                kw = dict(base)
+                if split != "train" and dcfg.max_eval_pairs is not None:
+                    kw["max_pairs"] = min(kw["max_pairs"], dcfg.max_eval_pairs)
+                if by_frames:
+                    if not ranges[split]:
+                        continue
+                    kw["frames"] = ranges[split]
+                elif s.name not in sp[split]:
+                    continue
+                t0 = time.perf_counter()
+                noise = dcfg.prior_noise if split != "test" else None
+                ds = PairDataset([s], name, feat, PairConfig(seed=dcfg.seed, refine_gt=dcfg.refine_gt, **kw), cache,
+                                 prior_noise=noise)
+                if time.perf_counter() - t0 > 2 or by_frames:
+                    where = f" (frames {', '.join(f'{a}-{b - 1}' for a, b in kw['frames'])})" if by_frames else ""
+                    log(f"{name}/{s.name}: {len(ds)} {split} pairs{where} ({time.perf_counter() - t0:.0f} s)")
+                splits[split].append(ds)
     out = {k: ConcatDataset(v) for k, v in splits.items()}
     if require_train and len(out["train"]) == 0:
         raise TrainingError(f"no training pairs passed the filters for {dcfg.dataset} "
@@ -450,13 +507,17 @@ def _check_workdir(workdir: Path, cfgs: dict, resume: bool) -> None:
 
 # ----------------------------------------------------------------------------- loop
 
-def evaluate_split(eval_step, variables, ds, tcfg: TrainConfig, n: int, mesh: Mesh) -> dict:
-    """Mean loss and P/R/F1 (at the model's threshold) over a dataset."""
+VAL_DRAW = 7919  # the fixed prior-noise draw of validation (training draws depend on the epoch)
+
+
+def evaluate_split(eval_step, variables, ds, tcfg: TrainConfig, n: int, mesh: Mesh, draw: int | None = VAL_DRAW) -> dict:
+    """Mean loss and P/R/F1 (at the model's threshold) over a dataset; `draw` picks the
+    prior-noise draw of datasets built with ``prior_noise`` (others use their own prior)."""
     if len(ds) == 0:
         return {"loss": float("nan"), "precision": 0.0, "recall": 0.0, "f1": 0.0, "pairs": 0}
     total, count, counts = 0.0, 0, MatchCounts(0, 0, 0)
     bs = max(tcfg.batch_size // mesh.size * mesh.size, mesh.size)
-    for b in iterate_batches(ds.example, len(ds), bs, n, shuffle=False, drop_last=False):
+    for b in iterate_batches(ds.example, len(ds), bs, n, shuffle=False, drop_last=False, draw=draw):
         real = len(b.gt_matches0)
         if real % mesh.size:  # pad the last batch to the device count (repeats, not counted)
             reps = mesh.size - real % mesh.size
@@ -576,7 +637,7 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
             epoch = meta["epoch"]
             it = iterate_batches(splits["train"].example, len(splits["train"]), tcfg.batch_size, dcfg.keypoints,
                                  shuffle=True, seed=tcfg.seed * 100003 + epoch,
-                                 part=(jax.process_index(), jax.process_count()))
+                                 part=(jax.process_index(), jax.process_count()), draw=epoch)
             bar = tqdm(total=steps_per_epoch, initial=meta["batch_in_epoch"], desc=f"epoch {epoch}",
                        disable=not progress, dynamic_ncols=True)
             losses_epoch, t_epoch = [], time.perf_counter()

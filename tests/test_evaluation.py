@@ -163,13 +163,13 @@ def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
     assert "| method |" in r.stdout and "mutual NN" in r.stdout
     res = json.loads((out / "results.json").read_text())
     assert res["split"] == "test" and res["dataset"] == "synthetic" and res["pairs"] == 8
-    assert set(res["methods"]) == {"run", "run [float32]", "mutual NN", "FLANN ratio 0.7", "guided r=7px",
-                                   "guided r=15px"}
+    assert set(res["methods"]) == {"run", "run [float32]", "run prior=None", "run [float32] prior=None", "mutual NN",
+                                   "FLANN ratio 0.7", "guided r=7px", "guided r=15px"}
     assert res["checkpoints"]["run [float32]"]["model"]["compute_dtype"] == "float32"
     assert abs(res["methods"]["run"]["f1"] - res["methods"]["run [float32]"]["f1"]) < 0.1
     for row in res["methods"].values():
         assert 0 <= row["precision"] <= 1 and 0 <= row["recall"] <= 1 and len(row["pose_auc"]) == 3
-    # the synthetic world is sharp and its GT exact: descriptor matching works, the IMU-guided search better
+    # the synthetic GT is exact: descriptor matching works, the IMU-guided search better
     assert res["methods"]["mutual NN"]["f1"] > 0.3
     assert res["methods"]["guided r=7px"]["f1"] >= res["methods"]["mutual NN"]["f1"]
     assert set(res["prior_noise"]) == {"dataset", "1deg/2cm"}

@@ -13,11 +13,12 @@ from jaxglue import geometry as g
 from jaxglue import groundtruth as GT
 from jaxglue.data import motion, read_eth3d
 from jaxglue.data import synthetic as S
-from jaxglue.data.pairs import (PairConfig, PairDataset, overlap_score, projection_dist, save_gt,
+from jaxglue.data.pairs import (PairConfig, PairDataset, frame_splits, overlap_score, projection_dist, save_gt,
                                 load_gt, split_sequences)
 from jaxglue.losses import projection_positives
 
-CFG = S.SyntheticConfig(sequences=1, duration_s=1.0, imu_noise=None, seed=3)
+# ideal images (no camera effects): the photometric-consistency test below needs them
+CFG = S.SyntheticConfig(sequences=1, duration_s=1.0, imu_noise=None, photometric=None, seed=3)
 
 
 @pytest.fixture(scope="module")
@@ -220,3 +221,70 @@ def test_split_sequences():
     s = split_sequences([f"s{k}" for k in range(8)])
     assert s == {"train": [f"s{k}" for k in range(6)], "val": ["s6"], "test": ["s7"]}
     assert split_sequences(["a"]) == {"train": ["a"], "val": [], "test": []}
+
+
+def test_prior_noise_draws(seq, tmp_path):
+    """Training priors: GT + an error within the bounds, a new one per draw, reproducible."""
+    cfg = PairConfig(max_pairs=4)
+    feat = F.FeatureConfig(max_keypoints=128, fill_random=True)
+    ds = PairDataset([seq], "synthetic", feat, cfg, tmp_path, prior_noise=(2.0, 0.04))
+    errs = []
+    for k in range(len(ds)):
+        r = ds.records[k]
+        np.testing.assert_array_equal(ds.prior_pose(k, None), r.T_prior)  # no draw: the pair's own prior
+        T0, T0b, T1 = ds.prior_pose(k, 0), ds.prior_pose(k, 0), ds.prior_pose(k, 1)
+        np.testing.assert_array_equal(T0, T0b)
+        assert not np.allclose(T0, T1)
+        for T in (T0, T1):
+            e_R, e_t = (float(x) for x in g.pose_error(T, r.T_gt))
+            assert e_R <= 2.0 + 1e-3 and e_t <= 0.04 + 1e-6
+            errs.append(e_R)
+    assert max(errs) > 0.2  # really perturbed
+    # the prior of a noisy draw moves GT matches away from distance 0
+    _, pr_clean, m0, _, _ = ds.example(0, 128)
+    _, pr_noisy, _, _, _ = ds.example(0, 128, draw=3)
+    i = np.nonzero(m0 >= 0)[0]
+    d_clean = np.median(pr_clean.d2_AB[i, m0[i]])
+    d_noisy = np.median(pr_noisy.d2_AB[i, m0[i]])
+    assert d_noisy > d_clean
+
+
+def test_frame_splits_are_disjoint_with_guard_bands():
+    sp = frame_splits(694, (450, 540), guard=30, val_guard=10)
+    assert sp["test"] == ((450, 540),)
+    frames = {k: {i for a, b in v for i in range(a, b)} for k, v in sp.items()}
+    assert not (frames["train"] & frames["test"]) and not (frames["val"] & frames["test"])
+    assert not (frames["train"] & frames["val"])
+    dist = lambda x, y: min(abs(i - j) for i in x for j in y)  # noqa: E731
+    assert dist(frames["train"], frames["test"]) > 30 and dist(frames["val"], frames["test"]) > 30
+    assert dist(frames["train"], frames["val"]) > 10
+    assert len(frames["train"]) > 400 and len(frames["val"]) > 30
+    last = frame_splits(373)  # default: the last 20 % are the test frames
+    assert last["test"] == ((298, 373),) and last["train"][0][0] == 0
+    with pytest.raises(ValueError, match="outside"):
+        frame_splits(100, (200, 300))
+
+
+def test_mining_respects_frame_ranges(seq, tmp_path):
+    cfg = PairConfig(max_pairs=50, frames=((0, 12),))
+    ds = PairDataset([seq], "synthetic", F.FeatureConfig(max_keypoints=128, fill_random=True), cfg, tmp_path)
+    assert len(ds) > 0 and all(r.j < 12 for r in ds.records)
+    with pytest.raises(ValueError, match="PairConfig.frames"):
+        PairConfig(frames=((5, 5),))
+
+
+def test_camera_effects(tmp_path):
+    """Default synthetic frames carry exposure changes, noise and JPEG; they stay deterministic."""
+    cfg = S.SyntheticConfig(sequences=1, duration_s=0.2, seed=5)
+    root = S.generate(tmp_path / "a", cfg)[0]
+    s = read_eth3d(root)[0]
+    assert all(f.image.suffix == ".jpg" for f in s.frames)
+    ideal = S.generate(tmp_path / "b", S.SyntheticConfig(sequences=1, duration_s=0.2, seed=5, photometric=None))[0]
+    a, b = s.image(0).astype(float), read_eth3d(ideal)[0].image(0).astype(float)
+    assert np.abs(a - b).mean() > 3  # gamma, gain, vignetting, noise
+    # sensor noise: the difference of two consecutive frames has noise where the ideal one has none
+    a1, b1 = s.image(1).astype(float), read_eth3d(ideal)[0].image(1).astype(float)
+    assert np.std(np.diff(a - a1, axis=1)) > np.std(np.diff(b - b1, axis=1))
+    again = S.generate(tmp_path / "c", cfg)[0]
+    name = s.frames[3].image.name
+    assert (root / "rgb" / name).read_bytes() == (again / "rgb" / name).read_bytes()

@@ -247,9 +247,10 @@ def interpolate_poses(t_gt: np.ndarray, poses: np.ndarray, t_query: np.ndarray,
             continue
         s = (t - t_gt[k - 1]) / (t_gt[k] - t_gt[k - 1])
         R0, R1 = poses[k - 1][:3, :3], poses[k][:3, :3]
-        dphi = np.asarray(geometry.so3_log(R0.T @ R1), np.float64)
+        # OpenCV's Rodrigues = SO(3) log / exp in float64 (eager JAX took ~30 ms per frame)
+        dphi = cv2.Rodrigues(np.ascontiguousarray(R0.T @ R1))[0]
         T = np.eye(4)
-        T[:3, :3] = R0 @ np.asarray(geometry.so3_exp(s * dphi), np.float64)
+        T[:3, :3] = R0 @ cv2.Rodrigues(s * dphi)[0]
         T[:3, 3] = (1 - s) * poses[k - 1][:3, 3] + s * poses[k][:3, 3]
         out.append(T)
     return out
@@ -263,17 +264,20 @@ def read_trajectory(path: Path, order: str = "xyzw", sep: str | None = None,
     rows = read_rows(path, 8, sep)
     if not rows:
         raise DataError(f"{path}: no poses")
-    ts, poses = [], []
-    for line, f in rows:
-        v = parse_floats(path, 8, f[:8], line)
-        try:
-            poses.append(pose_from_tq(v[1:4], v[4:8], order))
-        except DataError as e:
-            raise DataError(f"{path}:{line}: {e}") from e
-        ts.append(v[0] * time_scale)
-    t = np.array(ts)
+    vals = np.stack([parse_floats(path, 8, f[:8], line) for line, f in rows])
+    norms = np.linalg.norm(vals[:, 4:8], axis=1)
+    bad = np.nonzero(~((norms > 0.9) & (norms < 1.1)))[0]
+    if len(bad):
+        k = int(bad[0])
+        raise DataError(f"{path}:{rows[k][0]}: quaternion {vals[k, 4:8].tolist()} has norm {norms[k]:.3f}; "
+                        f"wrong column order?")
+    # one batched conversion (per-row eager calls took ~10 ms each for 1000s of GT rows)
+    R = np.asarray(geometry.quat_to_rotmat(vals[:, 4:8] / norms[:, None], order), np.float64)
+    poses = np.tile(np.eye(4), (len(vals), 1, 1))
+    poses[:, :3, :3], poses[:, :3, 3] = R, vals[:, 1:4]
+    t = vals[:, 0] * time_scale
     check_increasing(path, t)
-    return t, np.stack(poses)
+    return t, poses
 
 
 def read_calibration(path: Path) -> np.ndarray:

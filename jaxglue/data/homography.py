@@ -174,18 +174,19 @@ class HomographyDataset:
                          size0=np.array(img0.shape[:2]), size1=np.array(img1.shape[:2]))
         return f0, f1, tuple(img0.shape[:2]), tuple(img1.shape[:2])
 
-    def noisy_H(self, k: int, size0) -> np.ndarray:
-        rng = np.random.default_rng([self.seed, k, 1])
+    def noisy_H(self, k: int, size0, draw: int | None = None) -> np.ndarray:
+        """The prior's H of pair k: a fixed draw, or another one per `draw` (training epochs)."""
+        rng = np.random.default_rng([self.seed, k, 1] if draw is None else [self.seed, k, 2, int(draw)])
         return perturb_homography(self.pairs[k].H, size0, rng, self.corner_noise_px)
 
-    def example(self, k: int, n: int):
+    def example(self, k: int, n: int, draw: int | None = None):
         from jaxglue.data.pairs import compact_gt, pad_example
         from jaxglue.groundtruth import gt_from_homography
         from jaxglue.prior import prior_from_homography
 
         f0, f1, s0, s1 = self.features(k)
         H = self.pairs[k].H
-        pr = prior_from_homography(f0.kpts, f1.kpts, self.noisy_H(k, s0), s0, s1)
+        pr = prior_from_homography(f0.kpts, f1.kpts, self.noisy_H(k, s0, draw), s0, s1)
         gt = gt_from_homography(f0.kpts, f1.kpts, H, s0, s1)
         return pad_example(f0, f1, pr, compact_gt(gt), s0, s1, n)
 

@@ -1,6 +1,8 @@
 """Training/evaluation pairs: the paper's selection rules, overlap score, caches and batches.
 
-Selection (per sequence, ``PairConfig``): frames i < j with j - i <= max_gap; overlap >= 0.3;
+Selection (per sequence, ``PairConfig``): frames i < j with j - i <= max_gap, both inside
+``frames`` (half-open index ranges; None = all: how one sequence is split into train / val /
+test by frames, see :func:`frame_splits`); overlap >= 0.3;
 at least 50 GT matches (3 px); the initial motion estimate (IMU or perturbed GT) within
 0.1 m and 8 degrees of the truth; at most ``max_pairs`` pairs, drawn in a seeded random order
 of the candidates so that long sequences need not be scanned completely.
@@ -29,11 +31,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxglue import geometry, groundtruth
+from jaxglue.estimation import rotation_error_deg
 from jaxglue.data import motion
 from jaxglue.data.common import DataError, Sequence
 from jaxglue.features import FeatureConfig, Features, extract
+from jaxglue.metrics import mutual_nearest_neighbour
 from jaxglue.model import PairBatch
-from jaxglue.prior import Prior, prior_from_warps
+from jaxglue.prior import Prior, keypoint_depth_warps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,7 +54,24 @@ class PairConfig:
     max_rel_depth_error: float = 0.05
     pos_th: float = 3.0
     neg_th: float = 5.0
+    # half-open [start, end) frame-index ranges both frames of a pair must lie in (None = all)
+    frames: tuple[tuple[int, int], ...] | None = None
+    # re-estimate each pair's GT pose from correspondences near the GT prediction
+    # (groundtruth.refine_relative_pose): for datasets whose GT is a few pixels off (TUM mocap)
+    refine_gt: bool = False
     seed: int = 0
+
+    def __post_init__(self):
+        if self.frames is not None:
+            fr = tuple((int(a), int(b)) for a, b in self.frames)
+            if any(a < 0 or b <= a for a, b in fr):
+                raise ValueError(f"PairConfig.frames: expected half-open [start, end) ranges with 0 <= start < end, "
+                                 f"got {self.frames!r}")
+            object.__setattr__(self, "frames", fr)
+
+    def allows(self, i: int) -> bool:
+        """Whether frame index i may be used."""
+        return self.frames is None or any(a <= i < b for a, b in self.frames)
 
     def key(self) -> str:
         return hashlib.sha1(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:10]
@@ -68,6 +89,7 @@ class PairRecord(NamedTuple):
     num_matches: int
     err_deg: float
     err_m: float
+    T_gt_raw: np.ndarray | None = None   # the dataset's GT when T_gt was refined, else None
 
 
 class EvalPair(NamedTuple):
@@ -97,26 +119,34 @@ class EvalPair(NamedTuple):
     z1: np.ndarray | None = None
     H_gt: np.ndarray | None = None
     H_prior: np.ndarray | None = None
+    T_gt_raw: np.ndarray | None = None   # the dataset's own GT pose when T_gt was refined
 
 
 # ----------------------------------------------------------------------------- overlap
 
 def overlap_fraction(depth_a, depth_b, K_a, K_b, T_ab, step=8, max_rel=0.05) -> float:
-    """Fraction of A's valid grid pixels visible in B (in front, inside, consistent depth)."""
+    """Fraction of A's valid grid pixels visible in B (in front, inside, consistent depth).
+
+    NumPy (float64): the number of valid pixels changes per frame, and eager JAX would compile
+    every op anew for each count (seconds per pair)."""
     H, W = depth_a.shape
     vv, uu = np.mgrid[step // 2:H:step, step // 2:W:step]
-    pts = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float32)
-    z = depth_a[vv.ravel(), uu.ravel()]
+    z = depth_a[vv.ravel(), uu.ravel()].astype(np.float64)
     ok = z > 0
     if not ok.any():
         return 0.0
-    w, zb, valid = geometry.warp_points_with_depth(jnp.asarray(pts[ok]), jnp.asarray(z[ok]),
-                                                   jnp.asarray(K_a, jnp.float32), jnp.asarray(K_b, jnp.float32),
-                                                   jnp.asarray(T_ab, jnp.float32))
-    w, zb, valid = np.asarray(w), np.asarray(zb), np.asarray(valid)
+    K_a, K_b, T_ab = (np.asarray(x, np.float64) for x in (K_a, K_b, T_ab))
+    u, v, z = uu.ravel()[ok], vv.ravel()[ok], z[ok]
+    X = np.stack([(u - K_a[0, 2]) / K_a[0, 0] * z, (v - K_a[1, 2]) / K_a[1, 1] * z, z], 1)
+    Xb = X @ T_ab[:3, :3].T + T_ab[:3, 3]
+    zb = Xb[:, 2]
+    front = zb > 1e-6
+    zs = np.where(front, zb, 1.0)
+    ub = K_b[0, 0] * Xb[:, 0] / zs + K_b[0, 2]
+    vb = K_b[1, 1] * Xb[:, 1] / zs + K_b[1, 2]
     Hb, Wb = depth_b.shape
-    ui, vi = np.round(w[:, 0]).astype(int), np.round(w[:, 1]).astype(int)
-    inside = valid & (ui >= 0) & (ui < Wb) & (vi >= 0) & (vi < Hb)
+    ui, vi = np.round(ub).astype(np.int64), np.round(vb).astype(np.int64)
+    inside = front & (ui >= 0) & (ui < Wb) & (vi >= 0) & (vi < Hb)
     db = np.zeros_like(zb)
     db[inside] = depth_b[vi[inside], ui[inside]]
     vis = inside & (db > 0) & (np.abs(zb - db) <= max_rel * db)
@@ -194,10 +224,11 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
         if failures is not None:
             failures += [(f"{seq.name}/{f['i']:06d}_{f['j']:06d}", f["reason"]) for f in failed]
         return [PairRecord(seq.name, r["i"], r["j"], np.array(r["T_prior"]), np.array(r["T_gt"]),
-                           r["overlap"], r["num_matches"], r["err_deg"], r["err_m"]) for r in rows]
+                           r["overlap"], r["num_matches"], r["err_deg"], r["err_m"],
+                           None if r.get("T_gt_raw") is None else np.array(r["T_gt_raw"])) for r in rows]
     rng = np.random.default_rng([cfg.seed, int(hashlib.sha1(seq.name.encode()).hexdigest()[:8], 16)])
     cands = [(i, j) for i in range(len(seq)) for j in range(i + 1, min(len(seq), i + cfg.max_gap + 1))
-             if seq.frames[i].pose is not None and seq.frames[j].pose is not None]
+             if seq.frames[i].pose is not None and seq.frames[j].pose is not None and cfg.allows(i) and cfg.allows(j)]
     order = rng.permutation(len(cands))
     records, depth_cache, failed = [], {}, []
 
@@ -212,34 +243,43 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
         if len(records) >= cfg.max_pairs:
             break
         i, j = cands[idx]
-        T_gt = motion.gt_relative_pose(seq, i, j)
+        T_gt = T_raw = motion.gt_relative_pose(seq, i, j)
         try:
             T_prior = _prior_pose(seq, i, j, T_gt, cfg, rng)
         except (DataError, ValueError):
             continue  # e.g. no IMU coverage of this interval
-        e_R, e_t = (float(x) for x in geometry.pose_error(T_prior.astype(np.float32), T_gt.astype(np.float32)))
+        e_R = rotation_error_deg(T_prior[:3, :3], T_gt[:3, :3])  # NumPy: eager JAX costs ~40 ms per pair
+        e_t = float(np.linalg.norm(T_prior[:3, 3] - T_gt[:3, 3]))
         if e_t > cfg.max_pose_error_m or e_R > cfg.max_pose_error_deg:
             continue
         try:
             ov = overlap_score(depth(i), depth(j), seq.K, seq.K, T_gt, cfg.overlap_step, cfg.max_rel_depth_error)
             if ov < cfg.min_overlap:
                 continue
-            (fa, _), (fb, _) = feats.get(seq, i), feats.get(seq, j)
+            (fa, za), (fb, _) = feats.get(seq, i), feats.get(seq, j)
         except DataError as e:
             failed.append({"i": i, "j": j, "reason": str(e)})
             continue
+        refined = None
+        if cfg.refine_gt:
+            ref = groundtruth.refine_relative_pose(fa.kpts, za, fb.kpts, mutual_nearest_neighbour(fa.desc, fb.desc),
+                                                   seq.K, seq.K, T_gt)
+            if ref.accepted:
+                T_gt, refined = ref.T_01, T_raw
         gt = groundtruth.gt_from_depth(fa.kpts, fb.kpts, depth(i), depth(j), seq.K, seq.K, T_gt,
                                        cfg.pos_th, cfg.neg_th, cfg.max_rel_depth_error)
         if gt.num_matches < cfg.min_matches:
             continue
         save_gt(out_dir / f"{i:06d}_{j:06d}.npz", gt)
-        records.append(PairRecord(seq.name, i, j, T_prior, T_gt, ov, gt.num_matches, e_R, e_t))
+        records.append(PairRecord(seq.name, i, j, T_prior, T_gt, ov, gt.num_matches, e_R, e_t, refined))
     records.sort(key=lambda r: (r.i, r.j))
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = index.with_name(".pairs.json.tmp")
     tmp.write_text(json.dumps({"pairs": [{"i": r.i, "j": r.j, "T_prior": r.T_prior.tolist(), "T_gt": r.T_gt.tolist(),
                                           "overlap": r.overlap, "num_matches": r.num_matches, "err_deg": r.err_deg,
-                                          "err_m": r.err_m} for r in records],
+                                          "err_m": r.err_m,
+                                          "T_gt_raw": None if r.T_gt_raw is None else r.T_gt_raw.tolist()}
+                                         for r in records],
                                "failures": failed}))
     os.replace(tmp, index)
     if failures is not None:
@@ -302,12 +342,21 @@ class TrainingBatch(NamedTuple):
 
 
 class PairDataset:
-    """Selected pairs of several sequences with their cached features and GT."""
+    """Selected pairs of several sequences with their cached features and GT.
+
+    prior_noise: (max rotation deg, max translation m). When given, ``example(k, n, draw)``
+    with a ``draw`` builds the prior from the GT pose plus an error of U(0, max) degrees about
+    a random axis and U(0, max) metres in a random direction, drawn from (seed, draw, k):
+    training sees the IMU-grade errors a real prior has (the paper's protocol only perturbs
+    by 0.01 * dt, which teaches sigma a width far below a real prior's error). ``draw=None``
+    (and ``prior_noise=None``) uses the pair's own prior (IMU or perturbed GT).
+    """
 
     def __init__(self, sequences: list[Sequence], dataset: str, feat_cfg: FeatureConfig,
-                 pair_cfg: PairConfig, cache_dir: Path):
+                 pair_cfg: PairConfig, cache_dir: Path, prior_noise: tuple[float, float] | None = None):
         self.seqs = {s.name: s for s in sequences}
         self.dataset, self.pair_cfg, self.cache_dir = dataset, pair_cfg, Path(cache_dir)
+        self.prior_noise = prior_noise
         self.features = FeatureCache(cache_dir, dataset, feat_cfg)
         self.records: list[PairRecord] = []
         self.failures: list[tuple[str, str]] = []   # (pair name, reason): unreadable frames
@@ -317,7 +366,16 @@ class PairDataset:
     def __len__(self) -> int:
         return len(self.records)
 
-    def example(self, k: int, n: int):
+    def prior_pose(self, k: int, draw: int | None) -> np.ndarray:
+        """T_AB the prior of pair k is built from (see the class docstring)."""
+        r = self.records[k]
+        if draw is None or self.prior_noise is None:
+            return r.T_prior
+        rng = np.random.default_rng([self.pair_cfg.seed, int(draw), k])
+        max_deg, max_m = self.prior_noise
+        return motion.pose_with_error(r.T_gt, rng.uniform(0, max_deg), rng.uniform(0, max_m), rng)
+
+    def example(self, k: int, n: int, draw: int | None = None):
         """Pair k padded to n keypoints: (arrays for PairBatch fields, GT arrays)."""
         r = self.records[k]
         seq = self.seqs[r.seq]
@@ -325,13 +383,11 @@ class PairDataset:
         gt = load_gt(_gt_path(self.cache_dir, self.dataset, self.features.cfg, self.pair_cfg, r.seq)
                      / f"{r.i:06d}_{r.j:06d}.npz")
         size = seq.image_size
-        K = jnp.asarray(seq.K, jnp.float32)
-        T = jnp.asarray(r.T_prior, jnp.float32)
-        wa, _, va = geometry.warp_points_with_depth(jnp.asarray(fa.kpts), jnp.asarray(za), K, K, T)
-        wb, _, vb = geometry.warp_points_with_depth(jnp.asarray(fb.kpts), jnp.asarray(zb), K, K,
-                                                    geometry.se3_inverse(T))
-        pr = prior_from_warps(fa.kpts, fb.kpts, wa, va, wb, vb, size, size)
-        return pad_example(fa, fb, pr, gt, size, size, n)
+        f32 = np.float32
+        pr, _, _ = keypoint_depth_warps(fa.kpts, za, fb.kpts, zb, seq.K.astype(f32), seq.K.astype(f32),
+                                        self.prior_pose(k, draw).astype(f32), np.array(size, f32),
+                                        np.array(size, f32))
+        return pad_example(fa, fb, Prior(*(np.asarray(x) for x in pr)), gt, size, size, n)
 
     def eval_pair(self, k: int) -> EvalPair:
         """Pair k unpadded, for evaluation (DataError if its frames cannot be read)."""
@@ -344,7 +400,8 @@ class PairDataset:
         return EvalPair(f"{r.seq}/{r.i:06d}_{r.j:06d}", "pose", fa, fb, seq.image_size, seq.image_size,
                         gt.matches0, self.pair_cfg.motion,
                         lambda: (seq.image(r.i, gray=False), seq.image(r.j, gray=False)),
-                        gap=r.j - r.i, K0=K, K1=K, T_gt=r.T_gt, T_prior=r.T_prior, z0=za, z1=zb)
+                        gap=r.j - r.i, K0=K, K1=K, T_gt=r.T_gt, T_prior=r.T_prior, z0=za, z1=zb,
+                        T_gt_raw=r.T_gt_raw)
 
     def batches(self, batch_size: int, n: int, shuffle: bool = True, seed: int = 0,
                 drop_last: bool = True, prefetch: int = 2) -> Iterator[TrainingBatch]:
@@ -360,9 +417,12 @@ def collate(examples: list) -> TrainingBatch:
 
 
 def iterate_batches(example, count: int, batch_size: int, n: int, shuffle: bool = True, seed: int = 0,
-                    drop_last: bool = True, prefetch: int = 2, part: tuple[int, int] = (0, 1)
-                    ) -> Iterator[TrainingBatch]:
+                    drop_last: bool = True, prefetch: int = 2, part: tuple[int, int] = (0, 1),
+                    draw: int | None = None) -> Iterator[TrainingBatch]:
     """Batches of `example(k, n)` for k in a (seeded) order, built in a background thread.
+
+    draw: passed on as ``example(k, n, draw=draw)`` (the prior-noise draw, e.g. the epoch)
+    when not None.
 
     part = (index, count): yield only that contiguous share of every batch (multi-process
     training: each process loads its slice of the global batch; batch_size % count == 0).
@@ -382,7 +442,8 @@ def iterate_batches(example, count: int, batch_size: int, n: int, shuffle: bool 
     def work():
         try:
             for idx in chunks:
-                q.put(collate([example(int(k), n) for k in idx]))
+                q.put(collate([example(int(k), n) if draw is None else example(int(k), n, draw=draw)
+                               for k in idx]))
             q.put(DONE)
         except BaseException as e:  # noqa: BLE001 - re-raised in the consumer
             q.put(e)
@@ -427,3 +488,35 @@ def split_sequences(names: list[str], val: float = 0.15, test: float = 0.15) -> 
     n_val = max(1, int(round(val * n))) if n >= 3 else 0
     return {"train": names[: n - n_val - n_test], "val": names[n - n_val - n_test: n - n_test],
             "test": names[n - n_test:]}
+
+
+def frame_splits(n_frames: int, test: tuple[int, int] | None = None, test_fraction: float = 0.2,
+                 val_fraction: float = 0.1, guard: int = 30, val_guard: int = 10
+                 ) -> dict[str, tuple[tuple[int, int], ...]]:
+    """Split one sequence of `n_frames` frames into train / val / test frame ranges.
+
+    test: [start, end) frames (default: the last `test_fraction`), with `guard` frames dropped
+    on both sides so that no training frame sees the test frames from nearby. val: the last
+    `val_fraction` of the frames that remain, separated from train by `val_guard` frames
+    (the largest frame gap, so no pair straddles them). Returns half-open ranges per split.
+    """
+    if n_frames < 1:
+        raise ValueError(f"n_frames: expected >= 1, got {n_frames}")
+    if test is None:
+        nt = max(1, int(round(test_fraction * n_frames)))
+        test = (n_frames - nt, n_frames)
+    t0, t1 = max(0, int(test[0])), min(n_frames, int(test[1]))
+    if t1 <= t0:
+        raise ValueError(f"test frames {test} lie outside the sequence's {n_frames} frames")
+    rest = [(0, max(0, t0 - guard)), (min(n_frames, t1 + guard), n_frames)]
+    rest = [(a, b) for a, b in rest if b > a]
+    nv = int(round(val_fraction * sum(b - a for a, b in rest)))
+    val: list[tuple[int, int]] = []
+    train = list(rest)
+    if nv > 0 and train:
+        a, b = train[-1]  # the val frames come from the end of the last remaining block
+        nv = min(nv, b - a)
+        val = [(b - nv, b)]
+        train[-1] = (a, b - nv - val_guard)
+        train = [(x, y) for x, y in train if y > x]
+    return {"train": tuple(train), "val": tuple(val), "test": ((t0, t1),)}

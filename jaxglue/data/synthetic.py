@@ -15,6 +15,14 @@ then reads like any real sequence (``data_specs/synthetic.md``):
   frame = IMU frame with a non-trivial camera-IMU extrinsic) measures
   omega_imu = R_ic J_r(phi) phi' and specific force f = R_wi^T (p_imu'' - g), plus white noise
   and bias random walks with EuRoC's densities (configurable, or off). Camera at 30 Hz.
+* Camera effects (``Photometric``, on by default; ``photometric=None`` gives the ideal
+  images): auto-exposure drift and per-sequence gamma, vignetting, a smooth illumination
+  gradient that differs per frame, motion blur from the camera's angular velocity during the
+  exposure, defocus blur, shot + read noise, and JPEG compression at a random quality (the
+  colour frames are stored as JPEG, like TUM/ETH3D-style real recordings re-encoded).
+* Textures: procedural by default; ``texture_dir`` mixes in crops of real photographs
+  (any folder of images, read offline), and the one photograph matplotlib ships
+  (``grace_hopper.jpg``) is always among them.
 * Deterministic: the same config and seed give the same files.
 """
 
@@ -25,6 +33,7 @@ import json
 import time
 from functools import partial
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import jax
@@ -42,6 +51,27 @@ GRAVITY = np.array([0.0, 0.0, -9.81])
 DEPTH_SCALE = 5000.0
 
 
+class Photometric(NamedTuple):
+    """Camera effects applied to every rendered frame (see the module docstring).
+
+    exposure_std: std of log gain (auto-exposure drift, smooth over ~1 s).  gamma: range of the
+    per-sequence response exponent.  vignetting: max relative darkening at the corners.
+    light_gradient: max relative illumination change across the image.  exposure_ms: shutter
+    time for the motion blur.  defocus_px: max Gaussian blur sigma.  read_noise: grey levels
+    (std).  shot_noise: variance per grey level.  jpeg_quality: (lo, hi) JPEG quality range.
+    """
+
+    exposure_std: float = 0.25
+    gamma: tuple[float, float] = (0.8, 1.25)
+    vignetting: float = 0.35
+    light_gradient: float = 0.3
+    exposure_ms: float = 12.0
+    defocus_px: float = 1.0
+    read_noise: float = 2.0
+    shot_noise: float = 0.15
+    jpeg_quality: tuple[int, int] = (70, 95)
+
+
 @dataclasses.dataclass(frozen=True)
 class SyntheticConfig:
     """What to generate. Defaults make the embedded training set (~1.5 min on 2 cores)."""
@@ -56,12 +86,16 @@ class SyntheticConfig:
     imu_noise: ImuNoise | None = EUROC_NOISE   # None: exact IMU
     initial_gyro_bias_std: float = 0.0           # rad/s, drawn once per sequence
     initial_accel_bias_std: float = 0.0          # m/s^2
+    photometric: Photometric | None = Photometric()   # None: ideal images (stored as PNG)
+    texture_dir: str | None = None               # folder of photographs mixed into the textures
+    photo_fraction: float = 0.5                  # share of surfaces textured with a photograph
     seed: int = 0
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["imu_noise"] = None if self.imu_noise is None else dict(self.imu_noise._asdict())
-        return d
+        d["photometric"] = None if self.photometric is None else dict(self.photometric._asdict())
+        return json.loads(json.dumps(d))  # the form it takes in jaxglue_synthetic.json (lists)
 
 
 # ----------------------------------------------------------------------------- scene
@@ -111,7 +145,41 @@ def _texture(rng: np.random.Generator) -> np.ndarray:
     return cv2.GaussianBlur(img, (0, 0), 0.8)  # no sub-texel detail: no aliasing in renders
 
 
-def make_scene(rng: np.random.Generator) -> Scene:
+def photo_paths(texture_dir: str | None) -> list[Path]:
+    """Photographs for textures: matplotlib's sample photograph plus the images in `texture_dir`."""
+    import matplotlib
+
+    paths = [Path(matplotlib.get_data_path()) / "sample_data" / "grace_hopper.jpg"]
+    paths = [p for p in paths if p.is_file()]
+    if texture_dir is not None:
+        d = Path(texture_dir)
+        if not d.is_dir():
+            raise ValueError(f"texture_dir: {d} is not a folder")
+        found = sorted(p for p in d.rglob("*") if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".ppm", ".bmp"))
+        if not found:
+            raise ValueError(f"texture_dir: no .jpg/.png/.ppm/.bmp images in {d}")
+        paths += found
+    return paths
+
+
+def _photo_texture(rng: np.random.Generator, path: Path) -> np.ndarray:
+    """A TILE x TILE texture from a random crop of a photograph (random scale, flip, rotation)."""
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise ValueError(f"texture_dir: {path} is not a readable image")
+    H, W = img.shape
+    side = int(min(H, W) * rng.uniform(0.35, 1.0))
+    y, x = int(rng.integers(0, H - side + 1)), int(rng.integers(0, W - side + 1))
+    tile = cv2.resize(img[y:y + side, x:x + side], (TILE, TILE), interpolation=cv2.INTER_CUBIC)
+    tile = np.rot90(tile, int(rng.integers(0, 4)))
+    if rng.uniform() < 0.5:
+        tile = tile[:, ::-1]
+    return cv2.GaussianBlur(np.ascontiguousarray(tile), (0, 0), 0.8)
+
+
+def make_scene(rng: np.random.Generator, photos: list[Path] | None = None, photo_fraction: float = 0.0) -> Scene:
+    """A random room. With `photos`, each surface tile is a photograph crop with probability
+    `photo_fraction` (at most one tile when only one photograph is available)."""
     room = np.array([rng.uniform(5.0, 8.0), rng.uniform(4.5, 7.0), rng.uniform(2.6, 3.2)])
     band = 1.3  # boxes stand in a band along the walls; the camera moves inside
     c = np.zeros((MAX_BOXES, 3))
@@ -142,9 +210,16 @@ def make_scene(rng: np.random.Generator) -> Scene:
         on[b] = True
     n_tiles = 6 + MAX_BOXES
     atlas = np.zeros((GRID * TILE, GRID * TILE), np.uint8)
+    photo_tiles = 0
     for k in range(min(n_tiles, GRID * GRID)):
         y, x = divmod(k, GRID)
-        atlas[y * TILE:(y + 1) * TILE, x * TILE:(x + 1) * TILE] = _texture(rng)
+        use_photo = bool(photos) and rng.uniform() < photo_fraction and (len(photos) > 1 or photo_tiles == 0)
+        if use_photo:
+            photo_tiles += 1
+            tex = _photo_texture(rng, photos[int(rng.integers(0, len(photos)))])
+        else:
+            tex = _texture(rng)
+        atlas[y * TILE:(y + 1) * TILE, x * TILE:(x + 1) * TILE] = tex
     shade = rng.uniform(0.55, 1.0, 6 + 6 * MAX_BOXES)
     tint = rng.uniform(0.75, 1.0, (1 + MAX_BOXES, 3))
     free = np.array([[band + 0.35, band + 0.35, 0.9], [room[0] - band - 0.35, room[1] - band - 0.35, 2.0]])
@@ -296,6 +371,72 @@ def render(scene: Scene, pose: np.ndarray, K: np.ndarray, size: tuple[int, int])
     return np.clip(img, 0, 255).astype(np.uint8), np.asarray(z)
 
 
+# ----------------------------------------------------------------------------- camera effects
+
+class _Exposure(NamedTuple):
+    """Per-sequence draws of the smooth camera effects (sums of sinusoids in time)."""
+
+    gamma: float
+    amp: np.ndarray      # [3] log-gain sinusoid amplitudes
+    freq: np.ndarray     # [3] Hz
+    phase: np.ndarray    # [3]
+    grad_freq: np.ndarray  # [2] Hz of the illumination-gradient direction
+    grad_phase: np.ndarray
+
+
+def draw_exposure(rng: np.random.Generator, ph: Photometric) -> _Exposure:
+    amp = rng.normal(0, ph.exposure_std / np.sqrt(1.5), 3)
+    return _Exposure(float(rng.uniform(*ph.gamma)), amp, rng.uniform(0.1, 0.8, 3), rng.uniform(0, 2 * np.pi, 3),
+                     rng.uniform(0.05, 0.3, 2), rng.uniform(0, 2 * np.pi, 2))
+
+
+def apply_camera(img: np.ndarray, t: float, omega_cam: np.ndarray, K: np.ndarray, ph: Photometric,
+                 ex: _Exposure, rng: np.random.Generator) -> np.ndarray:
+    """Camera effects on one ideal BGR frame (uint8 [H, W, 3]) at time t (s).
+
+    omega_cam: [3] angular velocity in the camera frame (rad/s) for the motion blur: during
+    the exposure the image centre moves by f * (omega_y, -omega_x) * exposure time.
+    """
+    H, W = img.shape[:2]
+    x = img.astype(np.float32) / 255.0
+    x = x ** ex.gamma
+    gain = float(np.exp(np.sum(ex.amp * np.sin(2 * np.pi * ex.freq * t + ex.phase))))
+    vv, uu = np.mgrid[0:H, 0:W].astype(np.float32)
+    xn, yn = (uu - K[0, 2]) / (W / 2), (vv - K[1, 2]) / (H / 2)
+    vignette = 1.0 - ph.vignetting * (xn ** 2 + yn ** 2) / 2
+    a = np.cos(2 * np.pi * ex.grad_freq[0] * t + ex.grad_phase[0])
+    b = np.sin(2 * np.pi * ex.grad_freq[1] * t + ex.grad_phase[1])
+    light = 1.0 + ph.light_gradient / 2 * (a * xn + b * yn) / np.sqrt(2)
+    x = x * (gain * vignette * light)[..., None]
+    # motion blur: a line kernel along the image motion during the exposure
+    flow = K[0, 0] * np.array([omega_cam[1], -omega_cam[0]]) * ph.exposure_ms / 1000.0
+    length = float(np.linalg.norm(flow))
+    if length > 1.0:
+        n = int(np.ceil(length)) | 1
+        k = np.zeros((n, n), np.float32)
+        c = n // 2
+        d = flow / length * (length / 2)
+        cv2.line(k, (int(round(c - d[0])), int(round(c - d[1]))), (int(round(c + d[0])), int(round(c + d[1]))), 1.0, 1,
+                 cv2.LINE_AA)
+        x = cv2.filter2D(x, -1, k / k.sum())
+    sigma = float(rng.uniform(0, ph.defocus_px))
+    if sigma > 0.3:
+        x = cv2.GaussianBlur(x, (0, 0), sigma)
+    v = np.clip(x, 0, 1) * 255.0
+    v = v + rng.normal(0, 1, v.shape).astype(np.float32) * np.sqrt(ph.read_noise ** 2 + ph.shot_noise * v)
+    return np.clip(np.round(v), 0, 255).astype(np.uint8)
+
+
+def camera_angular_velocity(R: np.ndarray, hz: float) -> np.ndarray:
+    """[n, 3] camera-frame angular velocity (rad/s) from camera-to-world rotations [n, 3, 3]
+    sampled at `hz` (central differences; one-sided at the ends)."""
+    dR = np.einsum("nji,njk->nik", R[:-1], R[1:])
+    w = np.asarray(geometry.so3_log(jnp.asarray(dR)), np.float64) * hz
+    if len(w) == 0:
+        return np.zeros((len(R), 3))
+    return np.concatenate([w[:1], 0.5 * (w[1:] + w[:-1]), w[-1:]])
+
+
 # ----------------------------------------------------------------------------- writing
 
 def _noisy_imu(rng, gyro, accel, cfg: SyntheticConfig):
@@ -326,7 +467,7 @@ def write_sequence(root: Path, cfg: SyntheticConfig, index: int) -> dict:
     (root / "rgb").mkdir(exist_ok=True)
     (root / "depth").mkdir(exist_ok=True)
     t0 = 1000.0 + 100.0 * index  # a rig clock, seconds
-    scene = make_scene(rng)
+    scene = make_scene(rng, photo_paths(cfg.texture_dir), cfg.photo_fraction if cfg.texture_dir else 1.0 / 16)
     K = np.array([[cfg.focal, 0, (cfg.width - 1) / 2], [0, cfg.focal, (cfg.height - 1) / 2], [0, 0, 1.0]])
     with jax.enable_x64(True):
         traj = make_trajectory(rng, scene)
@@ -339,6 +480,13 @@ def write_sequence(root: Path, cfg: SyntheticConfig, index: int) -> dict:
         Q_gt = np.asarray(geometry.rotmat_to_quat(jnp.asarray(R_gt), "xyzw"))
         P_img, R_img = _pose_rows(t_img, traj)
     gyro, accel = _noisy_imu(rng, gyro, accel, cfg)
+    ph = cfg.photometric
+    if ph is not None:
+        exposure = draw_exposure(rng, ph)
+        omega = camera_angular_velocity(R_img, cfg.camera_hz)
+        ext = "jpg"
+    else:
+        ext = "png"
 
     start = time.perf_counter()
     rgb_lines, depth_lines, assoc_lines = [], [], []
@@ -348,11 +496,16 @@ def write_sequence(root: Path, cfg: SyntheticConfig, index: int) -> dict:
         img, z = render(scene, pose, K, (cfg.height, cfg.width))
         ts = f"{t0 + t_img[k]:.6f}"
         d16 = np.where((z > 0) & (z * DEPTH_SCALE < 65535), np.round(z * DEPTH_SCALE), 0).astype(np.uint16)
-        cv2.imwrite(str(root / "rgb" / f"{ts}.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if ph is not None:
+            img = apply_camera(img, float(t_img[k]), omega[k], K, ph, exposure, rng)
+            quality = int(rng.integers(ph.jpeg_quality[0], ph.jpeg_quality[1] + 1))
+            cv2.imwrite(str(root / "rgb" / f"{ts}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        else:
+            cv2.imwrite(str(root / "rgb" / f"{ts}.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         cv2.imwrite(str(root / "depth" / f"{ts}.png"), d16, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        rgb_lines.append(f"{ts} rgb/{ts}.png")
+        rgb_lines.append(f"{ts} rgb/{ts}.{ext}")
         depth_lines.append(f"{ts} depth/{ts}.png")
-        assoc_lines.append(f"{ts} rgb/{ts}.png {ts} depth/{ts}.png")
+        assoc_lines.append(f"{ts} rgb/{ts}.{ext} {ts} depth/{ts}.png")
     render_s = time.perf_counter() - start
 
     head = f"# jaxglue synthetic sequence {index} (seed {cfg.seed})\n"
