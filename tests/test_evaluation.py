@@ -236,6 +236,12 @@ def test_evaluate_bad_input(tmp_path, shared_data):
     r = cli("evaluate.py", "--dataset", "tum", "--data-root", str(tmp_path / "nogt"), "--split", "all",
             "--cache-dir", str(tmp_path / "cache"), "--out", str(tmp_path / "o"), "--no-progress")
     assert r.returncode == 2 and "no pairs with ground truth in the all split" in r.stderr, r.stderr[-1000:]
+    # one sequence is split by frames: its test split is the last 20 % of the 90 frames (72-89)
     r = cli("evaluate.py", "--dataset", "tum", "--data-root", str(src), "--cache-dir", str(tmp_path / "cache"),
-            "--out", str(tmp_path / "o2"), "--no-progress", "--max-pairs-per-sequence", "2")
-    assert r.returncode == 2 and "use --split all" in r.stderr
+            "--out", str(tmp_path / "o2"), "--no-progress", "--max-pairs-per-sequence", "2", "--prior-noise", "dataset")
+    assert r.returncode == 0, r.stderr[-1000:]
+    names = [json.loads(line)["name"] for line in (tmp_path / "o2" / "pairs.jsonl").read_text().splitlines()]
+    assert len(names) == 2 and all(int(n.split("/")[1][:6]) >= 72 for n in names), names
+    r = cli("evaluate.py", "--dataset", "tum", "--data-root", str(src), "--cache-dir", str(tmp_path / "cache"),
+            "--out", str(tmp_path / "o3"), "--no-progress", "--test-frames", "tum=80:80")
+    assert r.returncode == 2 and "--test-frames" in r.stderr

@@ -282,9 +282,21 @@ def test_camera_effects(tmp_path):
     ideal = S.generate(tmp_path / "b", S.SyntheticConfig(sequences=1, duration_s=0.2, seed=5, photometric=None))[0]
     a, b = s.image(0).astype(float), read_eth3d(ideal)[0].image(0).astype(float)
     assert np.abs(a - b).mean() > 3  # gamma, gain, vignetting, noise
-    # sensor noise: the difference of two consecutive frames has noise where the ideal one has none
-    a1, b1 = s.image(1).astype(float), read_eth3d(ideal)[0].image(1).astype(float)
-    assert np.std(np.diff(a - a1, axis=1)) > np.std(np.diff(b - b1, axis=1))
+    # sensor noise on a flat grey frame: the pixel-to-pixel std is the model's sqrt(read^2 + shot I)
+    ph = S.Photometric(vignetting=0.0, light_gradient=0.0, defocus_px=0.0, exposure_std=0.0, gamma=(1.0, 1.0))
+    flat = np.full((120, 160, 3), 128, np.uint8)
+    rng = np.random.default_rng(0)
+    out = S.apply_camera(flat, 0.0, np.zeros(3), s.K, ph, S.draw_exposure(rng, ph), rng).astype(float)
+    expected = np.sqrt(ph.read_noise ** 2 + ph.shot_noise * 128)
+    assert abs(out.std() - expected) < 0.15 * expected and abs(out.mean() - 128) < 1
+    # motion blur: a camera turning at 2 rad/s smears a vertical edge over ~f * 2 * 12 ms = 13 px
+    edge = np.zeros((60, 80, 3), np.uint8)
+    edge[:, 40:] = 200
+    quiet = ph._replace(read_noise=0.0, shot_noise=0.0)
+    sharp = S.apply_camera(edge, 0.0, np.zeros(3), s.K, quiet, S.draw_exposure(rng, quiet), rng)[30, :, 0]
+    moved = S.apply_camera(edge, 0.0, np.array([0.0, 2.0, 0.0]), s.K, quiet, S.draw_exposure(rng, quiet), rng)[30, :, 0]
+    ramp = lambda row: int(np.sum((row > 20) & (row < 180)))  # noqa: E731
+    assert ramp(sharp) <= 1 and 8 <= ramp(moved) <= 16
     again = S.generate(tmp_path / "c", cfg)[0]
     name = s.frames[3].image.name
     assert (root / "rgb" / name).read_bytes() == (again / "rgb" / name).read_bytes()
