@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxglue import checks
+from jaxglue.estimation import rotation_error_deg
 from jaxglue.geometry import sample_depth, se3_inverse, warp_points_homography, warp_points_with_depth
 
 UNMATCHED, IGNORE = -1, -2
@@ -275,8 +276,7 @@ def refine_relative_pose(kpts0, z0, kpts1, matches0, K0, K1, T_01,
     T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
     before = float(np.median(np.linalg.norm(_reprojection(X0[inl], T_gt, K1) - p1[inl], axis=1)))
     after = float(np.median(np.linalg.norm(_reprojection(X0[inl], T, K1) - p1[inl], axis=1)))
-    dR = T[:3, :3] @ T_gt[:3, :3].T
-    rot = math.degrees(math.acos(float(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0))))
+    rot = rotation_error_deg(T[:3, :3], T_gt[:3, :3])
     trans = float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3]))
     if rot > cfg.max_rot_deg or trans > cfg.max_trans_m:
         return Refinement(T_gt, False, len(inl), before, before, f"refined pose {rot:.2f} deg / {100 * trans:.1f} cm from GT")
