@@ -178,20 +178,26 @@ def test_shipped_model_loads_and_fits_the_size_budget():
         jaxglue.load("pretrained-nonexistent")
 
 
-def test_shipped_model_matches_a_real_pair_better_than_mutual_nn(shared_data):
-    """The README's quick start on a pair of the TUM sample (test frames, never trained on)."""
+def test_shipped_model_matches_real_pairs_better_than_mutual_nn(shared_data):
+    """The README's quick start on pairs of the TUM sample (test frames, never trained on),
+    labelled with the refined GT pose as in the evaluation, at a 1 deg / 1 cm prior error."""
     from jaxglue.data.motion import gt_relative_pose, pose_with_error
-    from jaxglue.metrics import match_counts
+    from jaxglue.metrics import MatchCounts, match_counts
 
     seq = read_tum(shared_data / "tum_fr1_rpy")[0]
     params = jaxglue.load("pretrained")
-    i, j = 10, 13
-    fa, fb = extract(seq.image(i)), extract(seq.image(j))
-    T_gt = gt_relative_pose(seq, i, j)
-    T_AB = pose_with_error(T_gt, 1.0, 0.01, np.random.default_rng(0))  # an IMU-grade prior
-    prior = jaxglue.prior_from_depth(fa.kpts, fb.kpts, seq.depth(i), seq.depth(j), seq.K, seq.K, T_AB)
-    r = jaxglue.match(params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), prior, image_size=seq.image_size)
-    gt = GT.gt_from_depth(fa.kpts, fb.kpts, seq.depth(i), seq.depth(j), seq.K, seq.K, T_gt)
-    model = match_counts(r.matches0, gt.matches0)
-    mnn = match_counts(mutual_nearest_neighbour(fa.desc, fb.desc), gt.matches0)
-    assert model.f1 > mnn.f1 and model.tp > 100, (model, mnn)
+    model, mnn = MatchCounts(0, 0, 0), MatchCounts(0, 0, 0)
+    rng = np.random.default_rng(0)
+    for i, j in ((5, 6), (20, 23), (40, 45), (60, 62), (75, 80)):
+        fa, fb = extract(seq.image(i)), extract(seq.image(j))
+        da, db = seq.depth(i), seq.depth(j)
+        T = gt_relative_pose(seq, i, j)
+        za = np.asarray(g.sample_depth(da, fa.kpts, "nearest")[0])
+        m_nn = mutual_nearest_neighbour(fa.desc, fb.desc)
+        T = GT.refine_relative_pose(fa.kpts, za, fb.kpts, m_nn, seq.K, seq.K, T).T_01
+        gt = GT.gt_from_depth(fa.kpts, fb.kpts, da, db, seq.K, seq.K, T)
+        prior = jaxglue.prior_from_depth(fa.kpts, fb.kpts, da, db, seq.K, seq.K, pose_with_error(T, 1.0, 0.01, rng))
+        r = jaxglue.match(params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), prior, image_size=seq.image_size)
+        model = model + match_counts(r.matches0, gt.matches0)
+        mnn = mnn + match_counts(m_nn, gt.matches0)
+    assert model.f1 > mnn.f1 and model.recall > mnn.recall, (model, mnn)
