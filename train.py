@@ -63,7 +63,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--patience", type=int, default=20, help="early stop after this many epochs without val improvement")
     t.add_argument("--max-minutes", type=float, default=None,
                    help="training-loop budget (default: 10 for --dataset synthetic, unlimited otherwise)")
-    t.add_argument("--max-steps", type=int, default=None)
+    t.add_argument("--max-steps", type=int, default=None, help="train exactly this many steps in all (0 = none)")
+    t.add_argument("--save-every-minutes", type=float, default=10.0,
+                   help="also save the training state inside epochs this often (0 = only at epoch ends)")
+    t.add_argument("--save-every-steps", type=int, default=0, help="... or every this many steps (0 = off)")
     t.add_argument("--val-pairs", type=int, default=200, help="validation pairs evaluated per epoch")
     t.add_argument("--sigma-lr-multiplier", type=float, default=100.0,
                    help="learning-rate factor for the prior widths log(sigma)")
@@ -123,7 +126,8 @@ def main(argv=None) -> int:
         budget = args.max_minutes if args.max_minutes is not None else (10.0 if args.dataset == "synthetic" else None)
         tcfg = TrainConfig(loss=args.loss, lr=args.lr, batch_size=args.batch_size, epochs=args.epochs,
                            patience=args.patience, max_minutes=budget, max_steps=args.max_steps,
-                           val_pairs=args.val_pairs, seed=args.seed, sigma_lr_multiplier=args.sigma_lr_multiplier)
+                           val_pairs=args.val_pairs, seed=args.seed, sigma_lr_multiplier=args.sigma_lr_multiplier,
+                           save_every_minutes=args.save_every_minutes, save_every_steps=args.save_every_steps)
         workdir = Path(args.workdir or f"runs/{args.dataset.replace(',', '+')}-{datetime.now():%Y%m%d-%H%M%S}")
         train(mcfg, dcfg, tcfg, workdir, resume=args.resume, init_from=args.init, progress=not args.no_progress)
     except (TrainingError, ValueError) as e:

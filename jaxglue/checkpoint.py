@@ -13,6 +13,7 @@ checkpoint, never a mixture.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -51,17 +52,148 @@ def resolve(path: str | os.PathLike) -> Path:
     return folder
 
 
+def write_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write a small text file so that a crash leaves the old or the new content, never a
+    truncated file (temporary sibling, fsync, rename)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-{os.getpid()}-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _leftovers(final: Path, kind: str) -> list[tuple[Path, int]]:
+    """Hidden siblings ``.NAME.<kind>-PID...`` left by an interrupted save, with their writer's pid."""
+    out = []
+    if not final.parent.is_dir():
+        return out
+    prefix = f".{final.name}.{kind}-"
+    for p in final.parent.iterdir():
+        if p.name.startswith(prefix):
+            pid = p.name[len(prefix):].split("-")[0]
+            out.append((p, int(pid) if pid.isdigit() else -1))
+    return out
+
+
+def recover(final: str | os.PathLike) -> Path:
+    """Repair what an interrupted :func:`atomic_replace` left next to `final`.
+
+    A kill between its two renames leaves the complete previous folder under
+    ``.NAME.old-PID`` and nothing under ``NAME``: it is moved back. Leftover temporary folders
+    (``.NAME.tmp-PID-*``) of processes that no longer run, and stale ``.old`` copies next to a
+    present `final`, are removed. Returns `final` as a Path."""
+    final = Path(final)
+    for p, pid in _leftovers(final, "tmp"):
+        if pid != os.getpid() and not _pid_alive(pid):
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+    olds = sorted((p for p, pid in _leftovers(final, "old") if pid == os.getpid() or not _pid_alive(pid)),
+                  key=lambda p: p.stat().st_mtime)
+    if olds and not final.exists():
+        os.replace(olds.pop(), final)  # the newest complete previous version
+    for p in olds:
+        shutil.rmtree(p, ignore_errors=True)
+    return final
+
+
 def atomic_replace(tmp: Path, final: Path) -> None:
     """Move the complete folder `tmp` to `final`, replacing an existing one by renames only
     (at every moment either the old or the new folder is complete under `final`'s name, up to
-    the instant between the two renames, when the old one sits under a hidden name)."""
+    the instant between the two renames, when the old one sits under a hidden name that
+    :func:`recover` moves back)."""
     if final.exists():
         old = final.with_name(f".{final.name}.old-{os.getpid()}")
+        if old.exists():
+            shutil.rmtree(old)
         os.replace(final, old)
         os.replace(tmp, final)
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(tmp, final)
+
+
+def make_tmp_dir(final: Path) -> Path:
+    """A fresh hidden temporary folder next to `final` whose name records this process's pid
+    (so that a later :func:`recover` can tell a dead writer's leftovers from a live one's)."""
+    return Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-{os.getpid()}-", dir=final.parent))
+
+
+CHECKPOINT_ENTRIES = {META, "variables"}
+
+
+def check_replaceable(path: Path) -> None:
+    """Refuse to replace anything at `path` but a jaxglue checkpoint made of nothing but its
+    own files (saving replaces the whole folder). ValueError naming what is there."""
+    if not os.path.lexists(path):
+        return
+    if not path.is_dir() or path.is_symlink():
+        raise ValueError(f"path: {path} exists and is not a jaxglue checkpoint folder (a file or link); "
+                         f"nothing was written; choose another path or remove it yourself")
+    entries = {p.name for p in path.iterdir()}
+    if not entries:
+        return  # an empty folder holds nothing to lose
+    if META not in entries:
+        raise ValueError(f"path: {path} exists and is not a jaxglue checkpoint (no {META}; it holds "
+                         f"{_listing(entries)}); nothing was written; choose another path")
+    try:
+        meta = json.loads((path / META).read_text())
+        ok = isinstance(meta, dict) and meta.get("format") == FORMAT
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        ok = False
+    if not ok:
+        raise ValueError(f"path: {path / META} is not a readable jaxglue checkpoint of format {FORMAT}; "
+                         f"nothing was written; choose another path")
+    other = entries - CHECKPOINT_ENTRIES
+    if other:
+        raise ValueError(f"path: the checkpoint folder {path} also holds {_listing(other)}, which saving "
+                         f"over it would delete; nothing was written; move them or choose another path")
+
+
+def _listing(names) -> str:
+    names = sorted(names)
+    return ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+
+
+def _leaf_name(path) -> str:
+    return "/".join(str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))) for k in path)
+
+
+def checksums(variables) -> dict[str, str]:
+    """sha256 of every array of a variables tree (dtype, shape and bytes), by '/'-joined path."""
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(variables)[0]:
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+        out[_leaf_name(path)] = h.hexdigest()
+    return out
+
+
+def verify_checksums(variables, expected: dict, where: Path) -> None:
+    """ValueError naming the first array whose bytes differ from what was saved."""
+    got = checksums(variables)
+    if set(got) != set(expected):
+        raise ValueError(f"path: the arrays in {where} are not the saved ones "
+                         f"(missing {sorted(set(expected) - set(got))[:3]}, extra {sorted(set(got) - set(expected))[:3]})")
+    bad = sorted(k for k in got if got[k] != expected[k])
+    if bad:
+        raise ValueError(f"path: {len(bad)} array(s) in {where} are corrupted (checksum mismatch, first: "
+                         f"{bad[0]}); restore the checkpoint from a copy or retrain")
 
 
 def checkpointer() -> ocp.StandardCheckpointer:
@@ -76,14 +208,24 @@ def checkpointer() -> ocp.StandardCheckpointer:
 
 
 def save(params: MatcherParams, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> Path:
-    """Write `params` (weights + config, plus JSON-able `extra` metadata) to the folder `path`."""
+    """Write `params` (weights + config, plus JSON-able `extra` metadata) to the folder `path`.
+
+    `path` must not exist, be an empty folder, or be a jaxglue checkpoint holding only its own
+    files (it is then replaced atomically); anything else raises ValueError and nothing is
+    written. The metadata records a sha256 of every array, verified by :func:`load`."""
     from jaxglue import __version__
 
     if not isinstance(params, MatcherParams):
         raise ValueError(f"params: expected MatcherParams, got {type(params).__name__}")
     path = Path(path).absolute()
+    try:
+        extra_json = json.loads(json.dumps(extra or {}, allow_nan=False))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"extra: expected JSON-serialisable metadata without NaN/inf ({e})") from e
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    recover(path)
+    check_replaceable(path)
+    tmp = make_tmp_dir(path)
     try:
         variables = jax.tree.map(np.asarray, params.variables)
         ckptr = checkpointer()
@@ -91,7 +233,8 @@ def save(params: MatcherParams, path: str | os.PathLike, extra: dict[str, Any] |
         ckptr.wait_until_finished()
         ckptr.close()
         meta = {"format": FORMAT, "jaxglue_version": __version__,
-                "model": json.loads(params.config.to_json()), "extra": extra or {}}
+                "model": json.loads(params.config.to_json()), "extra": extra_json,
+                "checksums": checksums(variables)}
         (tmp / META).write_text(json.dumps(meta, indent=2, sort_keys=True))
         atomic_replace(tmp, path)
     finally:
@@ -103,6 +246,8 @@ def save(params: MatcherParams, path: str | os.PathLike, extra: dict[str, Any] |
 def read_metadata(path: str | os.PathLike) -> dict:
     """The JSON metadata of a saved model; ValueError if `path` is not a jaxglue checkpoint."""
     path = resolve(path)
+    if not path.exists():
+        recover(path.absolute())  # a save killed between its two renames
     meta_file = path / META
     if not path.is_dir():
         raise ValueError(f"path: no checkpoint folder at {path}")
@@ -110,11 +255,20 @@ def read_metadata(path: str | os.PathLike) -> dict:
         raise ValueError(f"path: {path} is not a jaxglue checkpoint (no {META})")
     try:
         meta = json.loads(meta_file.read_text())
-    except json.JSONDecodeError as e:
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"path: {meta_file} is not valid JSON ({e})") from e
+    if not isinstance(meta, dict):
+        raise ValueError(f"path: {meta_file} holds a JSON {type(meta).__name__}, expected an object "
+                         f'{{"format": {FORMAT}, "model": {{...}}, ...}}')
     if meta.get("format") != FORMAT:
         raise ValueError(f"path: {path} has checkpoint format {meta.get('format')!r}; this jaxglue "
                          f"reads format {FORMAT}")
+    if not isinstance(meta.get("model"), dict):
+        raise ValueError(f"path: {meta_file} has no \"model\" object (the MatcherConfig); not a complete "
+                         f"jaxglue checkpoint")
+    for key, kind in (("extra", dict), ("checksums", dict)):
+        if key in meta and not isinstance(meta[key], kind):
+            raise ValueError(f"path: {meta_file}: \"{key}\" must be a JSON object, got {type(meta[key]).__name__}")
     return meta
 
 
@@ -123,7 +277,10 @@ def load(path: str | os.PathLike) -> MatcherParams:
     by name: ``load("pretrained")`` (see :data:`PRETRAINED`)."""
     path = resolve(path).absolute()
     meta = read_metadata(path)
-    config = MatcherConfig.from_dict(meta["model"])
+    try:
+        config = MatcherConfig.from_dict(meta["model"])
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"path: the model config in {path / META} is invalid: {e}") from e
     abstract = jax.eval_shape(lambda: init_variables(config, jax.random.PRNGKey(0)))
     ckptr = checkpointer()
     try:
@@ -133,4 +290,6 @@ def load(path: str | os.PathLike) -> MatcherParams:
                          f"({type(e).__name__}: {e})") from e
     finally:
         ckptr.close()
+    if "checksums" in meta:  # checkpoints written before jaxglue recorded checksums have none
+        verify_checksums(variables, meta["checksums"], path / "variables")
     return MatcherParams(variables, config)

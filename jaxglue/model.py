@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from typing import Any, NamedTuple, Sequence
 
 import flax
@@ -99,15 +100,47 @@ class MatcherConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "MatcherConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        d = dict(d)
-        # written before the field existed: those models were trained on detector scores
-        d.setdefault("keypoint_scores", "detector")
-        unknown = set(d) - known
+        """A config from its JSON form (as saved in checkpoints), strictly: every field must be
+        present with its type (ValueError naming the field), except fields added after the
+        first checkpoints, which take the value that older models were trained with
+        (:data:`LEGACY_FIELDS`)."""
+        if not isinstance(d, dict):
+            raise ValueError(f"MatcherConfig: expected a JSON object of fields, got {type(d).__name__}")
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = set(d) - set(fields)
         if unknown:
             raise ValueError(f"MatcherConfig: unknown fields {sorted(unknown)} "
                              f"(written by a newer jaxglue?)")
+        d = {**LEGACY_FIELDS, **d}
+        missing = sorted(set(fields) - set(d))
+        if missing:
+            raise ValueError(f"MatcherConfig: missing fields {missing} (a truncated or hand-edited config; "
+                             f"refusing to fill them with today's defaults)")
+        for name, value in d.items():
+            want = _FIELD_TYPES[name]
+            ok = (isinstance(value, bool) if want is bool else
+                  isinstance(value, int) and not isinstance(value, bool) if want is int else
+                  isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+                  if want is float else
+                  isinstance(value, str) if want is str else
+                  isinstance(value, (list, tuple)) and all(isinstance(v, int) and not isinstance(v, bool)
+                                                           for v in value))
+            if not ok:
+                raise ValueError(f"MatcherConfig.{name}: expected {want.__name__ if want is not tuple else 'a list of ints'}, "
+                                 f"got {value!r} ({type(value).__name__})")
         return cls(**d)
+
+
+# fields added after the first saved models, with the value those models were trained with
+LEGACY_FIELDS = {
+    "keypoint_scores": "detector",   # the encoder saw detector scores before the field existed
+    "sinkhorn_mode": "log",          # the only Sinkhorn before the scaling-domain one
+    "compute_dtype": "float32",
+}
+_FIELD_TYPES = {"descriptor_dim": int, "model_dim": int, "layers": int, "heads": int, "attention": str,
+                "keypoint_encoder": bool, "keypoint_encoder_layers": tuple, "keypoint_scores": str,
+                "mlp_norm": str, "sinkhorn_iterations": int, "sinkhorn_mode": str, "match_threshold": float,
+                "sigma_init": float, "direct_sigma": float, "bin_score_init": float, "compute_dtype": str}
 
 
 class PairBatch(NamedTuple):

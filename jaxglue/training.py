@@ -20,9 +20,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import shutil
 import signal
-import tempfile
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
@@ -69,6 +70,27 @@ class DataConfig:
     seed: int = 0
 
     def __post_init__(self):
+        names = [x.strip() for x in str(self.dataset).split(",")]
+        bad = [x for x in names if x not in DATASETS]
+        if not isinstance(self.dataset, str) or bad:
+            raise ValueError(f"DataConfig.dataset (--dataset): unknown dataset {bad[0] if bad else self.dataset!r}; "
+                             f"expected one of {', '.join(DATASETS)}, or several joined by commas")
+        if self.extractor not in ("sift", "orb"):
+            raise ValueError(f"DataConfig.extractor (--extractor): expected 'sift' or 'orb', got {self.extractor!r}")
+        for field, flag, lo in (("keypoints", "--keypoints", 1), ("synthetic_sequences", "--synthetic-sequences", 1),
+                                ("max_pairs", "--max-pairs", 1), ("max_eval_pairs", "--max-eval-pairs", 1),
+                                ("seed", "--seed", 0)):
+            v = getattr(self, field)
+            if v is None and field.startswith("max_"):
+                continue
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"DataConfig.{field} ({flag}): expected an int >= {lo}, got {v!r}")
+        for field, flag in (("synthetic_duration_s", "--synthetic-duration"), ("homography_noise_px", "homography_noise_px"),
+                            ("prior_noise_deg", "--prior-noise-deg"), ("prior_noise_cm", "--prior-noise-cm")):
+            v = getattr(self, field)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (field == "synthetic_duration_s" and v == 0):
+                raise ValueError(f"DataConfig.{field} ({flag}): expected a finite number "
+                                 f"{'> 0' if field == 'synthetic_duration_s' else '>= 0'}, got {v!r}")
         if self.prior_noise_deg < 0 or self.prior_noise_cm < 0:
             raise ValueError("DataConfig.prior_noise_deg / prior_noise_cm: expected >= 0")
         if self.guard_frames < 0:
@@ -119,6 +141,43 @@ class TrainConfig:
     # Sinkhorn arrays cache-sized; 1.2x faster than the whole batch of 8 at once on a 2-core
     # CPU, same gradients up to float rounding. 0 = the whole local batch at once.
     microbatch: int = 2
+    # the training state (workdir/state) is also saved inside epochs, after the step that
+    # passes either interval (0 = off), so a kill or a scheduler's SIGTERM loses little work
+    save_every_minutes: float = 10.0
+    save_every_steps: int = 0
+
+    def __post_init__(self):
+        def need(ok, field, flag, what):
+            if not ok:
+                raise ValueError(f"TrainConfig.{field} ({flag}): expected {what}, got {getattr(self, field)!r}")
+
+        def real(x):
+            return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+        def count(x):
+            return isinstance(x, int) and not isinstance(x, bool)
+
+        need(self.loss in ("projection", "matching"), "loss", "--loss", "'projection' or 'matching'")
+        need(real(self.lr) and self.lr > 0, "lr", "--lr", "a finite number > 0")
+        need(count(self.batch_size) and self.batch_size >= 1, "batch_size", "--batch-size", "an int >= 1")
+        need(count(self.epochs) and self.epochs >= 1, "epochs", "--epochs", "an int >= 1")
+        need(count(self.patience) and self.patience >= 1, "patience", "--patience", "an int >= 1")
+        need(self.max_minutes is None or (real(self.max_minutes) and self.max_minutes > 0),
+             "max_minutes", "--max-minutes", "a finite number of minutes > 0, or None")
+        need(self.max_steps is None or (count(self.max_steps) and self.max_steps >= 0),
+             "max_steps", "--max-steps", "an int >= 0, or None")
+        need(count(self.val_pairs) and self.val_pairs >= 1, "val_pairs", "--val-pairs", "an int >= 1")
+        need(count(self.seed) and self.seed >= 0, "seed", "--seed", "an int >= 0")
+        need(real(self.projection_th), "projection_th", "projection_th", "a finite number")
+        need(real(self.projection_margin) and self.projection_margin > 0, "projection_margin",
+             "projection_margin", "a finite number > 0")
+        need(real(self.sigma_lr_multiplier) and self.sigma_lr_multiplier > 0, "sigma_lr_multiplier",
+             "--sigma-lr-multiplier", "a finite number > 0")
+        need(count(self.microbatch) and self.microbatch >= 0, "microbatch", "microbatch", "an int >= 0")
+        need(real(self.save_every_minutes) and self.save_every_minutes >= 0, "save_every_minutes",
+             "--save-every-minutes", "a finite number >= 0 (0 = off)")
+        need(count(self.save_every_steps) and self.save_every_steps >= 0, "save_every_steps",
+             "--save-every-steps", "an int >= 0 (0 = off)")
 
 
 class TrainState(NamedTuple):
@@ -443,7 +502,9 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
 
 def save_state(workdir: Path, state: TrainState, meta: dict) -> None:
     """Full training state for --resume, written atomically to workdir/state."""
-    tmp = Path(tempfile.mkdtemp(prefix=".state.tmp-", dir=Path(workdir).absolute()))
+    final = Path(workdir).absolute() / "state"
+    checkpoint.recover(final)
+    tmp = checkpoint.make_tmp_dir(final)
     try:
         ck = checkpoint.checkpointer()
         ck.save(tmp / "tree", jax.tree.map(np.asarray, {"variables": state.variables,
@@ -451,16 +512,37 @@ def save_state(workdir: Path, state: TrainState, meta: dict) -> None:
         ck.wait_until_finished()
         ck.close()
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
-        checkpoint.atomic_replace(tmp, workdir / "state")
+        checkpoint.atomic_replace(tmp, final)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def has_state(workdir: Path) -> bool:
+    """Whether workdir holds a saved training state (after repairing an interrupted save)."""
+    return (checkpoint.recover(Path(workdir).absolute() / "state") / "meta.json").is_file()
+
+
+def _read_json(path: Path, what: str) -> dict:
+    try:
+        out = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise TrainingError(f"{what}: {path} is unreadable or not valid JSON ({e}); it was not written by a "
+                            f"complete jaxglue save") from e
+    if not isinstance(out, dict):
+        raise TrainingError(f"{what}: {path} holds a JSON {type(out).__name__}, expected an object")
+    return out
+
+
 def load_state(workdir: Path, template: TrainState) -> tuple[TrainState, dict]:
     path = Path(workdir).absolute() / "state"
-    if not (path / "meta.json").is_file():
+    if not has_state(workdir):
         raise TrainingError(f"--resume: no training state in {workdir} (state/meta.json missing)")
+    meta = _read_json(path / "meta.json", "--resume")
+    need = {"epoch": int, "batch_in_epoch": int, "bad_epochs": int, "elapsed_s": (int, float)}
+    for key, kind in need.items():
+        if not isinstance(meta.get(key), kind) or isinstance(meta.get(key), bool):
+            raise TrainingError(f"--resume: {path / 'meta.json'}: field {key!r} missing or not a number")
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
                             {"variables": template.variables, "opt_state": template.opt_state, "step": template.step})
     ck = checkpoint.checkpointer()
@@ -470,7 +552,7 @@ def load_state(workdir: Path, template: TrainState) -> tuple[TrainState, dict]:
         raise TrainingError(f"--resume: the state in {path} does not match this model config ({e})") from e
     finally:
         ck.close()
-    return TrainState(tree["variables"], tree["opt_state"], tree["step"]), json.loads((path / "meta.json").read_text())
+    return TrainState(tree["variables"], tree["opt_state"], tree["step"]), meta
 
 
 def _configs_json(mcfg, dcfg, tcfg) -> dict:
@@ -478,18 +560,19 @@ def _configs_json(mcfg, dcfg, tcfg) -> dict:
 
 
 def _check_workdir(workdir: Path, cfgs: dict, resume: bool) -> None:
-    cfg_file = workdir / "config.json"
+    cfg_file = checkpoint.recover(workdir / "config.json")
     if not cfg_file.is_file():
         if resume:
             raise TrainingError(f"--resume: {workdir} holds no run (no config.json)")
         if workdir.exists() and any(workdir.iterdir()):
             raise TrainingError(f"--workdir: {workdir} is not empty and holds no jaxglue run; choose another folder")
         return
-    old = json.loads(cfg_file.read_text())
+    old = _read_json(cfg_file, "--workdir")
     if not resume:
         raise TrainingError(f"--workdir: {workdir} already holds a run; pass --resume to continue it, "
                             f"or choose another --workdir (nothing was overwritten)")
-    skip = {"epochs", "patience", "max_minutes", "max_steps"}  # may change on resume
+    skip = {"epochs", "patience", "max_minutes", "max_steps",  # may change on resume
+            "save_every_minutes", "save_every_steps"}
     for part in ("model", "data", "train"):
         saved = old.get(part, {})
         if part == "model":  # fields added since the run was written take their defaults
@@ -606,11 +689,16 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
     meta = {"epoch": 0, "batch_in_epoch": 0, "best_val": None, "bad_epochs": 0, "elapsed_s": 0.0}
     if main:
         workdir.mkdir(parents=True, exist_ok=True)
+    if resume and not has_state(workdir):
+        # killed after writing config.json, before the step-0 state was saved: nothing was lost
+        log(f"--resume: {workdir} holds no saved state yet (stopped before its first save); starting at step 0")
+        resume = False
     if resume:
         state, meta = load_state(workdir, state)
         log(f"resumed at step {int(state.step)}, epoch {meta['epoch']}, batch {meta['batch_in_epoch']}")
     elif main:
-        (workdir / "config.json").write_text(json.dumps(cfgs, indent=2))
+        checkpoint.write_atomic(workdir / "config.json", json.dumps(cfgs, indent=2))
+        save_state(workdir, to_host(state), meta)  # step 0: --resume works from the first moment
     state = shard(to_host(state), mesh, False)
     best_variables = checkpoint.load(workdir / "best").variables if resume and (workdir / "best").is_dir() else None
     train_step = make_train_step(mcfg, tcfg, tx, mesh)
@@ -618,18 +706,37 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
 
     stop = {"flag": False}
 
-    def on_sigint(signum, frame):  # first Ctrl-C: finish the step, save, exit cleanly
-        if stop["flag"]:
-            raise KeyboardInterrupt
+    def on_signal(signum, frame):  # first Ctrl-C / SIGTERM: finish the step, save, exit cleanly
+        name = signal.Signals(signum).name
+        if stop["flag"]:  # second one: leave now; every checkpoint on disk is complete
+            log(f"{name} again: aborting without saving; the last saved state is in {workdir / 'state'}")
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(128 + signum)
         stop["flag"] = True
-        log("interrupt: saving the current state, then stopping (Ctrl-C again to abort)")
+        log(f"{name}: saving the current state, then stopping (Ctrl-C again to abort)")
 
-    old_handler = signal.signal(signal.SIGINT, on_sigint) if _main_thread() else None
+    handled = (signal.SIGINT, signal.SIGTERM)
+    old_handlers = {sig: signal.signal(sig, on_signal) for sig in handled} if _main_thread() else {}
     t_start = time.perf_counter() - meta["elapsed_s"]
     steps_per_epoch = len(splits["train"]) // tcfg.batch_size
     if steps_per_epoch == 0:
         raise TrainingError(f"only {len(splits['train'])} training pairs: fewer than --batch-size {tcfg.batch_size}")
     reason = "epochs"
+    step = int(to_host(state.step))
+    last_save = {"t": time.perf_counter(), "step": step}
+
+    def save_due() -> bool:
+        by_steps = tcfg.save_every_steps > 0 and step - last_save["step"] >= tcfg.save_every_steps
+        by_time = tcfg.save_every_minutes > 0 and time.perf_counter() - last_save["t"] >= 60 * tcfg.save_every_minutes
+        return by_steps or by_time
+
+    def save_periodic() -> None:
+        meta["elapsed_s"] = time.perf_counter() - t_start
+        if main:
+            save_state(workdir, to_host(state), meta)
+        last_save.update(t=time.perf_counter(), step=step)
+
     try:
         from tqdm import tqdm
 
@@ -637,39 +744,47 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
             epoch = meta["epoch"]
             it = iterate_batches(splits["train"].example, len(splits["train"]), tcfg.batch_size, dcfg.keypoints,
                                  shuffle=True, seed=tcfg.seed * 100003 + epoch,
-                                 part=(jax.process_index(), jax.process_count()), draw=epoch)
+                                 part=(jax.process_index(), jax.process_count()), draw=epoch,
+                                 start=meta["batch_in_epoch"])
             bar = tqdm(total=steps_per_epoch, initial=meta["batch_in_epoch"], desc=f"epoch {epoch}",
                        disable=not progress, dynamic_ncols=True)
             losses_epoch, t_epoch = [], time.perf_counter()
-            for k, batch in enumerate(it):
-                if k < meta["batch_in_epoch"]:
-                    continue  # resume inside an epoch: the order is a function of (seed, epoch)
-                t0 = time.perf_counter()
-                state, loss = train_step(state, shard(batch, mesh, True))
-                loss = float(to_host(loss))
-                if not math.isfinite(loss):
-                    raise TrainingError(f"loss is {loss} at step {int(to_host(state.step))} (epoch {epoch}, batch {k}); "
-                                        f"stopped; the last good checkpoint is {workdir / 'state'}")
-                losses_epoch.append(loss)
-                meta["batch_in_epoch"] = k + 1
-                bar.set_postfix(loss=f"{loss:.3f}", pairs_s=f"{tcfg.batch_size / (time.perf_counter() - t0):.1f}")
-                bar.update(1)
+            for k, batch in enumerate(it, start=meta["batch_in_epoch"]):
+                # stop checks come before the step: --max-steps N trains exactly N steps in all,
+                # and resuming a finished run trains none
                 out_of_time = tcfg.max_minutes is not None and time.perf_counter() - t_start > 60 * tcfg.max_minutes
-                out_of_steps = tcfg.max_steps is not None and int(to_host(state.step)) >= tcfg.max_steps
+                out_of_steps = tcfg.max_steps is not None and step >= tcfg.max_steps
                 if _any_process(stop["flag"] or out_of_time or out_of_steps):
                     stop["flag"] = _any_process(stop["flag"])
                     out_of_time = _any_process(out_of_time)
                     reason = "interrupt" if stop["flag"] else ("time budget" if out_of_time else "max steps")
                     break
+                t0 = time.perf_counter()
+                state, loss = train_step(state, shard(batch, mesh, True))
+                loss = float(to_host(loss))
+                step += 1
+                if not math.isfinite(loss):
+                    raise TrainingError(f"loss is {loss} at step {step} (epoch {epoch}, batch {k}); "
+                                        f"stopped; the last good checkpoint is {workdir / 'state'}")
+                losses_epoch.append(loss)
+                meta["batch_in_epoch"] = k + 1
+                bar.set_postfix(loss=f"{loss:.3f}", pairs_s=f"{tcfg.batch_size / (time.perf_counter() - t0):.1f}")
+                bar.update(1)
+                if meta["batch_in_epoch"] < steps_per_epoch and _any_process(save_due()):
+                    save_periodic()
+            else:  # the epoch's batches ran out; with a stop pending, say why at its end
+                if stop["flag"] or (tcfg.max_steps is not None and step >= tcfg.max_steps):
+                    reason = "interrupt" if stop["flag"] else "max steps"
             bar.close()
             epoch_done = meta["batch_in_epoch"] >= steps_per_epoch
             if epoch_done:
                 meta["epoch"], meta["batch_in_epoch"] = epoch + 1, 0
+            if not losses_epoch and not epoch_done and meta["best_val"] is not None:
+                break  # stopped before any step of this call: everything is saved already
             # validation + checkpoints at every epoch end and whenever the run stops
             v = evaluate_split(eval_step, state.variables, val, tcfg, dcfg.keypoints, mesh)
             host_state = to_host(state)
             params = MatcherParams(host_state.variables, mcfg)
-            step = int(host_state.step)
             sig = sigmas(params)
             improved = meta["best_val"] is None or v["loss"] < meta["best_val"]
             if epoch_done:
@@ -683,6 +798,7 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
             if main:
                 checkpoint.save(params, workdir / "latest", extra={"step": step, "val": v, "configs": cfgs})
                 save_state(workdir, host_state, meta)
+            last_save.update(t=time.perf_counter(), step=step)
             row = {"epoch": epoch, "complete": epoch_done, "step": step,
                    "train_loss": float(np.mean(losses_epoch)) if losses_epoch else None,
                    "val_loss": v["loss"], "val_precision": v["precision"], "val_recall": v["recall"],
@@ -690,8 +806,7 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
                    "epoch_s": round(time.perf_counter() - t_epoch, 1), "elapsed_s": round(meta["elapsed_s"], 1),
                    "pairs_per_s": round(len(losses_epoch) * tcfg.batch_size / max(time.perf_counter() - t_epoch, 1e-9), 2)}
             if main:
-                with open(workdir / "log.jsonl", "a") as f:
-                    f.write(json.dumps(row) + "\n")
+                append_log_row(workdir / "log.jsonl", row)
             log(f"epoch {epoch}: train {row['train_loss'] if row['train_loss'] is None else round(row['train_loss'], 4)} "
                 f"val {v['loss']:.4f} P {v['precision']:.3f} R {v['recall']:.3f} F1 {v['f1']:.3f}"
                 + ("" if sig is None else " sigma " + str([[float(f"{x:.3g}") for x in r] for r in np.asarray(sig)])))
@@ -701,8 +816,8 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
                 reason = f"early stop ({tcfg.patience} epochs without validation improvement)"
                 break
     finally:
-        if old_handler is not None:
-            signal.signal(signal.SIGINT, old_handler)
+        for sig_, h in old_handlers.items():
+            signal.signal(sig_, h)
     if main:
         plot_curves(workdir)
     test = None
@@ -711,7 +826,7 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
                                         dcfg.keypoints, mesh),
                 "mutual_nn": mutual_nn_split(splits["test"], dcfg.keypoints)}
         if main:
-            (workdir / "test.json").write_text(json.dumps(test, indent=2))
+            checkpoint.write_atomic(workdir / "test.json", json.dumps(test, indent=2))
         m, b = test["model"], test["mutual_nn"]
         log(f"test split ({m['pairs']} pairs): model P {m['precision']:.3f} R {m['recall']:.3f} F1 {m['f1']:.3f} | "
             f"mutual NN P {b['precision']:.3f} R {b['recall']:.3f} F1 {b['f1']:.3f}")
@@ -719,6 +834,32 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
                "elapsed_s": round(time.perf_counter() - t_start, 1), "workdir": str(workdir)}
     log(f"done ({reason}): {summary['steps']} steps, best val loss {meta['best_val']}; best model in {workdir / 'best'}")
     return summary
+
+
+def append_log_row(path: Path, row: dict) -> None:
+    """Append one JSON line; a line torn by an earlier kill is ended first so rows never merge."""
+    with open(path, "ab+") as f:
+        f.seek(0, os.SEEK_END)
+        torn = False
+        if f.tell() > 0:
+            f.seek(-1, os.SEEK_END)
+            torn = f.read(1) != b"\n"
+        f.write((("\n" if torn else "") + json.dumps(row) + "\n").encode())
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_log(path: Path) -> list[dict]:
+    """The rows of a run's log.jsonl, skipping a line torn by a kill (and any non-row line)."""
+    rows = []
+    for line in Path(path).read_text(errors="replace").splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and "step" in row:
+            rows.append(row)
+    return rows
 
 
 def _main_thread() -> bool:
@@ -732,7 +873,7 @@ def plot_curves(workdir: Path) -> Path | None:
     log_file = Path(workdir) / "log.jsonl"
     if not log_file.is_file():
         return None
-    rows = [json.loads(line) for line in log_file.read_text().splitlines() if line.strip()]
+    rows = read_log(log_file)
     if not rows:
         return None
     import matplotlib

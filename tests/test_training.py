@@ -80,8 +80,8 @@ def test_resume_continues_exactly_and_runs_are_deterministic(tmp_path, cache):
 
 
 def test_bad_input(tmp_path, cache):
-    with pytest.raises(TrainingError, match="unknown dataset 'imagenet'"):
-        train(MODEL, DataConfig(dataset="imagenet"), TrainConfig(), tmp_path / "x", progress=False)
+    with pytest.raises(ValueError, match="unknown dataset 'imagenet'"):
+        DataConfig(dataset="imagenet")
     with pytest.raises(TrainingError, match="--data-root: give one folder per non-synthetic dataset"):
         train(MODEL, DataConfig(dataset="eth3d"), TrainConfig(), tmp_path / "x", progress=False)
     (tmp_path / "empty").mkdir()
@@ -100,7 +100,9 @@ def test_bad_input(tmp_path, cache):
 def test_nan_loss_stops_naming_the_step(tmp_path, cache):
     with pytest.raises(TrainingError, match=r"loss is (nan|inf) at step \d+ \(epoch 0, batch \d+\)"):
         run(tmp_path, cache, "nan", 20, lr=1e30)
-    assert not (tmp_path / "nan" / "state").exists()  # nothing written from a bad state
+    # nothing written from a bad state: the state on disk is the step-0 one saved at the start
+    assert json.loads((tmp_path / "nan" / "state" / "meta.json").read_text())["batch_in_epoch"] == 0
+    assert not (tmp_path / "nan" / "latest").exists()
 
 
 TWO_DEVICES = textwrap.dedent("""
@@ -165,7 +167,7 @@ def test_ctrl_c_saves_and_exits_cleanly(tmp_path, cache):
     p.send_signal(signal.SIGINT)
     out, _ = p.communicate(timeout=300)
     assert p.returncode == 0, out
-    assert "interrupt: saving" in out and "done (interrupt)" in out
+    assert "SIGINT: saving" in out and "done (interrupt)" in out
     meta = json.loads((wd / "state" / "meta.json").read_text())
     assert meta["epoch"] >= 1
     jaxglue.load(wd / "latest")

@@ -418,8 +418,11 @@ def collate(examples: list) -> TrainingBatch:
 
 def iterate_batches(example, count: int, batch_size: int, n: int, shuffle: bool = True, seed: int = 0,
                     drop_last: bool = True, prefetch: int = 2, part: tuple[int, int] = (0, 1),
-                    draw: int | None = None) -> Iterator[TrainingBatch]:
+                    draw: int | None = None, start: int = 0) -> Iterator[TrainingBatch]:
     """Batches of `example(k, n)` for k in a (seeded) order, built in a background thread.
+
+    start: skip the first `start` batches of that order without building them (resuming
+    inside an epoch).
 
     draw: passed on as ``example(k, n, draw=draw)`` (the prior-noise draw, e.g. the epoch)
     when not None.
@@ -436,6 +439,7 @@ def iterate_batches(example, count: int, batch_size: int, n: int, shuffle: bool 
             raise ValueError(f"batch_size: {batch_size} is not divisible into {parts} process shares")
         per = batch_size // parts
         chunks = [c[p * per:(p + 1) * per] for c in chunks]
+    chunks = chunks[start:]
     q: queue.Queue = queue.Queue(maxsize=max(prefetch, 1))
     DONE = object()
 
