@@ -12,6 +12,7 @@ from functools import partial
 from typing import NamedTuple, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxglue import checks
@@ -77,9 +78,35 @@ def _forward_chunked(params: MatcherParams, batch: PairBatch, chunk: int):
 
 @partial(jax.jit, static_argnames=("with_log_assignment",))
 def _match_padded(params: MatcherParams, batch: PairBatch, with_log_assignment: bool):
+    """(matches0, matches1, scores0, scores1, log_P or None, finite [B]): `finite` says that
+    every real entry of each pair's log assignment is finite (checked by the callers)."""
     log_P = _forward_chunked(params, batch, BATCH_CHUNK)
     m0, m1, s0, s1 = extract_matches(log_P, batch.mask0, batch.mask1, params.config.match_threshold)
-    return m0, m1, s0, s1, (log_P if with_log_assignment else None)
+    row_ok = jnp.concatenate([batch.mask0, jnp.ones_like(batch.mask0[:, :1])], 1)
+    col_ok = jnp.concatenate([batch.mask1, jnp.ones_like(batch.mask1[:, :1])], 1)
+    ok = row_ok[:, :, None] & col_ok[:, None, :]
+    finite = jnp.all(jnp.where(ok, jnp.isfinite(log_P), True), (1, 2))
+    return m0, m1, s0, s1, (log_P if with_log_assignment else None), finite
+
+
+def _raise_if_not_finite(finite, batch: PairBatch, where: str) -> None:
+    """A NaN inside the model is an error naming the likely input, never "no matches"."""
+    finite = np.asarray(finite)
+    if finite.all():
+        return
+    b = int(np.argmin(finite))
+    m0, m1 = np.asarray(batch.mask0[b], bool), np.asarray(batch.mask1[b], bool)
+    desc = max(float(np.abs(np.asarray(batch.desc0[b])[m0]).max(initial=0)),
+               float(np.abs(np.asarray(batch.desc1[b])[m1]).max(initial=0)))
+    clues = [f"max |descriptor| = {desc:.3g}" + (" (far beyond any descriptor's range: the products overflow "
+                                                  "float32; normalise them)" if desc > 1e6 else "")]
+    if batch.prior is not None:
+        d2 = np.concatenate([np.asarray(batch.prior.d2_AB[b])[m0][:, m1].ravel(),
+                             np.asarray(batch.prior.d2_BA[b])[m1][:, m0].ravel()])
+        if d2.size:
+            clues.append(f"prior d2 in [{d2.min():.3g}, {d2.max():.3g}]")
+    raise ValueError(f"{where}: the model's log assignment is not finite (NaN/inf) for these inputs; "
+                     f"{'; '.join(clues)}. Check desc, kpts, image_size and prior; nothing was matched")
 
 
 def match_batch(params: MatcherParams, batch: PairBatch, with_log_assignment: bool = False) -> MatchResult:
@@ -101,7 +128,55 @@ def match_batch(params: MatcherParams, batch: PairBatch, with_log_assignment: bo
     checks.check_shape("batch.size1", batch.size1, ("B", 2), B)
     if batch.prior is not None:
         _check_prior_shapes(batch.prior, B, "batch.prior.")
-    return MatchResult(*_match_padded(params, batch, with_log_assignment))
+    _check_batch_values(batch)
+    *out, finite = _match_padded(params, batch, with_log_assignment)
+    _raise_if_not_finite(finite, batch, "match_batch")
+    return MatchResult(*out)
+
+
+def _check_batch_values(batch: PairBatch) -> None:
+    """The value checks of :func:`match` for a padded batch (concrete arrays only)."""
+    for name in ("kpts0", "kpts1", "desc0", "desc1", "scores0", "scores1", "size0", "size1"):
+        x = getattr(batch, name)
+        _check_real(f"batch.{name}", x)
+        checks.check_finite(f"batch.{name}", x)
+    for name in ("mask0", "mask1"):
+        x = getattr(batch, name)
+        if checks.is_concrete(x) and np.asarray(x).dtype != bool:
+            raise ValueError(f"batch.{name}: expected a bool mask (True = real keypoint), got dtype "
+                             f"{np.asarray(x).dtype}")
+    for name in ("size0", "size1"):
+        x = getattr(batch, name)
+        if checks.is_concrete(x) and np.any(np.asarray(x) < 1):
+            raise ValueError(f"batch.{name}: image sizes (H, W) must be >= 1 pixel, got {np.asarray(x).tolist()}")
+    if batch.prior is not None:
+        _check_prior_values(batch.prior, "batch.prior.")
+
+
+def _check_real(name: str, x) -> None:
+    """Real numbers only: strings, objects and complex values get an error naming `name`."""
+    kind = np.asarray(x).dtype.kind if checks.is_concrete(x) else x.dtype.kind
+    if kind not in "fiu":
+        raise ValueError(f"{name}: expected real numbers (float or int), got dtype {np.asarray(x).dtype if checks.is_concrete(x) else x.dtype}")
+
+
+def _as_real(name: str, x) -> np.ndarray:
+    a = np.asarray(x)
+    _check_real(name, a)
+    return a.astype(np.float32)
+
+
+def _check_prior_values(prior: Prior, prefix: str) -> None:
+    for f in ("d2_AB", "d2_BA", "d2_AA", "d2_BB"):
+        x = getattr(prior, f)
+        _check_real(prefix + f, x)
+        checks.check_finite(prefix + f, x)
+        if checks.is_concrete(x):
+            a = np.asarray(x)
+            if a.size and a.min() < 0:
+                idx = tuple(int(i) for i in np.unravel_index(int(np.argmin(a)), a.shape))
+                raise ValueError(f"{prefix}{f}: squared distances must be >= 0, got {float(a.min()):.4g} at index "
+                                 f"{idx}")
 
 
 def _check_params(params) -> None:
@@ -132,12 +207,16 @@ def _image_sizes(image_size) -> tuple[tuple[int, int], tuple[int, int]]:
     if image_size is None:
         raise ValueError("image_size: required, (H, W) for both images or ((H_A, W_A), (H_B, W_B)); "
                          "keypoints are normalised by it")
-    arr = np.asarray(image_size, dtype=np.float64)
+    try:
+        arr = np.asarray(image_size, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = np.zeros(0)
     if arr.shape == (2,):
         arr = np.stack([arr, arr])
-    if arr.shape != (2, 2) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ValueError(f"image_size: expected (H, W) or ((H_A, W_A), (H_B, W_B)) of positive "
-                         f"numbers, got {image_size!r}")
+    if (arr.shape != (2, 2) or not np.all(np.isfinite(arr)) or np.any(arr < 1)
+            or np.any(arr != np.round(arr))):
+        raise ValueError(f"image_size: expected (H, W) or ((H_A, W_A), (H_B, W_B)) of whole pixel "
+                         f"counts >= 1, got {image_size!r}")
     return (int(arr[0, 0]), int(arr[0, 1])), (int(arr[1, 0]), int(arr[1, 1]))
 
 
@@ -201,7 +280,8 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
             log_P[nA, :nB] = 0.0
         return MatchResult(np.full(nA, -1, np.int32), np.full(nB, -1, np.int32),
                            np.zeros(nA, np.float32), np.zeros(nB, np.float32), log_P)
-    m0, m1, s0, s1, log_P = _match_padded(params, batch, return_log_assignment)
+    m0, m1, s0, s1, log_P, finite = _match_padded(params, batch, return_log_assignment)
+    _raise_if_not_finite(finite, batch, "match")
     m0, m1, s0, s1 = (np.asarray(x)[0] for x in (m0, m1, s0, s1))
     if log_P is not None:
         lp = np.asarray(log_P)[0]
@@ -219,9 +299,8 @@ def pad_pair(params: MatcherParams, kpts, desc, prior: Prior | None = None, *, i
     """
     _check_params(params)
     cfg = params.config
-    kA, kB = (np.asarray(k, np.float32) if np.asarray(k).dtype.kind in "fiu" else np.asarray(k)
-              for k in _pair("kpts", kpts))
-    dA, dB = (np.asarray(d, np.float32) for d in _pair("desc", desc))
+    kA, kB = (_as_real(f"kpts[{i}]", k) for i, k in enumerate(_pair("kpts", kpts)))
+    dA, dB = (_as_real(f"desc[{i}]", d) for i, d in enumerate(_pair("desc", desc)))
     dims = checks.check_shape("kpts[0]", kA, ("N_A", 2))
     checks.check_shape("kpts[1]", kB, ("N_B", 2), dims)
     checks.check_shape("desc[0]", dA, ("N_A", None), dims)
@@ -242,7 +321,7 @@ def pad_pair(params: MatcherParams, kpts, desc, prior: Prior | None = None, *, i
                              "(jaxglue.features: response / max response of the image)")
         sA, sB = np.ones(len(kA), np.float32), np.ones(len(kB), np.float32)
     else:
-        sA, sB = (np.asarray(s, np.float32) for s in _pair("scores", scores))
+        sA, sB = (_as_real(f"scores[{i}]", x) for i, x in enumerate(_pair("scores", scores)))
         checks.check_shape("scores[0]", sA, ("N_A",), dims)
         checks.check_shape("scores[1]", sB, ("N_B",), dims)
         checks.check_finite("scores[0]", sA)
@@ -252,8 +331,7 @@ def pad_pair(params: MatcherParams, kpts, desc, prior: Prior | None = None, *, i
             raise ValueError("prior: this model was built with attention='none' and would ignore "
                              "the prior; pass prior=None")
         _check_prior_shapes(prior, {"N": dims["N_A"], "M": dims["N_B"]}, "prior.")
-        for f in ("d2_AB", "d2_BA", "d2_AA", "d2_BB"):
-            checks.check_finite(f"prior.{f}", getattr(prior, f))
+        _check_prior_values(prior, "prior.")
 
     nA, nB = len(kA), len(kB)
     if nA == 0 or nB == 0:

@@ -25,7 +25,10 @@ from jaxglue.precision import bmm
 Array = jax.Array
 Mode = Literal["none", "direct", "probabilistic"]
 MODES: tuple[str, ...] = ("none", "direct", "probabilistic")
-MASKED = -1e9
+# the prior's log-weight -d2/sigma is clipped to [-PRIOR_BIAS_MAX, 0]: exp(-1e4) is already 0
+# next to any attention logit, and a clip keeps a far prior (d2/sigma -> 1e9 or inf) finite
+# and below no other key; padded keys get -inf, so they never win over a prior-biased key
+PRIOR_BIAS_MAX = 1e4
 
 
 def split_heads(x: Array, heads: int) -> Array:
@@ -65,10 +68,10 @@ def attention_logits(q: Array, k: Array, mode: Mode, d2: Array | None = None,
         return logits
     valid = jnp.ones(d2.shape[:-1], bool) if prior_valid is None else prior_valid
     if mode == "direct":
-        s = jnp.where(valid[..., None], jnp.exp(-d2 / sigma), 0.0)
+        s = jnp.where(valid[..., None], jnp.exp(-jnp.clip(d2 / sigma, 0.0, PRIOR_BIAS_MAX)), 0.0)
         return (1.0 + s[:, None]) * logits
     if mode == "probabilistic":
-        bias = jnp.where(valid[..., None], d2 / sigma, 0.0)
+        bias = jnp.where(valid[..., None], jnp.clip(d2 / sigma, 0.0, PRIOR_BIAS_MAX), 0.0)
         return logits - bias[:, None]
     raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
 
@@ -88,9 +91,11 @@ def attend(q: Array, k: Array, v: Array, key_mask: Array, mode: Mode = "none",
       messages: [B, H, N, dh] float32 = sum_j alpha_ij v_j;  alpha: [B, H, N, M] float32.
     """
     logits = attention_logits(q, k, mode, d2, prior_valid, sigma, compute_dtype)
-    logits = jnp.where(key_mask[:, None, None, :], logits, MASKED)
-    alpha = jax.nn.softmax(logits, axis=-1)
     any_key = jnp.any(key_mask, -1)[:, None, None, None]
+    # -inf for padding; a query without any valid key softmaxes zeros (then zeroed), so that
+    # neither its value nor its gradient is NaN
+    logits = jnp.where(key_mask[:, None, None, :], logits, -jnp.inf)
+    alpha = jax.nn.softmax(jnp.where(any_key, logits, 0.0), axis=-1)
     alpha = jnp.where(any_key, alpha, 0.0)
     messages = bmm(alpha, v, compute_dtype)  # "bhnm,bhmd->bhnd"
     return messages, alpha

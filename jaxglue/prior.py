@@ -215,6 +215,11 @@ def prior_from_depth(kpts_A: Array, kpts_B: Array, depth_A: Array, depth_B: Arra
         size_B = np.shape(depth_B)
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
+    for name, depth, size in (("depth_A", depth_A, size_A), ("depth_B", depth_B, size_B)):
+        if depth is not None and checks.is_concrete(size) and tuple(np.shape(depth)) != tuple(int(v) for v in np.asarray(size)):
+            raise ValueError(f"{name}: a {np.shape(depth)[1]}x{np.shape(depth)[0]} (W x H) depth map for a "
+                             f"{int(size[1])}x{int(size[0])} image (size_{name[-1]} = (H, W) = {tuple(size)}); the "
+                             f"depth must be registered to the image at its resolution (K applies to both)")
     K_A, K_B, T_AB = (jnp.asarray(v, dtype) for v in (K_A, K_B, T_AB))
     z_A, _ = sample_depth(jnp.asarray(depth_A, dtype), kpts_A, depth_mode)
     kpts_AB, _, valid_A = warp_points_with_depth(kpts_A, z_A, K_A, K_B, T_AB)

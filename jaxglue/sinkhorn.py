@@ -19,11 +19,16 @@ masked losses and gradients stay finite).
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 
 Array = jax.Array
 NEG = -1e9  # "log 0" that stays finite in float32 sums
+# scaling vectors and kernel products stay inside this range in the scaling domain; beyond it
+# float32 gradients (which divide by squares of these) overflow, so the log domain takes over
+SAFE_RANGE = (1e-15, 1e15)
 
 
 def _lse(x: Array, axis: int) -> Array:
@@ -84,9 +89,12 @@ def log_optimal_transport(scores: Array, alpha: Array, iters: int,
     return jnp.where(ok, out, NEG)
 
 
-def optimal_transport_scaling(scores: Array, alpha: Array, iters: int,
-                              mask0: Array | None = None, mask1: Array | None = None) -> Array:
-    """The same transport as :func:`log_optimal_transport`, iterated in the scaling domain.
+def _scaling(scores: Array, alpha: Array, iters: int, mask0: Array, mask1: Array) -> tuple[Array, Array]:
+    """The scaling-domain iterations: (log P, safe), where `safe` says that every scaling
+    vector and kernel product stayed inside :data:`SAFE_RANGE` (so float32 neither overflows
+    nor underflows, in the forward pass or in its gradient).
+
+    The same transport as :func:`log_optimal_transport`, iterated in the scaling domain.
 
     P = diag(a) K diag(b) with K = exp(Z - r - c): r_i is the row maximum of the couplings Z and
     c_j the column maximum of Z - r, so every row and column of K holds a 1 and nothing
@@ -95,11 +103,8 @@ def optimal_transport_scaling(scores: Array, alpha: Array, iters: int,
     of two log-sum-exps over the whole matrix, and the backward pass stores vectors, not
     matrices. Returns log P like :func:`log_optimal_transport` (agreement ~1e-5 in float32).
     """
-    scores = jnp.asarray(scores)
     dtype = scores.dtype
     *batch, M, N = scores.shape
-    mask0 = jnp.ones((*batch, M), bool) if mask0 is None else jnp.asarray(mask0, bool)
-    mask1 = jnp.ones((*batch, N), bool) if mask1 is None else jnp.asarray(mask1, bool)
     m = jnp.sum(mask0, -1).astype(dtype)
     n = jnp.sum(mask1, -1).astype(dtype)
     alpha = jnp.asarray(alpha, dtype)
@@ -126,18 +131,94 @@ def optimal_transport_scaling(scores: Array, alpha: Array, iters: int,
     def safe(x, ok):  # double where: padded entries divide by 1, so no 0/0 in the gradient
         return jnp.where(ok, jnp.maximum(x, tiny), 1.0)
 
+    lo, hi = SAFE_RANGE
+
+    def in_range(x, ok):  # every valid entry strictly inside the safe range
+        x = jax.lax.stop_gradient(x)
+        return jnp.all(jnp.where(ok, (x > lo) & (x < hi), True))
+
     def body(carry, _):
-        a, b = carry
+        a, b, good = carry
         Kb = jnp.einsum("...ij,...j->...i", K, b)
         a = jnp.where(row_ok, mu / safe(Kb, row_ok), 0.0)
         Ka = jnp.einsum("...ij,...i->...j", K, a)
         b = jnp.where(col_ok, nu / safe(Ka, col_ok), 0.0)
-        return (a, b), None
+        good = good & in_range(Kb, row_ok) & in_range(Ka, col_ok) & in_range(a, row_ok) & in_range(b, col_ok)
+        return (a, b, good), None
 
     a0 = jnp.where(row_ok, 1.0, 0.0).astype(dtype)
     b0 = jnp.where(col_ok, 1.0, 0.0).astype(dtype)
-    (a, b), _ = jax.lax.scan(body, (a0, b0), None, length=iters)
+    (a, b, good), _ = jax.lax.scan(body, (a0, b0, jnp.array(True)), None, length=iters)
     log_a = jnp.where(row_ok, jnp.log(safe(a, row_ok)), 0.0)
     log_b = jnp.where(col_ok, jnp.log(safe(b, col_ok)), 0.0)
     out = logK + log_a[..., :, None] + log_b[..., None, :] - norm[..., None, None]
-    return jnp.where(ok, out, NEG)
+    return jnp.where(ok, out, NEG), good
+
+
+def _masks(scores, mask0, mask1):
+    *batch, M, N = scores.shape
+    mask0 = jnp.ones((*batch, M), bool) if mask0 is None else jnp.asarray(mask0, bool)
+    mask1 = jnp.ones((*batch, N), bool) if mask1 is None else jnp.asarray(mask1, bool)
+    return mask0, mask1
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _guarded(scores, alpha, iters, mask0, mask1):
+    out, good = _scaling(scores, alpha, iters, mask0, mask1)
+    return jax.lax.cond(good, lambda: out, lambda: log_optimal_transport(scores, alpha, iters, mask0, mask1))
+
+
+def _guarded_fwd(scores, alpha, iters, mask0, mask1):
+    out, good = _scaling(scores, alpha, iters, mask0, mask1)
+    out = jax.lax.cond(good, lambda: out, lambda: log_optimal_transport(scores, alpha, iters, mask0, mask1))
+    return out, (scores, alpha, mask0, mask1, good)
+
+
+def _guarded_bwd(iters, res, g):
+    scores, alpha, mask0, mask1, good = res
+
+    def through(fn):  # the VJP of one implementation (recomputes its forward: vectors only)
+        def run():
+            _, vjp = jax.vjp(lambda s, a: fn(s, a), scores, alpha)
+            return vjp(g)
+        return run
+
+    scaling = through(lambda s, a: _scaling(s, a, iters, mask0, mask1)[0])
+    logdom = through(lambda s, a: log_optimal_transport(s, a, iters, mask0, mask1))
+    d_scores, d_alpha = jax.lax.cond(good, scaling, logdom)
+    return d_scores, d_alpha, None, None
+
+
+_guarded.defvjp(_guarded_fwd, _guarded_bwd)
+
+
+def optimal_transport_scaling(scores: Array, alpha: Array, iters: int,
+                              mask0: Array | None = None, mask1: Array | None = None) -> Array:
+    """The same transport as :func:`log_optimal_transport`, iterated in the scaling domain,
+    with a guard: if any scaling vector or kernel product of the batch leaves
+    :data:`SAFE_RANGE` (score spreads beyond float32's exponent range, e.g. ~300 for random
+    scores), the whole batch is computed by :func:`log_optimal_transport` instead, forward and
+    backward, so neither the result nor its gradient is ever inexact or NaN. The guard costs a
+    few reductions per iteration; the gradient recomputes the forward iterations (vectors).
+
+    P = diag(a) K diag(b) with K = exp(Z - r - c): r_i is the row maximum of the couplings Z and
+    c_j the column maximum of Z - r, so every row and column of K holds a 1 and nothing
+    overflows; entries more than ~87 below their row maximum underflow to 0 (probabilities
+    below 1e-38 of the row's best). Each iteration is then two matrix-vector products instead
+    of two log-sum-exps over the whole matrix, and the backward pass stores vectors, not
+    matrices. Returns log P like :func:`log_optimal_transport` (agreement ~1e-5 in float32).
+
+    Args/returns: as :func:`log_optimal_transport`.
+    """
+    scores = jnp.asarray(scores)
+    mask0, mask1 = _masks(scores, mask0, mask1)
+    return _guarded(scores, jnp.asarray(alpha, scores.dtype), iters, mask0, mask1)
+
+
+def scaling_is_safe(scores: Array, alpha: Array, iters: int,
+                    mask0: Array | None = None, mask1: Array | None = None) -> Array:
+    """Whether :func:`optimal_transport_scaling` keeps the scaling domain for these inputs
+    (False: it falls back to the log domain). A [] bool array."""
+    scores = jnp.asarray(scores)
+    mask0, mask1 = _masks(scores, mask0, mask1)
+    return _scaling(scores, jnp.asarray(alpha, scores.dtype), iters, mask0, mask1)[1]

@@ -34,6 +34,13 @@ def shared_data():
     return d
 
 
+@pytest.fixture(scope="session")
+def tiny_synthetic_cache(tmp_path_factory):
+    """A cache folder shared by the training tests: the tiny synthetic world (3 sequences of
+    1 s) is rendered once per session by the first run that needs it."""
+    return tmp_path_factory.mktemp("tiny-synthetic-cache")
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)

@@ -24,9 +24,9 @@ from jaxglue.training import DataConfig, TrainConfig, TrainingError, train
 MODEL = MatcherConfig(descriptor_dim=128, model_dim=32, layers=1, sinkhorn_iterations=10)
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("cache")
+@pytest.fixture
+def cache(tiny_synthetic_cache):
+    return tiny_synthetic_cache
 
 
 def data_cfg(cache) -> DataConfig:

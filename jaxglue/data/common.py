@@ -82,7 +82,14 @@ class Sequence:
     def image(self, i: int, gray: bool = True) -> np.ndarray:
         """Image of frame i (undistorted), uint8 [H, W] (gray) or [H, W, 3] (BGR)."""
         img = load_image(self.frames[i].image, gray)
+        self._check_size(self.frames[i].image, img, "image")
         return self._undistort(img, cv2.INTER_LINEAR)
+
+    def _check_size(self, path: Path, a: np.ndarray, what: str) -> None:
+        if tuple(a.shape[:2]) != tuple(self.image_size):
+            raise DataError(f"{path}: {what} is {a.shape[1]}x{a.shape[0]} (W x H) but the sequence's images are "
+                            f"{self.image_size[1]}x{self.image_size[0]}; every image and depth map of a sequence "
+                            f"must have one resolution")
 
     def depth(self, i: int) -> np.ndarray:
         """z-depth of frame i in metres, float32 [H, W], 0 = invalid."""
@@ -90,6 +97,7 @@ class Sequence:
         if f.depth is None:
             raise DataError(f"{self.root}: frame {i} ({f.image.name}) has no depth map")
         d = load_depth(f.depth, self.depth_scale)
+        self._check_size(f.depth, d, "depth map")
         if self.depth_kind == "ray":
             d = ray_to_z(d, self.K)
         return self._undistort(d, cv2.INTER_NEAREST)  # never blend depth across edges
@@ -136,10 +144,15 @@ def read_rows(path: Path, min_cols: int, sep: str | None = None) -> list[tuple[i
 
 
 def parse_floats(path: Path, n: int, fields: list[str], line: int) -> np.ndarray:
+    """Finite numbers of one row; "nan", "inf" and non-numbers are a DataError at path:line."""
     try:
-        return np.array([float(x) for x in fields], np.float64)
+        vals = np.array([float(x) for x in fields], np.float64)
     except ValueError as e:
         raise DataError(f"{path}:{line}: expected numbers, got {' '.join(fields)[:80]!r}") from e
+    if not np.all(np.isfinite(vals)):
+        k = int(np.argmin(np.isfinite(vals)))
+        raise DataError(f"{path}:{line}: field {k + 1} is {fields[k]!r}; expected a finite number")
+    return vals
 
 
 def read_timestamped_files(path: Path) -> list[tuple[float, str]]:

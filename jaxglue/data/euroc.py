@@ -31,12 +31,22 @@ def read_yaml_numbers(path: Path) -> dict[str, np.ndarray]:
         raise DataError(f"{path}: file not found")
     text = re.sub(r"#[^\n]*", "", path.read_text())
     out: dict[str, np.ndarray] = {}
+
+    def numbers(key: str, items: list[str]) -> np.ndarray:
+        try:
+            vals = np.array([float(v) for v in items if v.strip()])
+        except ValueError as e:
+            raise DataError(f"{path}: {key}: expected numbers ({e})") from e
+        if not np.all(np.isfinite(vals)):
+            raise DataError(f"{path}: {key}: expected finite numbers, got {', '.join(i.strip() for i in items)[:80]}")
+        return vals
+
     for m in re.finditer(r"^(\w+):\s*\n\s+cols:.*?\n\s+rows:.*?\n\s+data:\s*\[([^\]]*)\]", text, re.M | re.S):
-        out[m.group(1)] = np.array([float(v) for v in m.group(2).replace("\n", " ").split(",")])
+        out[m.group(1)] = numbers(m.group(1), m.group(2).replace("\n", " ").split(","))
     for m in re.finditer(r"^(\w+):\s*\[([^\]]*)\]", text, re.M):
-        out[m.group(1)] = np.array([float(v) for v in m.group(2).split(",")])
+        out[m.group(1)] = numbers(m.group(1), m.group(2).split(","))
     for m in re.finditer(r"^(\w+):\s*([-+0-9.eE]+)\s*$", text, re.M):
-        out[m.group(1)] = np.array([float(m.group(2))])
+        out[m.group(1)] = numbers(m.group(1), [m.group(2)])
     return out
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxglue.data.common import (DataError, Frame, ImuData, Sequence, associate, check_increasing,
-                                 interpolate_poses, load_image, read_calibration, read_extrinsics,
+                                 interpolate_poses, load_image, parse_floats, read_calibration, read_extrinsics,
                                  read_numeric_table, read_rows, read_timestamped_files,
                                  read_trajectory, require_dir)
 
@@ -50,10 +50,8 @@ def read_associations(root: Path) -> list[tuple[float, str, float, str]]:
     if assoc.is_file():
         out = []
         for line, f in read_rows(assoc, 4):
-            try:
-                out.append((float(f[0]), f[1], float(f[2]), f[3]))
-            except ValueError as e:
-                raise DataError(f"{assoc}:{line}: expected 't_rgb rgb_file t_depth depth_file'") from e
+            t_rgb, t_depth = parse_floats(assoc, 2, [f[0], f[2]], line)
+            out.append((float(t_rgb), f[1], float(t_depth), f[3]))
         return out
     rgb = read_timestamped_files(root / "rgb.txt")
     depth = read_timestamped_files(root / "depth.txt")
@@ -82,9 +80,10 @@ def _frames(root: Path, assoc, gt_name: str):
     return frames, notes, (t_gt, poses)
 
 
-def _image_size(frames: list[Frame]) -> tuple[int, int]:
+def _image_size(root: Path, frames: list[Frame]) -> tuple[int, int]:
     if not frames:
-        raise DataError("sequence has no frames")
+        raise DataError(f"{root}: the sequence has no frames (associated.txt, or rgb.txt and depth.txt "
+                        f"within 20 ms of each other, list none)")
     img = load_image(frames[0].image)
     return int(img.shape[0]), int(img.shape[1])
 
@@ -117,7 +116,7 @@ def read_eth3d_sequence(root: Path) -> Sequence:
     grav = root / "gravity.txt"  # jaxglue synthetic world: gravity in the GT world frame
     if grav.is_file():
         g = read_numeric_table(grav, 3)[0]
-    return Sequence(root.name, root, frames, K, _image_size(frames), DEPTH_SCALE, "z", None, imu, T, g,
+    return Sequence(root.name, root, frames, K, _image_size(root, frames), DEPTH_SCALE, "z", None, imu, T, g,
                     notes, gt_t, gt_poses)
 
 
@@ -147,7 +146,7 @@ def read_tum_sequence(root: Path) -> Sequence:
     frames, more, (gt_t, gt_poses) = _frames(root, read_associations(root), "groundtruth.txt")
     notes += more
     notes.append("TUM has no gyroscope: use a perturbed GT pose or synthesised IMU for the prior")
-    return Sequence(root.name, root, frames, K, _image_size(frames), DEPTH_SCALE, "z", dist, None,
+    return Sequence(root.name, root, frames, K, _image_size(root, frames), DEPTH_SCALE, "z", dist, None,
                     np.eye(4), None, notes, gt_t, gt_poses)
 
 
@@ -160,22 +159,30 @@ def read_tum_accelerometer(root: Path) -> np.ndarray:
     return tab
 
 
-def find_sequences(root: Path, is_sequence) -> list[Path]:
-    """`root` itself if it is a sequence, else its sequence subfolders (sorted)."""
+def find_sequences(root: Path, required: tuple[str, ...]) -> list[Path]:
+    """`root` itself if it is a sequence (holds every `required` entry; a trailing "/" marks a
+    folder), else its sequence subfolders (sorted)."""
     root = require_dir(root, "dataset")
-    if is_sequence(root):
+
+    def missing(p: Path) -> list[str]:
+        return [r for r in required if not ((p / r).is_dir() if r.endswith("/") else (p / r).is_file())]
+
+    if not missing(root):
         return [root]
-    seqs = sorted(p for p in root.iterdir() if p.is_dir() and is_sequence(p))
+    subs = sorted(p for p in root.iterdir() if p.is_dir())
+    seqs = [p for p in subs if not missing(p)]
     if not seqs:
-        raise DataError(f"{root}: no sequence folders found (expected rgb/, depth/ and list files)")
+        near = f"; e.g. {subs[0].name}/ lacks {', '.join(missing(subs[0]))}" if subs else "; it has no subfolders"
+        raise DataError(f"{root}: no sequence folders found: neither it nor a subfolder holds "
+                        f"{', '.join(required)} (it lacks {', '.join(missing(root))}{near})")
     return seqs
 
 
 def read_eth3d(root: Path) -> list[Sequence]:
     return [read_eth3d_sequence(p) for p in
-            find_sequences(root, lambda p: (p / "calibration.txt").is_file() and (p / "rgb").is_dir())]
+            find_sequences(root, ("calibration.txt", "rgb/"))]
 
 
 def read_tum(root: Path) -> list[Sequence]:
     return [read_tum_sequence(p) for p in
-            find_sequences(root, lambda p: (p / "rgb.txt").is_file() and (p / "rgb").is_dir())]
+            find_sequences(root, ("rgb.txt", "rgb/"))]
