@@ -98,11 +98,13 @@ def _raise_if_not_finite(finite, batch: PairBatch, where: str) -> None:
     m0, m1 = np.asarray(batch.mask0[b], bool), np.asarray(batch.mask1[b], bool)
     desc = max(float(np.abs(np.asarray(batch.desc0[b])[m0]).max(initial=0)),
                float(np.abs(np.asarray(batch.desc1[b])[m1]).max(initial=0)))
-    clues = [f"max |descriptor| = {desc:.3g}" + (" (far beyond any descriptor's range: the products overflow "
+    clues = [f"max |descriptor| = {desc:.2g}" + (" (far beyond any descriptor's range: the products overflow "
                                                   "float32; normalise them)" if desc > 1e6 else "")]
     if batch.prior is not None:
-        d2 = np.concatenate([np.asarray(batch.prior.d2_AB[b])[m0][:, m1].ravel(),
-                             np.asarray(batch.prior.d2_BA[b])[m1][:, m0].ravel()])
+        vA = m0 & np.asarray(batch.prior.valid_A[b], bool)
+        vB = m1 & np.asarray(batch.prior.valid_B[b], bool)
+        d2 = np.concatenate([np.asarray(batch.prior.d2_AB[b])[vA][:, m1].ravel(),
+                             np.asarray(batch.prior.d2_BA[b])[vB][:, m0].ravel()])
         if d2.size:
             clues.append(f"prior d2 in [{d2.min():.3g}, {d2.max():.3g}]")
     raise ValueError(f"{where}: the model's log assignment is not finite (NaN/inf) for these inputs; "

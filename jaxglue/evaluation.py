@@ -99,6 +99,26 @@ class EvalConfig:
     timing_pairs: int = 10                 # pairs re-timed back to back (see evaluate)
     seed: int = 0
 
+    def __post_init__(self):
+        def need(ok, field, flag, what):
+            if not ok:
+                raise ValueError(f"EvalConfig.{field} ({flag}): expected {what}, got {getattr(self, field)!r}")
+
+        def pos(x):
+            return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+        need(isinstance(self.threshold, (int, float)) and 0 <= self.threshold < 1, "threshold", "--threshold",
+             "a match confidence in [0, 1) (matching_scores are probabilities)")
+        need(0 < self.flann_ratio <= 1, "flann_ratio", "flann_ratio", "a ratio in (0, 1]")
+        need(0 < self.guided_ratio <= 1, "guided_ratio", "guided_ratio", "a ratio in (0, 1]")
+        need(all(pos(r) for r in self.guided_radii), "guided_radii", "--guided-radius", "radii > 0 (pixels)")
+        need(pos(self.ransac_px) and pos(self.homography_ransac_px), "ransac_px", "ransac_px", "> 0 pixels")
+        need(0 < self.ransac_conf < 1, "ransac_conf", "ransac_conf", "a confidence in (0, 1)")
+        need(pos(self.gt_support_px), "gt_support_px", "--gt-support-px", "> 0 pixels")
+        need(isinstance(self.viz, int) and self.viz >= 0, "viz", "--viz", "an int >= 0")
+        need(isinstance(self.timing_pairs, int) and self.timing_pairs >= 0, "timing_pairs", "timing_pairs", "an int >= 0")
+        need(isinstance(self.seed, int) and self.seed >= 0, "seed", "--seed", "an int >= 0")
+
 
 # ----------------------------------------------------------------------------- methods
 
@@ -644,6 +664,10 @@ def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, lim
     from jaxglue import __version__
     from jaxglue.features import DESCRIPTOR_DIM
 
+    if limit is not None and (not isinstance(limit, int) or limit < 1):
+        raise EvaluationError(f"--limit: expected at least 1 pair, got {limit!r}")
+    if split not in ("test", "val", "train", "all"):
+        raise EvaluationError(f"--split: expected test, val, train or all, got {split!r}")
     loaded, ckpts = with_compute_dtypes([resolve_checkpoint(c) for c in ckpts], ckpts, compute_dtypes)
     names = [n for n, _, _ in loaded]
     names = [n if names.count(n) == 1 else f"{n} [{k}]" for k, n in enumerate(names)]

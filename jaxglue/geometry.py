@@ -432,12 +432,16 @@ def warp_points_homography(kpts_A: Array, H_AB: Array, eps: float = 1e-9) -> tup
     """Warp pixels with a homography: p_B ~ H_AB [p_A, 1].
 
     kpts_A: [..., N, 2]; H_AB: [..., 3, 3] -> (kpts_AB [..., N, 2], valid [..., N]); a point is
-    invalid when it maps to (or beyond) the line at infinity (w <= eps).
+    invalid when it maps to (or beyond) the line at infinity (w <= eps after scaling H to a
+    positive determinant: H and -H are the same map, and a plane seen by both cameras gives
+    det > 0 in that scaling).
     """
     kpts_A, H_AB = jnp.asarray(kpts_A), jnp.asarray(H_AB)
     ph = jnp.concatenate([kpts_A, jnp.ones_like(kpts_A[..., :1])], -1)
     q = jnp.einsum("...ij,...nj->...ni", H_AB, ph)
-    w = q[..., 2]
+    sign = jnp.where(jnp.linalg.det(H_AB) < 0, -1.0, 1.0).astype(q.dtype)
+    w = q[..., 2] * sign[..., None]
+    q = q * sign[..., None, None]
     valid = w > eps
     w_safe = jnp.where(valid, w, 1.0)
     uv = q[..., :2] / w_safe[..., None]

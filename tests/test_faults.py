@@ -12,6 +12,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import jax
@@ -228,35 +229,52 @@ def _wait_for_progress(p, wd, after: int, timeout=300.0) -> None:
         time.sleep(0.05)
 
 
+def _launch(cmd, env):
+    """The process and a list that a reader thread fills with its output lines."""
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, env=env)
+    lines: list[str] = []
+    t = threading.Thread(target=lambda: lines.extend(iter(p.stdout.readline, "")), daemon=True)
+    t.start()
+    return p, lines, t
+
+
 def test_sigkill_sigterm_and_double_ctrl_c_at_random_moments_then_exact_resume(tmp_path, cache):
-    steps = 9
+    """SIGKILL at random moments (mid-step, mid-save, mid-validation), a scheduler's SIGTERM
+    (handled like Ctrl-C: save, exit 0), a double Ctrl-C (clean abort, exit 130, no "FATAL"),
+    and a final --resume: the result equals an uninterrupted run of the same steps."""
+    steps = 14
     train(MODEL, data_cfg(cache), TrainConfig(batch_size=2, max_steps=steps, val_pairs=4),
           tmp_path / "straight", progress=False, log=lambda *_: None)
     wd = tmp_path / "faulty"
     rng = random.Random(int(os.environ.get("JAXGLUE_FAULT_SEED", "0")))
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     outcomes = []
-    for k, how in enumerate(("kill", "kill", "term", "int2")):
-        p = subprocess.Popen(_cli(cache, wd, steps, *(["--resume"] if k else [])), stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT, text=True, cwd=REPO, env=env)
+    for k, how in enumerate(("kill", "int2", "term", "kill")):
+        p, lines, reader = _launch(_cli(cache, wd, steps, *(["--resume"] if k else [])), env)
         _wait_for_progress(p, wd, _saved_step(wd))
-        time.sleep(rng.uniform(0.0, 1.5))  # a random moment: mid-step, mid-save or mid-validation
+        time.sleep(rng.uniform(0.0, 1.0))  # a random moment: mid-step, mid-save or mid-validation
         if how == "kill":
             p.kill()
         elif how == "term":
             p.send_signal(signal.SIGTERM)
         else:
             p.send_signal(signal.SIGINT)
-            time.sleep(0.3)
-            p.send_signal(signal.SIGINT)
-        out, _ = p.communicate(timeout=300)
+            deadline = time.time() + 120
+            while time.time() < deadline and p.poll() is None and not any("SIGINT: saving" in x for x in lines):
+                time.sleep(0.02)
+            p.send_signal(signal.SIGINT)  # while it validates and saves
+        p.wait(timeout=300)
+        reader.join(timeout=30)
+        out = "".join(lines)
         outcomes.append((how, p.returncode))
         assert "Traceback" not in out and "FATAL" not in out, out
-        if how == "term" and p.returncode == 0:
-            assert "SIGTERM: saving" in out, out
-        if how == "int2" and p.returncode not in (0,):
-            assert p.returncode == 130, out
-        if p.returncode == 0 and "done (max steps)" in out:
+        if how == "term":
+            assert p.returncode == 0 and "SIGTERM: saving" in out, out
+            assert "done (interrupt)" in out or "done (max steps)" in out, out
+        if how == "int2":
+            assert p.returncode in (0, 130), out
+            assert p.returncode == 0 or "SIGINT again: aborting without saving" in out, out
+        if "done (max steps)" in out:
             break
     print("fault outcomes:", outcomes)
     final = subprocess.run(_cli(cache, wd, steps, "--resume"), capture_output=True, text=True, cwd=REPO,

@@ -1,16 +1,14 @@
 """Training end to end on a tiny synthetic set: files, resume exactness, determinism,
-data parallelism on 2 fake CPU devices, Ctrl-C, and bad input."""
+data parallelism on 2 fake CPU devices, and bad input (signals and kills: test_faults.py)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 import os
-import signal
 import subprocess
 import sys
 import textwrap
-import time
 
 import jax
 import numpy as np
@@ -151,26 +149,6 @@ def test_two_device_step_equals_one_device_step(cache, tmp_path):
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600,
                        env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert r.returncode == 0 and "OK" in r.stdout, r.stdout + r.stderr[-3000:]
-
-
-def test_ctrl_c_saves_and_exits_cleanly(tmp_path, cache):
-    wd = tmp_path / "interrupted"
-    cmd = [sys.executable, str(REPO / "train.py"), "--cache-dir", str(cache), "--keypoints", "64",
-           "--synthetic-sequences", "3", "--synthetic-duration", "1.0", "--max-pairs", "12", "--model-dim", "32",
-           "--layers", "1", "--sinkhorn-iterations", "10", "--batch-size", "2", "--epochs", "100000",
-           "--val-pairs", "4", "--workdir", str(wd), "--no-progress"]
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
-    deadline = time.time() + 300
-    while time.time() < deadline and not (wd / "log.jsonl").is_file():  # wait for a first epoch
-        time.sleep(0.5)
-    assert (wd / "log.jsonl").is_file(), "training did not start"
-    p.send_signal(signal.SIGINT)
-    out, _ = p.communicate(timeout=300)
-    assert p.returncode == 0, out
-    assert "SIGINT: saving" in out and "done (interrupt)" in out
-    meta = json.loads((wd / "state" / "meta.json").read_text())
-    assert meta["epoch"] >= 1
-    jaxglue.load(wd / "latest")
 
 
 def test_cli_reports_bad_dataset():

@@ -1,0 +1,122 @@
+"""Readers on malformed dataset folders: every defect is a DataError that names the file (and
+line) and what was expected; nothing is silently read as NaN, inf or a wrong resolution."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import REPO
+from jaxglue.data import DataError, read_eth3d, read_tum
+from test_data_readers import write_tum_like
+
+
+def _replace_line(path, k, text):
+    """Replace the k-th data line (0-based, comments and blanks skipped) of a list file."""
+    lines = path.read_text().splitlines()
+    data = [i for i, x in enumerate(lines) if x.strip() and not x.startswith("#")]
+    lines[data[k]] = text(lines[data[k]])
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _field(i, value):
+    return lambda line: " ".join(value if n == i else f for n, f in enumerate(line.split()))
+
+
+CASES = [
+    # (file, data line, edit, expected message)
+    ("groundtruth.txt", 3, _field(1, "nan"), r"groundtruth\.txt:\d+: field 2 is 'nan'; expected a finite number"),
+    ("groundtruth.txt", 0, _field(0, "inf"), r"groundtruth\.txt:\d+: field 1 is 'inf'"),
+    ("groundtruth.txt", 2, _field(7, "-inf"), r"groundtruth\.txt:\d+: field 8 is '-inf'"),
+    ("associated.txt", 1, _field(0, "nan"), r"associated\.txt:\d+: field 1 is 'nan'"),
+    ("associated.txt", 1, _field(2, "1e999"), r"associated\.txt:\d+: field 2 is '1e999'"),
+    ("calibration.txt", 0, _field(2, "NaN"), r"calibration\.txt:1: field 3 is 'NaN'"),
+    ("imu.txt", 5, _field(4, "inf"), r"imu\.txt:\d+: field 5 is 'inf'"),
+    ("imu.txt", 5, _field(1, "abc"), r"imu\.txt:\d+: expected numbers"),
+    ("groundtruth.txt", 1, lambda line: line.split()[0], r"groundtruth\.txt:\d+: expected at least 8 fields"),
+]
+
+
+@pytest.mark.parametrize("name, k, edit, message", CASES, ids=[f"{c[0]}-{c[3][:30]}" for c in CASES])
+def test_non_finite_and_malformed_values_name_file_and_line(tmp_path, name, k, edit, message):
+    root = write_tum_like(tmp_path / "seq")
+    _replace_line(root / name, k, edit)
+    with pytest.raises(DataError, match=message):
+        read_eth3d(root)
+
+
+def test_rgb_list_timestamps_are_checked_when_associating(tmp_path):
+    root = write_tum_like(tmp_path / "seq", with_assoc=False)
+    _replace_line(root / "rgb.txt", 2, _field(0, "nan"))
+    with pytest.raises(DataError, match=r"rgb\.txt:\d+: field 1 is 'nan'"):
+        read_eth3d(root)
+
+
+def test_a_depth_map_of_another_resolution_is_an_error(tmp_path):
+    root = write_tum_like(tmp_path / "seq")
+    s = read_eth3d(root)[0]
+    cv2.imwrite(str(s.frames[2].depth), np.full((24, 32), 5000, np.uint16))
+    with pytest.raises(DataError, match=r"depth map is 32x24 \(W x H\) but the sequence's images are 64x48"):
+        s.depth(2)
+    s.depth(1)  # the other frames are fine
+    cv2.imwrite(str(s.frames[3].image), np.zeros((50, 64, 3), np.uint8))
+    with pytest.raises(DataError, match=r"image is 64x50 .* images are 64x48"):
+        s.image(3)
+
+
+def test_a_pair_with_a_bad_depth_map_is_recorded_as_a_failure(tmp_path):
+    from jaxglue.data.pairs import FeatureCache, PairConfig, mine_pairs
+    from jaxglue.features import FeatureConfig
+
+    root = write_tum_like(tmp_path / "seq", n=6)
+    s = read_eth3d(root)[0]
+    cv2.imwrite(str(s.frames[2].depth), np.full((24, 32), 5000, np.uint16))
+    failures = []
+    feats = FeatureCache(tmp_path / "cache", "eth3d", FeatureConfig(max_keypoints=64, fill_random=True))
+    mine_pairs(s, "eth3d", feats, PairConfig(max_pairs=20, min_matches=0, min_overlap=0.0, max_gap=5, motion="gt"),
+               tmp_path / "cache", failures=failures)
+    bad = [f for f in failures if "depth map is 32x24" in f[1]]
+    assert bad and all("000002" in name for name, _ in bad), failures
+
+
+def test_missing_pieces_name_the_folder_and_the_missing_file(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DataError, match=r"empty: no sequence folders found: neither it nor a subfolder holds "
+                                        r"calibration\.txt, rgb/ \(it lacks calibration\.txt, rgb/; it has no subfolders\)"):
+        read_eth3d(tmp_path / "empty")
+    root = write_tum_like(tmp_path / "data" / "seq")
+    (root / "calibration.txt").unlink()
+    with pytest.raises(DataError, match=r"data: no sequence folders found.*e\.g\. seq/ lacks calibration\.txt"):
+        read_eth3d(tmp_path / "data")
+    with pytest.raises(DataError, match=r"e\.g\. seq/ lacks rgb\.txt"):
+        (root / "rgb.txt").unlink()
+        read_tum(tmp_path / "data")
+    root2 = write_tum_like(tmp_path / "noframes" / "seq")
+    (root2 / "associated.txt").write_text("# nothing associated\n")
+    with pytest.raises(DataError, match=r"seq: the sequence has no frames"):
+        read_eth3d(root2)
+    with pytest.raises(DataError, match=r"missing: dataset folder not found"):
+        read_eth3d(tmp_path / "missing")
+    shutil.rmtree(root2 / "rgb")
+    with pytest.raises(DataError, match="rgb/"):
+        read_eth3d(tmp_path / "noframes")
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--threshold", "1.5"], r"EvalConfig.threshold \(--threshold\): expected a match confidence in \[0, 1\)"),
+    (["--limit", "0", "--dataset", "synthetic"], r"--limit: expected at least 1 pair, got 0"),
+    (["--dataset", "imagenet"], r"unknown dataset 'imagenet'; expected one of"),
+    (["--guided-radius", "-3"], r"--guided-radius\): expected radii > 0"),
+])
+def test_evaluate_cli_rejects_bad_flags(tmp_path, flags, message):
+    r = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--out", str(tmp_path / "o"),
+                        "--cache-dir", str(tmp_path / "c"), "--no-progress", *flags],
+                       capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert re.search(message, r.stderr), r.stderr[-2000:]
