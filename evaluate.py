@@ -65,13 +65,14 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from jaxglue.evaluation import EvalConfig, EvaluationError, evaluate_checkpoints, markdown_table, parse_noise_levels
 
-    if not args.ckpt and not args.dataset:
-        print("error: --ckpt: give at least one checkpoint (or --dataset for the baselines alone)", file=sys.stderr)
-        return 2
-    try:
+    try:  # every flag is checked before any data is read
         cfg = EvalConfig(threshold=args.threshold, guided_radii=tuple(args.guided_radius),
                          prior_noise=tuple(parse_noise_levels(args.prior_noise)), gt_support_px=args.gt_support_px,
                          viz=args.viz, without_prior=args.without_prior, seed=args.seed)
+        if args.limit is not None and args.limit < 1:
+            raise ValueError(f"--limit: expected at least 1 pair, got {args.limit}")
+        if not args.ckpt and not args.dataset:
+            raise ValueError("--ckpt: give at least one checkpoint (or --dataset for the baselines alone)")
         out = Path(args.out or f"runs/eval-{datetime.now():%Y%m%d-%H%M%S}")
         overrides = {"dataset": args.dataset, "data_root": args.data_root, "cache_dir": args.cache_dir,
                      "keypoints": args.keypoints, "max_pairs": args.max_pairs_per_sequence,

@@ -588,7 +588,7 @@ def resolve_checkpoint(path: str | Path) -> tuple[str, MatcherParams, dict]:
 def data_config_for(metas: list[dict], overrides: dict):
     """The DataConfig to evaluate on: the first checkpoint's training data settings (same
     synthetic world, features and cache), with the given overrides (None = keep)."""
-    from jaxglue.training import DataConfig
+    from jaxglue.training import DATASETS, DataConfig
 
     base: dict = {}
     for m in metas:
@@ -602,6 +602,10 @@ def data_config_for(metas: list[dict], overrides: dict):
     base.update({k: v for k, v in overrides.items() if v is not None})
     if "dataset" not in base:
         raise EvaluationError("--dataset: required when no checkpoint records its training data")
+    unknown = [n for n in str(base["dataset"]).split(",") if n.strip() not in DATASETS]
+    if unknown:
+        raise EvaluationError(f"--dataset: unknown dataset {unknown[0]!r}; expected one of {', '.join(DATASETS)}, "
+                              f"or several joined by commas")
     needs_root = [n for n in base["dataset"].split(",") if n.strip() != "synthetic"]
     if needs_root and not base.get("data_root"):
         raise EvaluationError(f"--data-root: required for --dataset {base['dataset']}")

@@ -23,6 +23,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = jax.Array
 NEG = -1e9  # "log 0" that stays finite in float32 sums
@@ -131,24 +132,29 @@ def _scaling(scores: Array, alpha: Array, iters: int, mask0: Array, mask1: Array
     def safe(x, ok):  # double where: padded entries divide by 1, so no 0/0 in the gradient
         return jnp.where(ok, jnp.maximum(x, tiny), 1.0)
 
+    def body(carry, _):
+        a, b = carry
+        Kb = jnp.einsum("...ij,...j->...i", K, b)
+        a = jnp.where(row_ok, mu / safe(Kb, row_ok), 0.0)
+        Ka = jnp.einsum("...ij,...i->...j", K, a)
+        b = jnp.where(col_ok, nu / safe(Ka, col_ok), 0.0)
+        return (a, b), None
+
+    a0 = jnp.where(row_ok, 1.0, 0.0).astype(dtype)
+    b0 = jnp.where(col_ok, 1.0, 0.0).astype(dtype)
+    (a, b), _ = jax.lax.scan(body, (a0, b0), None, length=iters)
+    # the range check runs once, after the last iteration: the iterates converge from
+    # a0 = b0 = 1 (where K b >= 1), so the last ones span the widest range (fuzzed against
+    # the gradient by tests/test_robustness.py)
+    Kb = jnp.einsum("...ij,...j->...i", jax.lax.stop_gradient(K), jax.lax.stop_gradient(b))
+    Ka = jnp.einsum("...ij,...i->...j", jax.lax.stop_gradient(K), jax.lax.stop_gradient(a))
     lo, hi = SAFE_RANGE
 
     def in_range(x, ok):  # every valid entry strictly inside the safe range
         x = jax.lax.stop_gradient(x)
         return jnp.all(jnp.where(ok, (x > lo) & (x < hi), True))
 
-    def body(carry, _):
-        a, b, good = carry
-        Kb = jnp.einsum("...ij,...j->...i", K, b)
-        a = jnp.where(row_ok, mu / safe(Kb, row_ok), 0.0)
-        Ka = jnp.einsum("...ij,...i->...j", K, a)
-        b = jnp.where(col_ok, nu / safe(Ka, col_ok), 0.0)
-        good = good & in_range(Kb, row_ok) & in_range(Ka, col_ok) & in_range(a, row_ok) & in_range(b, col_ok)
-        return (a, b, good), None
-
-    a0 = jnp.where(row_ok, 1.0, 0.0).astype(dtype)
-    b0 = jnp.where(col_ok, 1.0, 0.0).astype(dtype)
-    (a, b, good), _ = jax.lax.scan(body, (a0, b0, jnp.array(True)), None, length=iters)
+    good = in_range(Kb, row_ok) & in_range(Ka, col_ok) & in_range(a, row_ok) & in_range(b, col_ok)
     log_a = jnp.where(row_ok, jnp.log(safe(a, row_ok)), 0.0)
     log_b = jnp.where(col_ok, jnp.log(safe(b, col_ok)), 0.0)
     out = logK + log_a[..., :, None] + log_b[..., None, :] - norm[..., None, None]
@@ -169,22 +175,21 @@ def _guarded(scores, alpha, iters, mask0, mask1):
 
 
 def _guarded_fwd(scores, alpha, iters, mask0, mask1):
-    out, good = _scaling(scores, alpha, iters, mask0, mask1)
+    (out, good), vjp_scaling = jax.vjp(lambda s, a: _scaling(s, a, iters, mask0, mask1), scores, alpha)
     out = jax.lax.cond(good, lambda: out, lambda: log_optimal_transport(scores, alpha, iters, mask0, mask1))
-    return out, (scores, alpha, mask0, mask1, good)
+    return out, (vjp_scaling, scores, alpha, mask0, mask1, good)
 
 
 def _guarded_bwd(iters, res, g):
-    scores, alpha, mask0, mask1, good = res
+    vjp_scaling, scores, alpha, mask0, mask1, good = res
 
-    def through(fn):  # the VJP of one implementation (recomputes its forward: vectors only)
-        def run():
-            _, vjp = jax.vjp(lambda s, a: fn(s, a), scores, alpha)
-            return vjp(g)
-        return run
+    def scaling():
+        return vjp_scaling((g, np.zeros((), jax.dtypes.float0)))
 
-    scaling = through(lambda s, a: _scaling(s, a, iters, mask0, mask1)[0])
-    logdom = through(lambda s, a: log_optimal_transport(s, a, iters, mask0, mask1))
+    def logdom():  # the rare fallback recomputes its forward pass here
+        _, vjp = jax.vjp(lambda s, a: log_optimal_transport(s, a, iters, mask0, mask1), scores, alpha)
+        return vjp(g)
+
     d_scores, d_alpha = jax.lax.cond(good, scaling, logdom)
     return d_scores, d_alpha, None, None
 
@@ -199,7 +204,7 @@ def optimal_transport_scaling(scores: Array, alpha: Array, iters: int,
     :data:`SAFE_RANGE` (score spreads beyond float32's exponent range, e.g. ~300 for random
     scores), the whole batch is computed by :func:`log_optimal_transport` instead, forward and
     backward, so neither the result nor its gradient is ever inexact or NaN. The guard costs a
-    few reductions per iteration; the gradient recomputes the forward iterations (vectors).
+    few reductions after the last iteration.
 
     P = diag(a) K diag(b) with K = exp(Z - r - c): r_i is the row maximum of the couplings Z and
     c_j the column maximum of Z - r, so every row and column of K holds a 1 and nothing

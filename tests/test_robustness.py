@@ -50,6 +50,24 @@ def test_scaling_sinkhorn_gradient_is_finite_and_exact_at_any_spread(spread):
     assert bool(scaling_is_safe(S, 1.0, 40, m0, m1)) == (spread <= 60)
 
 
+_GRAD = jax.jit(jax.value_and_grad(lambda s, a, w: jnp.sum(w * optimal_transport_scaling(s, a, 30)), (0, 1)))
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(st.sampled_from(["normal", "diagonal", "rank1"]), st.floats(0.0, 4.0), st.floats(-5.0, 5.0),
+       st.integers(0, 2 ** 31 - 1))
+def test_fuzz_scaling_sinkhorn_value_and_gradient_are_finite(kind, log_spread, alpha, seed):
+    rng = np.random.default_rng(seed)
+    M, N = 24, 20
+    S = {"normal": lambda: rng.normal(size=(M, N)),
+         "diagonal": lambda: rng.normal(size=(M, N)) * 0.2 + np.eye(M, N) * 3,
+         "rank1": lambda: np.outer(rng.normal(size=M), rng.normal(size=N))}[kind]()
+    spread = 10.0 ** log_spread
+    W = jnp.asarray(rng.uniform(size=(M + 1, N + 1)).astype(np.float32))
+    v, (gs, ga) = _GRAD(jnp.asarray((S * spread).astype(np.float32)), jnp.float32(alpha * spread ** 0.5), W)
+    assert np.isfinite(v) and np.all(np.isfinite(gs)) and np.isfinite(ga)
+
+
 # ----------------------------------------------------------------------------- attention
 
 def test_a_far_prior_never_lets_padding_win():
