@@ -157,9 +157,9 @@ def _check_batch_values(batch: PairBatch) -> None:
 
 def _check_real(name: str, x) -> None:
     """Real numbers only: strings, objects and complex values get an error naming `name`."""
-    kind = np.asarray(x).dtype.kind if checks.is_concrete(x) else x.dtype.kind
-    if kind not in "fiu":
-        raise ValueError(f"{name}: expected real numbers (float or int), got dtype {np.asarray(x).dtype if checks.is_concrete(x) else x.dtype}")
+    dtype = np.dtype(x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype)
+    if dtype.kind not in "fiu":
+        raise ValueError(f"{name}: expected real numbers (float or int), got dtype {dtype}")
 
 
 def _as_real(name: str, x) -> np.ndarray:

@@ -69,6 +69,8 @@ def write_atomic(path: str | os.PathLike, text: str) -> None:
 
 
 def _pid_alive(pid: int) -> bool:
+    if pid <= 0:  # not a pid we wrote (os.kill(0 or -1) would address process groups): keep it
+        return True
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -54,8 +54,7 @@ def log_optimal_transport(scores: Array, alpha: Array, iters: int,
     scores = jnp.asarray(scores)
     dtype = scores.dtype
     *batch, M, N = scores.shape
-    mask0 = jnp.ones((*batch, M), bool) if mask0 is None else jnp.asarray(mask0, bool)
-    mask1 = jnp.ones((*batch, N), bool) if mask1 is None else jnp.asarray(mask1, bool)
+    mask0, mask1 = _masks(scores, mask0, mask1)
     m = jnp.sum(mask0, -1).astype(dtype)  # [...] valid counts
     n = jnp.sum(mask1, -1).astype(dtype)
     alpha = jnp.asarray(alpha, dtype)
@@ -91,19 +90,10 @@ def log_optimal_transport(scores: Array, alpha: Array, iters: int,
 
 
 def _scaling(scores: Array, alpha: Array, iters: int, mask0: Array, mask1: Array) -> tuple[Array, Array]:
-    """The scaling-domain iterations: (log P, safe), where `safe` says that every scaling
-    vector and kernel product stayed inside :data:`SAFE_RANGE` (so float32 neither overflows
-    nor underflows, in the forward pass or in its gradient).
-
-    The same transport as :func:`log_optimal_transport`, iterated in the scaling domain.
-
-    P = diag(a) K diag(b) with K = exp(Z - r - c): r_i is the row maximum of the couplings Z and
-    c_j the column maximum of Z - r, so every row and column of K holds a 1 and nothing
-    overflows; entries more than ~87 below their row maximum underflow to 0 (probabilities
-    below 1e-38 of the row's best). Each iteration is then two matrix-vector products instead
-    of two log-sum-exps over the whole matrix, and the backward pass stores vectors, not
-    matrices. Returns log P like :func:`log_optimal_transport` (agreement ~1e-5 in float32).
-    """
+    """The scaling-domain iterations (see :func:`optimal_transport_scaling`): (log P, safe),
+    where `safe` says that every scaling vector and kernel product stayed inside
+    :data:`SAFE_RANGE` (so float32 neither overflows nor underflows, in the forward pass or in
+    its gradient)."""
     dtype = scores.dtype
     *batch, M, N = scores.shape
     m = jnp.sum(mask0, -1).astype(dtype)
@@ -168,15 +158,19 @@ def _masks(scores, mask0, mask1):
     return mask0, mask1
 
 
+def _keep_or_log_domain(out, good, scores, alpha, iters, mask0, mask1):
+    return jax.lax.cond(good, lambda: out, lambda: log_optimal_transport(scores, alpha, iters, mask0, mask1))
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(2,))
 def _guarded(scores, alpha, iters, mask0, mask1):
     out, good = _scaling(scores, alpha, iters, mask0, mask1)
-    return jax.lax.cond(good, lambda: out, lambda: log_optimal_transport(scores, alpha, iters, mask0, mask1))
+    return _keep_or_log_domain(out, good, scores, alpha, iters, mask0, mask1)
 
 
 def _guarded_fwd(scores, alpha, iters, mask0, mask1):
     (out, good), vjp_scaling = jax.vjp(lambda s, a: _scaling(s, a, iters, mask0, mask1), scores, alpha)
-    out = jax.lax.cond(good, lambda: out, lambda: log_optimal_transport(scores, alpha, iters, mask0, mask1))
+    out = _keep_or_log_domain(out, good, scores, alpha, iters, mask0, mask1)
     return out, (vjp_scaling, scores, alpha, mask0, mask1, good)
 
 

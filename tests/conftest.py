@@ -41,6 +41,26 @@ def tiny_synthetic_cache(tmp_path_factory):
     return tmp_path_factory.mktemp("tiny-synthetic-cache")
 
 
+def tiny_model():
+    """The matcher the training tests train (SIFT-sized input, 32 dims, one layer)."""
+    from jaxglue.model import MatcherConfig
+
+    return MatcherConfig(descriptor_dim=128, model_dim=32, layers=1, sinkhorn_iterations=10)
+
+
+def tiny_data_cfg(cache):
+    """The tiny synthetic training data: 3 sequences of 1 s, 64 keypoints, 12 pairs each."""
+    from jaxglue.training import DataConfig
+
+    return DataConfig(cache_dir=str(cache), keypoints=64, synthetic_sequences=3, synthetic_duration_s=1.0,
+                      max_pairs=12)
+
+
+@pytest.fixture
+def cache(tiny_synthetic_cache):
+    return tiny_synthetic_cache
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)

@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 
 import jaxglue
-from conftest import REPO
+from conftest import REPO, tiny_data_cfg, tiny_model
 from jaxglue import checkpoint
 from jaxglue.model import MatcherConfig
-from jaxglue.training import DataConfig, TrainConfig, TrainingError, train
+from jaxglue.training import TrainConfig, TrainingError, train
 
 SMALL = MatcherConfig(descriptor_dim=16, model_dim=16, layers=1, sinkhorn_iterations=5)
 DEAD_PID = 2 ** 22 + 12345  # above Linux's default pid_max: never a running process
@@ -160,16 +160,8 @@ def test_the_shipped_model_carries_checksums():
 
 # ----------------------------------------------------------------------------- training
 
-MODEL = MatcherConfig(descriptor_dim=128, model_dim=32, layers=1, sinkhorn_iterations=10)
-
-
-@pytest.fixture
-def cache(tiny_synthetic_cache):
-    return tiny_synthetic_cache
-
-
-def data_cfg(cache) -> DataConfig:
-    return DataConfig(cache_dir=str(cache), keypoints=64, synthetic_sequences=3, synthetic_duration_s=1.0, max_pairs=12)
+MODEL = tiny_model()
+data_cfg = tiny_data_cfg
 
 
 def log_rows(wd):
