@@ -57,6 +57,9 @@ class MatcherConfig:
     mlp_norm: str = "layer"            # "layer" (LayerNorm) | "none" (e.g. BatchNorm folded)
     sinkhorn_iterations: int = 100
     sinkhorn_mode: str = "scaling"     # "scaling" (fast, matrix-vector) | "log" (reference)
+    # iterations per loop step: the same result for every value; exports set 10 (an ONNX
+    # Loop step costs ~0.5 ms on a CPU), XLA runs 1 as fast
+    sinkhorn_unroll: int = 1
     match_threshold: float = 0.2       # on exp(log P) of mutual best matches
     # probabilistic: initial sigma of every layer and step, in normalised units (d2 of 10 px
     # in a 640-px image is 2.4e-4: sigma = 0.1 would make the prior negligible at pixel scale)
@@ -85,6 +88,7 @@ class MatcherConfig:
         need(self.keypoint_scores in KEYPOINT_SCORES, "keypoint_scores", f"one of {KEYPOINT_SCORES}")
         need(self.sinkhorn_iterations >= 1, "sinkhorn_iterations", "at least 1")
         need(self.sinkhorn_mode in ("scaling", "log"), "sinkhorn_mode", "'scaling' or 'log'")
+        need(self.sinkhorn_unroll >= 1, "sinkhorn_unroll", "at least 1")
         need(self.compute_dtype in COMPUTE_DTYPES, "compute_dtype", f"one of {COMPUTE_DTYPES}")
         need(0.0 <= self.match_threshold < 1.0, "match_threshold", "a value in [0, 1)")
         need(self.sigma_init > 0, "sigma_init", "a positive number")
@@ -136,11 +140,12 @@ LEGACY_FIELDS = {
     "keypoint_scores": "detector",   # the encoder saw detector scores before the field existed
     "sinkhorn_mode": "log",          # the only Sinkhorn before the scaling-domain one
     "compute_dtype": "float32",
+    "sinkhorn_unroll": 1,            # changes the loop, not the result
 }
 _FIELD_TYPES = {"descriptor_dim": int, "model_dim": int, "layers": int, "heads": int, "attention": str,
                 "keypoint_encoder": bool, "keypoint_encoder_layers": tuple, "keypoint_scores": str,
                 "mlp_norm": str, "sinkhorn_iterations": int, "sinkhorn_mode": str, "match_threshold": float,
-                "sigma_init": float, "direct_sigma": float, "bin_score_init": float, "compute_dtype": str}
+                "sinkhorn_unroll": int, "sigma_init": float, "direct_sigma": float, "bin_score_init": float, "compute_dtype": str}
 
 
 class PairBatch(NamedTuple):
@@ -301,7 +306,7 @@ class Matcher(nn.Module):
         scores = jnp.einsum("bnd,bmd->bnm", m0, m1) / jnp.sqrt(jnp.asarray(cfg.model_dim, m0.dtype))
         bin_score = self.param("bin_score", nn.initializers.constant(cfg.bin_score_init), ())
         ot = optimal_transport_scaling if cfg.sinkhorn_mode == "scaling" else log_optimal_transport
-        return ot(scores, bin_score, cfg.sinkhorn_iterations, batch.mask0, batch.mask1)
+        return ot(scores, bin_score, cfg.sinkhorn_iterations, batch.mask0, batch.mask1, cfg.sinkhorn_unroll)
 
 
 # ----------------------------------------------------------------------------- pure wrappers
@@ -341,7 +346,8 @@ def extract_matches(log_P: Array, mask0: Array, mask1: Array, threshold: float):
     ms0 = jnp.where(mutual0 & mask0, jnp.exp(max0), 0.0)
     ms1 = jnp.where(mutual1 & mask1, jnp.take_along_axis(ms0, idx1, 1), 0.0)
     valid0 = mutual0 & mask0 & (ms0 > threshold) & (max0 > NEG / 2)
-    valid1 = mutual1 & mask1 & jnp.take_along_axis(valid0, idx1, 1)
+    # gathered as int32: ONNX Runtime has no Where/Gather kernels for bool (keeps it exportable)
+    valid1 = mutual1 & mask1 & (jnp.take_along_axis(valid0.astype(jnp.int32), idx1, 1) > 0)
     matches0 = jnp.where(valid0, idx0, -1).astype(jnp.int32)
     matches1 = jnp.where(valid1, idx1, -1).astype(jnp.int32)
     return matches0, matches1, jnp.where(valid0, ms0, 0.0), jnp.where(valid1, ms1, 0.0)

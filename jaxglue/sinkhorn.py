@@ -36,8 +36,24 @@ def _lse(x: Array, axis: int) -> Array:
     return jax.nn.logsumexp(x, axis=axis)
 
 
+def _iterate(body, init, iters: int, unroll: int):
+    """`iters` applications of ``body(carry) -> carry``: a ``lax.scan`` whose step applies
+    `unroll` of them (the remainder after it). The result does not depend on `unroll`; an
+    exported ONNX ``Loop`` pays ~0.5 ms per step on a CPU, so exports unroll (XLA does not
+    need it)."""
+    def step(carry, _):
+        for _ in range(unroll):
+            carry = body(carry)
+        return carry, None
+
+    carry, _ = jax.lax.scan(step, init, None, length=iters // unroll)
+    for _ in range(iters % unroll):
+        carry = body(carry)
+    return carry
+
+
 def log_optimal_transport(scores: Array, alpha: Array, iters: int,
-                          mask0: Array | None = None, mask1: Array | None = None) -> Array:
+                          mask0: Array | None = None, mask1: Array | None = None, unroll: int = 1) -> Array:
     """Log-space Sinkhorn with a dustbin row and column.
 
     Args:
@@ -45,6 +61,7 @@ def log_optimal_transport(scores: Array, alpha: Array, iters: int,
       alpha: [] dustbin score (learnable scalar).
       iters: number of Sinkhorn iterations (static).
       mask0: [..., M] bool, valid rows (default: all). mask1: [..., N] bool, valid columns.
+      unroll: iterations per loop step (static; the same result for every value).
 
     Returns:
       log_P: [..., M + 1, N + 1], the log assignment (rows and columns sum to the marginals
@@ -76,20 +93,21 @@ def log_optimal_transport(scores: Array, alpha: Array, iters: int,
     log_mu = jnp.where(row_ok, log_mu, NEG)
     log_nu = jnp.where(col_ok, log_nu, NEG)
 
-    def body(carry, _):
+    def body(carry):
         u, v = carry
         u = jnp.where(row_ok, log_mu - _lse(Z + v[..., None, :], -1), NEG)
         v = jnp.where(col_ok, log_nu - _lse(Z + u[..., :, None], -2), NEG)
-        return (u, v), None
+        return u, v
 
     u0 = jnp.zeros((*batch, M + 1), dtype)
     v0 = jnp.zeros((*batch, N + 1), dtype)
-    (u, v), _ = jax.lax.scan(body, (u0, v0), None, length=iters)
+    u, v = _iterate(body, (u0, v0), iters, unroll)
     out = Z + u[..., :, None] + v[..., None, :] - norm[..., None, None]
     return jnp.where(ok, out, NEG)
 
 
-def _scaling(scores: Array, alpha: Array, iters: int, mask0: Array, mask1: Array) -> tuple[Array, Array]:
+def _scaling(scores: Array, alpha: Array, iters: int, mask0: Array, mask1: Array,
+             unroll: int = 1) -> tuple[Array, Array]:
     """The scaling-domain iterations (see :func:`optimal_transport_scaling`): (log P, safe),
     where `safe` says that every scaling vector and kernel product stayed inside
     :data:`SAFE_RANGE` (so float32 neither overflows nor underflows, in the forward pass or in
@@ -122,27 +140,32 @@ def _scaling(scores: Array, alpha: Array, iters: int, mask0: Array, mask1: Array
     def safe(x, ok):  # double where: padded entries divide by 1, so no 0/0 in the gradient
         return jnp.where(ok, jnp.maximum(x, tiny), 1.0)
 
-    def body(carry, _):
+    # K b and K^T a as matmuls (an ONNX export gets MatMul; its Einsum for K^T a is ~15x slower)
+    def matvec(K, b):
+        return (K @ b[..., None])[..., 0]
+
+    def vecmat(a, K):
+        return (a[..., None, :] @ K)[..., 0, :]
+
+    def body(carry):
         a, b = carry
-        Kb = jnp.einsum("...ij,...j->...i", K, b)
-        a = jnp.where(row_ok, mu / safe(Kb, row_ok), 0.0)
-        Ka = jnp.einsum("...ij,...i->...j", K, a)
-        b = jnp.where(col_ok, nu / safe(Ka, col_ok), 0.0)
-        return (a, b), None
+        a = jnp.where(row_ok, mu / safe(matvec(K, b), row_ok), 0.0)
+        b = jnp.where(col_ok, nu / safe(vecmat(a, K), col_ok), 0.0)
+        return a, b
 
     a0 = jnp.where(row_ok, 1.0, 0.0).astype(dtype)
     b0 = jnp.where(col_ok, 1.0, 0.0).astype(dtype)
-    (a, b), _ = jax.lax.scan(body, (a0, b0), None, length=iters)
+    a, b = _iterate(body, (a0, b0), iters, unroll)
     # the range check runs once, after the last iteration: the iterates converge from
     # a0 = b0 = 1 (where K b >= 1), so the last ones span the widest range (fuzzed against
     # the gradient by tests/test_robustness.py)
-    Kb = jnp.einsum("...ij,...j->...i", jax.lax.stop_gradient(K), jax.lax.stop_gradient(b))
-    Ka = jnp.einsum("...ij,...i->...j", jax.lax.stop_gradient(K), jax.lax.stop_gradient(a))
+    Kb = matvec(jax.lax.stop_gradient(K), jax.lax.stop_gradient(b))
+    Ka = vecmat(jax.lax.stop_gradient(a), jax.lax.stop_gradient(K))
     lo, hi = SAFE_RANGE
 
     def in_range(x, ok):  # every valid entry strictly inside the safe range
         x = jax.lax.stop_gradient(x)
-        return jnp.all(jnp.where(ok, (x > lo) & (x < hi), True))
+        return jnp.all(~ok | ((x > lo) & (x < hi)))
 
     good = in_range(Kb, row_ok) & in_range(Ka, col_ok) & in_range(a, row_ok) & in_range(b, col_ok)
     log_a = jnp.where(row_ok, jnp.log(safe(a, row_ok)), 0.0)
@@ -158,30 +181,31 @@ def _masks(scores, mask0, mask1):
     return mask0, mask1
 
 
-def _keep_or_log_domain(out, good, scores, alpha, iters, mask0, mask1):
-    return jax.lax.cond(good, lambda: out, lambda: log_optimal_transport(scores, alpha, iters, mask0, mask1))
+def _keep_or_log_domain(out, good, scores, alpha, iters, mask0, mask1, unroll):
+    return jax.lax.cond(good, lambda: out,
+                        lambda: log_optimal_transport(scores, alpha, iters, mask0, mask1, unroll))
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _guarded(scores, alpha, iters, mask0, mask1):
-    out, good = _scaling(scores, alpha, iters, mask0, mask1)
-    return _keep_or_log_domain(out, good, scores, alpha, iters, mask0, mask1)
+@partial(jax.custom_vjp, nondiff_argnums=(2, 5))
+def _guarded(scores, alpha, iters, mask0, mask1, unroll):
+    out, good = _scaling(scores, alpha, iters, mask0, mask1, unroll)
+    return _keep_or_log_domain(out, good, scores, alpha, iters, mask0, mask1, unroll)
 
 
-def _guarded_fwd(scores, alpha, iters, mask0, mask1):
-    (out, good), vjp_scaling = jax.vjp(lambda s, a: _scaling(s, a, iters, mask0, mask1), scores, alpha)
-    out = _keep_or_log_domain(out, good, scores, alpha, iters, mask0, mask1)
+def _guarded_fwd(scores, alpha, iters, mask0, mask1, unroll):
+    (out, good), vjp_scaling = jax.vjp(lambda s, a: _scaling(s, a, iters, mask0, mask1, unroll), scores, alpha)
+    out = _keep_or_log_domain(out, good, scores, alpha, iters, mask0, mask1, unroll)
     return out, (vjp_scaling, scores, alpha, mask0, mask1, good)
 
 
-def _guarded_bwd(iters, res, g):
+def _guarded_bwd(iters, unroll, res, g):
     vjp_scaling, scores, alpha, mask0, mask1, good = res
 
     def scaling():
         return vjp_scaling((g, np.zeros((), jax.dtypes.float0)))
 
     def logdom():  # the rare fallback recomputes its forward pass here
-        _, vjp = jax.vjp(lambda s, a: log_optimal_transport(s, a, iters, mask0, mask1), scores, alpha)
+        _, vjp = jax.vjp(lambda s, a: log_optimal_transport(s, a, iters, mask0, mask1, unroll), scores, alpha)
         return vjp(g)
 
     d_scores, d_alpha = jax.lax.cond(good, scaling, logdom)
@@ -192,7 +216,7 @@ _guarded.defvjp(_guarded_fwd, _guarded_bwd)
 
 
 def optimal_transport_scaling(scores: Array, alpha: Array, iters: int,
-                              mask0: Array | None = None, mask1: Array | None = None) -> Array:
+                              mask0: Array | None = None, mask1: Array | None = None, unroll: int = 1) -> Array:
     """The same transport as :func:`log_optimal_transport`, iterated in the scaling domain,
     with a guard: if any scaling vector or kernel product of the batch leaves
     :data:`SAFE_RANGE` (score spreads beyond float32's exponent range, e.g. ~300 for random
@@ -211,7 +235,7 @@ def optimal_transport_scaling(scores: Array, alpha: Array, iters: int,
     """
     scores = jnp.asarray(scores)
     mask0, mask1 = _masks(scores, mask0, mask1)
-    return _guarded(scores, jnp.asarray(alpha, scores.dtype), iters, mask0, mask1)
+    return _guarded(scores, jnp.asarray(alpha, scores.dtype), iters, mask0, mask1, unroll)
 
 
 def scaling_is_safe(scores: Array, alpha: Array, iters: int,

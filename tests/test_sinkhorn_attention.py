@@ -171,3 +171,24 @@ def test_scaling_sinkhorn_matches_numpy_and_survives_large_scores(rng, x64):
     assert np.isfinite(out).all()
     # the kernel underflows below e^-87 of a row's best, so values differ there, not the argmax
     np.testing.assert_array_equal(out[:30, :30].argmax(1), ref[:30, :30].argmax(1))
+
+
+@pytest.mark.parametrize("mode", ["scaling", "log"])
+def test_sinkhorn_unroll_changes_the_loop_not_the_result(mode):
+    """unroll = iterations per scan step (exports use 10); 3 leaves a remainder of 2 of 20."""
+    rng = np.random.default_rng(4)
+    scores = jnp.asarray(rng.normal(0, 2, (2, 9, 7)).astype(np.float32))
+    m0 = jnp.asarray(np.arange(9)[None] < np.array([[9], [6]]))
+    m1 = jnp.asarray(np.arange(7)[None] < np.array([[5], [7]]))
+    ot = optimal_transport_scaling if mode == "scaling" else log_optimal_transport
+
+    def loss(s, unroll):
+        out = ot(s, 0.5, 20, m0, m1, unroll)
+        return jnp.sum(jnp.where(out > NEG / 2, out, 0.0) ** 2), out
+
+    grad = jax.jit(jax.value_and_grad(loss, has_aux=True), static_argnums=1)
+    (_, ref), g_ref = grad(scores, 1)
+    for unroll in (3, 10):
+        (_, out), g = grad(scores, unroll)
+        np.testing.assert_allclose(out, ref, rtol=1e-6, atol=1e-5)
+        np.testing.assert_allclose(g, g_ref, rtol=1e-5, atol=1e-5)
