@@ -80,6 +80,7 @@ def main() -> None:
     p.add_argument("--keypoints", nargs="+", type=int, default=[512, 1024])
     p.add_argument("--repeats", type=int, default=15)
     p.add_argument("--threads", type=int, default=0, help="onnxruntime intra-op threads (0 = its default)")
+    p.add_argument("--spin", action="store_true", help="let onnxruntime's idle threads spin (its default)")
     p.add_argument("--compare-unroll", action="store_true", help="also time the ONNX file with a plain loop")
     p.add_argument("--out", help="write the results as JSON")
     a = p.parse_args()
@@ -92,8 +93,8 @@ def main() -> None:
     so = ort.SessionOptions()
     so.log_severity_level = 3
     so.intra_op_num_threads = a.threads
-    # idle onnxruntime threads spin by default and would slow the JAX calls interleaved with them
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if not a.spin:  # idle onnxruntime threads spin by default and slow the JAX calls interleaved with them
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     results = []
     for n in a.keypoints:
         kpts, desc, prior, size = random_pair(n, params.config.descriptor_dim)

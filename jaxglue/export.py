@@ -66,7 +66,8 @@ MANIFEST_FORMAT = "jaxglue-export"
 MANIFEST_VERSION = 1
 ONNX_OPSET = 23
 # Sinkhorn iterations per loop step in the exported programs (MatcherConfig.sinkhorn_unroll):
-# onnxruntime pays ~0.5 ms per Loop step; N = 512: 100 steps 197 ms/pair, 10 steps 142 ms
+# onnxruntime with its default (spinning) threads, N = 512: 100 Loop steps 251 ms/pair, 10
+# steps 212 ms (benchmarks/export_speed.py --compare-unroll --spin); XLA runs both as fast
 EXPORT_UNROLL = 10
 
 
