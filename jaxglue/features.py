@@ -91,13 +91,18 @@ def _detector(cfg: FeatureConfig):
 
 def _describe(det, image, kps, extractor):
     kps, desc = det.compute(image, kps)
+    return kps, _unit_descriptors(desc, extractor)
+
+
+def _unit_descriptors(desc, extractor: str) -> np.ndarray:
+    """OpenCV descriptors [N, ...] (or None) -> float32 [N, C] of unit norm."""
     if desc is None:
-        return kps, np.zeros((0, DESCRIPTOR_DIM[extractor]), np.float32)
+        return np.zeros((0, DESCRIPTOR_DIM[extractor]), np.float32)
     if extractor == "orb":
         bits = np.unpackbits(desc, axis=1).astype(np.float32)
-        return kps, (2 * bits - 1) / 16.0  # +-1 / sqrt(256): unit norm
+        return (2 * bits - 1) / 16.0  # +-1 / sqrt(256): unit norm
     d = desc.astype(np.float32)
-    return kps, d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-6)
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-6)
 
 
 def extract(image: np.ndarray, cfg: FeatureConfig = FeatureConfig(),
@@ -112,12 +117,20 @@ def extract(image: np.ndarray, cfg: FeatureConfig = FeatureConfig(),
         raise ValueError(f"image: expected uint8, got {image.dtype}")
     H, W = image.shape
     det = _detector(cfg)
-    kps = det.detect(image, None)
+    if cfg.extractor == "sift":
+        # one scale-space pyramid: describing every detection costs less than compute()
+        # building the pyramid again for the kept ones (the descriptors are identical)
+        kps, desc_all = det.detectAndCompute(image, None)
+    else:  # ORB describes fewer than it detects (border): describe the kept ones only
+        kps, desc_all = det.detect(image, None), None
     pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
     resp = np.array([k.response for k in kps], np.float32)
     keep = nms(pts, resp, cfg.nms_radius)[: cfg.max_keypoints]
     kps = [kps[i] for i in keep]
-    kps, desc = _describe(det, image, kps, cfg.extractor)
+    if desc_all is not None:
+        desc = _unit_descriptors(desc_all[keep], cfg.extractor)
+    else:
+        kps, desc = _describe(det, image, kps, cfg.extractor)
     pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
     resp = np.array([k.response for k in kps], np.float32)
     scores = resp / resp.max() if len(resp) and resp.max() > 0 else np.ones_like(resp)

@@ -58,7 +58,7 @@ class MatcherConfig:
     sinkhorn_iterations: int = 100
     sinkhorn_mode: str = "scaling"     # "scaling" (fast, matrix-vector) | "log" (reference)
     # iterations per loop step: the same result for every value; exports set 10 (an ONNX
-    # Loop step costs ~0.5 ms on a CPU), XLA runs 1 as fast
+    # Loop step costs onnxruntime ~0.4 ms on a CPU), XLA runs 1 as fast
     sinkhorn_unroll: int = 1
     match_threshold: float = 0.2       # on exp(log P) of mutual best matches
     # probabilistic: initial sigma of every layer and step, in normalised units (d2 of 10 px
@@ -145,7 +145,8 @@ LEGACY_FIELDS = {
 _FIELD_TYPES = {"descriptor_dim": int, "model_dim": int, "layers": int, "heads": int, "attention": str,
                 "keypoint_encoder": bool, "keypoint_encoder_layers": tuple, "keypoint_scores": str,
                 "mlp_norm": str, "sinkhorn_iterations": int, "sinkhorn_mode": str, "match_threshold": float,
-                "sinkhorn_unroll": int, "sigma_init": float, "direct_sigma": float, "bin_score_init": float, "compute_dtype": str}
+                "sinkhorn_unroll": int, "sigma_init": float, "direct_sigma": float, "bin_score_init": float,
+                "compute_dtype": str}
 
 
 class PairBatch(NamedTuple):

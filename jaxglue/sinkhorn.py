@@ -38,9 +38,9 @@ def _lse(x: Array, axis: int) -> Array:
 
 def _iterate(body, init, iters: int, unroll: int):
     """`iters` applications of ``body(carry) -> carry``: a ``lax.scan`` whose step applies
-    `unroll` of them (the remainder after it). The result does not depend on `unroll`; an
-    exported ONNX ``Loop`` pays ~0.5 ms per step on a CPU, so exports unroll (XLA does not
-    need it)."""
+    `unroll` of them (the remainder after it). The result does not depend on `unroll`;
+    onnxruntime pays ~0.4 ms per exported ``Loop`` step on a CPU, so exports unroll (XLA does
+    not need it)."""
     def step(carry, _):
         for _ in range(unroll):
             carry = body(carry)

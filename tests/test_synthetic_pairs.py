@@ -173,6 +173,16 @@ def test_features_sift_orb_nms_and_fill(seq):
         np.testing.assert_allclose(np.linalg.norm(f.desc, axis=1), 1.0, atol=1e-5)
         d = np.linalg.norm(f.kpts[:, None] - f.kpts[None], axis=-1) + 1e9 * np.eye(300)
         assert d.min() >= 4.0 - 1e-4  # NMS radius
+    # SIFT describes every detection in one pass and keeps N: the same descriptors as
+    # OpenCV's compute() on the kept keypoints (which builds the pyramid again)
+    f = F.extract(img, F.FeatureConfig(max_keypoints=300))
+    sift = cv2.SIFT_create()
+    kps = [k for k in sift.detect(img, None)]
+    pts = np.array([k.pt for k in kps], np.float32)
+    kept = [kps[i] for i in F.nms(pts, np.array([k.response for k in kps]), 4.0)[:300]]
+    kept, ref = sift.compute(img, kept)
+    np.testing.assert_array_equal(f.kpts, np.array([k.pt for k in kept], np.float32))
+    np.testing.assert_allclose(f.desc, ref / np.linalg.norm(ref, axis=1, keepdims=True), atol=1e-6)
     blank = np.full((480, 640), 100, np.uint8)
     f = F.extract(blank, F.FeatureConfig(max_keypoints=64, fill_random=True), np.random.default_rng(0))
     assert f.kpts.shape == (64, 2) and f.random.all() and np.all(f.scores == 0)
