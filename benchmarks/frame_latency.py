@@ -28,7 +28,6 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from export_speed import cpu_bf16, cpu_name  # noqa: E402

@@ -48,6 +48,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
@@ -174,8 +175,8 @@ def to_stablehlo(params: MatcherParams, n: int, log_assignment: bool = False) ->
 
 def _require_onnx():
     try:
-        import jax2onnx  # noqa: F401
-        import onnx  # noqa: F401
+        import jax2onnx
+        import onnx  # noqa: F401  (jax2onnx's output type; a clear error if it is missing)
     except ImportError as e:
         raise RuntimeError(f"ONNX export needs the export extra: pip install -e '.[export]' ({e})") from None
     return jax2onnx
@@ -253,7 +254,6 @@ def export(params: MatcherParams, out: str | os.PathLike, formats: Sequence[str]
     try:
         artefacts = []
         for n in buckets:
-            ins, outs = input_specs(params, n), output_specs(n, log_assignment)
             files: dict[str, Path] = {}
             if "onnx" in formats:
                 files[".onnx"] = tmp / f"matcher_n{n}.onnx"
@@ -285,7 +285,6 @@ def export(params: MatcherParams, out: str | os.PathLike, formats: Sequence[str]
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
         atomic_replace(tmp, out)
     except BaseException:
-        import shutil
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest
