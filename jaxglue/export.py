@@ -246,6 +246,7 @@ def export(params: MatcherParams, out: str | os.PathLike, formats: Sequence[str]
 
     The folder is built next to `out` and moved into place when complete, so an interrupted
     export leaves the previous folder (or none). Returns the manifest."""
+    from jaxglue import __version__  # as checkpoint.save and evaluation record it
     formats, buckets = _check_request(formats, buckets)
     out = recover(Path(out))
     check_out_dir(out)
@@ -271,7 +272,7 @@ def export(params: MatcherParams, out: str | os.PathLike, formats: Sequence[str]
                 log(f"wrote {path.name} ({path.stat().st_size / 1e6:.1f} MB)")
         manifest = {
             "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION,
-            "jaxglue_version": _version(), "jax_version": jax.__version__, "onnx_opset": ONNX_OPSET,
+            "jaxglue_version": __version__, "jax_version": jax.__version__, "onnx_opset": ONNX_OPSET,
             "source": source, "buckets": list(buckets),
             "model": json.loads(dataclasses.replace(params.config, compute_dtype="float32",
                                                     sinkhorn_unroll=EXPORT_UNROLL).to_json()),
@@ -288,14 +289,6 @@ def export(params: MatcherParams, out: str | os.PathLike, formats: Sequence[str]
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest
-
-
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-    try:
-        return version("jaxglue")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
