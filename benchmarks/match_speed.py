@@ -63,8 +63,6 @@ def random_pair(cfg: jaxglue.MatcherConfig, n: int, seed: int = 0):
     dA = rng.normal(size=(n, cfg.descriptor_dim)).astype(np.float32)
     dB = (dA + 0.3 * rng.normal(size=dA.shape)).astype(np.float32)
     prior = jaxglue.prior_from_homography(kA, kB, np.eye(3), SIZE, SIZE) if cfg.uses_prior else None
-    if prior is not None:
-        prior = jaxglue.Prior(*(np.asarray(x) for x in prior))
     return (kA, kB), (dA, dB), prior
 
 
@@ -240,6 +238,7 @@ def train_step_one(args, dtype: str) -> dict:
 
     from jaxglue.data.pairs import TrainingBatch
     from jaxglue.model import MatcherConfig, PairBatch, init_variables
+    from jaxglue.prior import stack_priors
     from jaxglue.training import TrainConfig, TrainState, make_optimizer, make_train_step
 
     B, n = 8, 512
@@ -249,8 +248,7 @@ def train_step_one(args, dtype: str) -> dict:
     k0 = rng.uniform([0, 0], [639, 479], (B, n, 2)).astype(np.float32)
     k1 = np.clip(k0 + rng.normal(0, 2, k0.shape), 0, 479).astype(np.float32)
     d = rng.normal(size=(B, n, 128)).astype(np.float32)
-    prior = jaxglue.prior_from_homography(k0[0], k1[0], np.eye(3), SIZE, SIZE)
-    prior = jaxglue.Prior(*(np.repeat(np.asarray(x)[None], B, 0) for x in prior))
+    prior = stack_priors([jaxglue.prior_from_homography(a, b, np.eye(3), SIZE, SIZE) for a, b in zip(k0, k1)])
     ones, mask = np.ones((B, n), np.float32), np.ones((B, n), bool)
     size = np.tile(np.array(SIZE, np.float32), (B, 1))
     pairs = PairBatch(k0, k1, d, d + 0.1, ones, ones, mask, mask, size, size, prior)

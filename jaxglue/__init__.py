@@ -6,8 +6,8 @@ The functional core, in pipeline order:
   relative camera pose it predicts.
 * :mod:`jaxglue.geometry` - SO(3)/SE(3), quaternions, the pinhole camera, depth sampling and
   the keypoint warp. Convention: ``T_AB`` maps camera-A points into camera B.
-* :mod:`jaxglue.prior` - the spatial distribution prior (squared distances between predicted
-  and detected keypoints) in a :class:`Prior` container.
+* :mod:`jaxglue.prior` - the spatial distribution prior: a :class:`Prior` carries where each
+  keypoint is predicted in the other image; the model derives the squared distances.
 * :mod:`jaxglue.attention`, :mod:`jaxglue.sinkhorn` - attention with the log-prior and the
   log-space optimal transport; :mod:`jaxglue.model` composes them into the Flax matcher.
 * :mod:`jaxglue.losses` - matching and projection losses.
@@ -28,15 +28,15 @@ from jaxglue.checkpoint import load, save
 from jaxglue.imu import Preintegrated, preintegrate, preintegrate_with_covariance
 from jaxglue.model import Matcher, MatcherConfig, MatcherParams, PairBatch
 from jaxglue.prior import (Prior, prior_from_depth, prior_from_epipolar, prior_from_homography,
-                           prior_from_warps)
-
-__version__ = "0.1.0"
+                           prior_from_keypoint_depth, prior_from_warps)
+from jaxglue.version import __version__
 
 __all__ = [
     "attention", "checks", "geometry", "imu", "losses", "precision", "prior", "sinkhorn",
     "BUCKETS", "MatchResult", "init", "match", "match_batch", "load", "save",
     "Matcher", "MatcherConfig", "MatcherParams", "PairBatch",
     "Preintegrated", "preintegrate", "preintegrate_with_covariance",
-    "Prior", "prior_from_depth", "prior_from_epipolar", "prior_from_homography", "prior_from_warps",
+    "Prior", "prior_from_depth", "prior_from_epipolar", "prior_from_homography", "prior_from_keypoint_depth",
+    "prior_from_warps",
     "__version__",
 ]

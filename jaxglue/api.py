@@ -18,12 +18,15 @@ import numpy as np
 from jaxglue import checks
 from jaxglue.model import (MatcherConfig, MatcherParams, PairBatch, extract_matches, forward,
                            init_variables)
-from jaxglue.prior import Prior, self_sqdist
+from jaxglue.padding import BUCKETS, bucket_size, pad_rows
+from jaxglue.prior import Prior, no_motion_prior, pad_prior
 
-BUCKETS: tuple[int, ...] = (32, 64, 128, 256, 512, 768, 1024, 1536, 2048, 3072, 4096)
+__all__ = ["BUCKETS", "MatchResult", "bucket_size", "init", "match", "match_batch", "pad_pair"]
 # Keypoints may lie this fraction of the image size outside it (undistortion can push them
 # out); farther means the wrong units or swapped (x, y), and is rejected.
 OUTSIDE_TOLERANCE = 0.25
+# a prior's keypoints may differ from those passed to match by float rounding, no more (px)
+PRIOR_KPTS_ATOL = 1e-3
 
 
 class MatchResult(NamedTuple):
@@ -49,14 +52,6 @@ def init(config: MatcherConfig | None = None, key: jax.Array | int = 0) -> Match
     if isinstance(key, int):
         key = jax.random.PRNGKey(key)
     return MatcherParams(init_variables(config, key), config)
-
-
-def bucket_size(n: int) -> int:
-    """Smallest bucket >= n (multiples of 1024 beyond the largest bucket)."""
-    for b in BUCKETS:
-        if n <= b:
-            return b
-    return int(np.ceil(n / 1024) * 1024)
 
 
 # pairs per forward pass inside match_batch: on a CPU a whole batch's [B, N, M] attention and
@@ -101,10 +96,10 @@ def _raise_if_not_finite(finite, batch: PairBatch, where: str) -> None:
     clues = [f"max |descriptor| = {desc:.2g}" + (" (far beyond any descriptor's range: the products overflow "
                                                   "float32; normalise them)" if desc > 1e6 else "")]
     if batch.prior is not None:
-        vA = m0 & np.asarray(batch.prior.valid_A[b], bool)
-        vB = m1 & np.asarray(batch.prior.valid_B[b], bool)
-        d2 = np.concatenate([np.asarray(batch.prior.d2_AB[b])[vA][:, m1].ravel(),
-                             np.asarray(batch.prior.d2_BA[b])[vB][:, m0].ravel()])
+        pr = jax.tree.map(lambda x: np.asarray(x)[b], batch.prior)
+        vA = m0 & np.asarray(pr.valid_A, bool)
+        vB = m1 & np.asarray(pr.valid_B, bool)
+        d2 = np.concatenate([np.asarray(pr.d2_AB)[vA][:, m1].ravel(), np.asarray(pr.d2_BA)[vB][:, m0].ravel()])
         if d2.size:
             clues.append(f"prior d2 in [{d2.min():.3g}, {d2.max():.3g}]")
     raise ValueError(f"{where}: the model's log assignment is not finite (NaN/inf) for these inputs; "
@@ -169,16 +164,16 @@ def _as_real(name: str, x) -> np.ndarray:
 
 
 def _check_prior_values(prior: Prior, prefix: str) -> None:
-    for f in ("d2_AB", "d2_BA", "d2_AA", "d2_BB"):
+    for f in ("kpts_A", "kpts_B", "pred_AB", "pred_BA", "size_A", "size_B", "metric_AB", "metric_BA"):
         x = getattr(prior, f)
-        _check_real(prefix + f, x)
-        checks.check_finite(prefix + f, x)
-        if checks.is_concrete(x):
-            a = np.asarray(x)
-            if a.size and a.min() < 0:
-                idx = tuple(int(i) for i in np.unravel_index(int(np.argmin(a)), a.shape))
-                raise ValueError(f"{prefix}{f}: squared distances must be >= 0, got {float(a.min()):.4g} at index "
-                                 f"{idx}")
+        if x is not None:
+            _check_real(prefix + f, x)
+            checks.check_finite(prefix + f, x)
+    for f in ("valid_A", "valid_B"):
+        x = getattr(prior, f)
+        if checks.is_concrete(x) and np.asarray(x).dtype != bool:
+            raise ValueError(f"{prefix}{f}: expected a bool array (True = the row has a prediction), got dtype "
+                             f"{np.asarray(x).dtype}")
 
 
 def _check_params(params) -> None:
@@ -190,13 +185,34 @@ def _check_params(params) -> None:
 def _check_prior_shapes(prior: Prior, dims: dict, prefix: str) -> None:
     lead = ("B",) if "B" in dims else ()
     if not isinstance(prior, Prior):
-        raise ValueError(f"{prefix.rstrip('.')}: expected a jaxglue.Prior or None, got {type(prior).__name__}")
-    checks.check_shape(prefix + "d2_AB", prior.d2_AB, (*lead, "N", "M"), dims)
-    checks.check_shape(prefix + "d2_BA", prior.d2_BA, (*lead, "M", "N"), dims)
-    checks.check_shape(prefix + "d2_AA", prior.d2_AA, (*lead, "N", "N"), dims)
-    checks.check_shape(prefix + "d2_BB", prior.d2_BB, (*lead, "M", "M"), dims)
+        raise ValueError(f"{prefix.rstrip('.')}: expected a jaxglue.Prior (from a prior_from_* builder) or None, "
+                         f"got {type(prior).__name__}")
+    for f, key in (("kpts_A", "N"), ("pred_AB", "N"), ("kpts_B", "M"), ("pred_BA", "M")):
+        checks.check_shape(prefix + f, getattr(prior, f), (*lead, key, 2), dims)
     checks.check_shape(prefix + "valid_A", prior.valid_A, (*lead, "N"), dims)
     checks.check_shape(prefix + "valid_B", prior.valid_B, (*lead, "M"), dims)
+    checks.check_shape(prefix + "size_A", prior.size_A, (*lead, 2), dims)
+    checks.check_shape(prefix + "size_B", prior.size_B, (*lead, 2), dims)
+    for f, key in (("metric_AB", "N"), ("metric_BA", "M")):
+        if getattr(prior, f) is not None:
+            checks.check_shape(prefix + f, getattr(prior, f), (*lead, key, 2, 2), dims)
+
+
+def _check_prior_fits(prior: Prior, kA: np.ndarray, kB: np.ndarray, size_A, size_B) -> None:
+    """The prior was built for these keypoints and image sizes (its distances derive from them)."""
+    for side, mine, given in (("A", prior.kpts_A, kA), ("B", prior.kpts_B, kB)):
+        mine = np.asarray(mine, np.float32)
+        diff = np.abs(mine - given).max(-1) if len(given) else np.zeros(0)
+        if np.any(diff > PRIOR_KPTS_ATOL):
+            i = int(np.argmax(diff > PRIOR_KPTS_ATOL))  # the first that differs
+            raise ValueError(f"prior: built for other keypoints than kpts[{'AB'.index(side)}] (keypoint {i} is "
+                             f"({mine[i, 0]:.2f}, {mine[i, 1]:.2f}) in prior.kpts_{side} but "
+                             f"({given[i, 0]:.2f}, {given[i, 1]:.2f}) here); "
+                             f"build the prior from the keypoints you match, in the same order")
+    for side, mine, given in (("A", prior.size_A, size_A), ("B", prior.size_B, size_B)):
+        if not np.allclose(np.asarray(mine, np.float64), given):
+            raise ValueError(f"prior: built for image size (H, W) = {tuple(np.asarray(mine).tolist())} of {side} but "
+                             f"image_size gives {tuple(given)}; its distances are normalised by the image size")
 
 
 def _pair(name: str, x) -> tuple:
@@ -234,15 +250,6 @@ def _check_inside(name: str, kpts: np.ndarray, size: tuple[int, int]) -> None:
         raise ValueError(f"{name}: keypoint {i} at {tuple(kpts[i])} lies far outside the "
                          f"{W}x{H} image (given as image_size (H, W) = {size}); keypoints are "
                          f"(x, y) pixels")
-
-
-def _pad(x: np.ndarray, n: int, value=0) -> np.ndarray:
-    pad = [(0, n - x.shape[0])] + [(0, 0)] * (x.ndim - 1)
-    return np.pad(x, pad, constant_values=value)
-
-
-def _pad2(x: np.ndarray, n: int, m: int) -> np.ndarray:
-    return np.pad(x, [(0, n - x.shape[0]), (0, m - x.shape[1])])
 
 
 def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.ndarray],
@@ -334,34 +341,19 @@ def pad_pair(params: MatcherParams, kpts, desc, prior: Prior | None = None, *, i
                              "the prior; pass prior=None")
         _check_prior_shapes(prior, {"N": dims["N_A"], "M": dims["N_B"]}, "prior.")
         _check_prior_values(prior, "prior.")
+        _check_prior_fits(prior, kA, kB, size_A, size_B)
 
     nA, nB = len(kA), len(kB)
     if nA == 0 or nB == 0:
         return None, (nA, nB)
     NA, NB = bucket_size(nA), bucket_size(nB)
-    pr = None
-    if prior is not None:
-        pr = Prior(_pad2(np.asarray(prior.d2_AB, np.float32), NA, NB)[None],
-                   _pad2(np.asarray(prior.d2_BA, np.float32), NB, NA)[None],
-                   _pad2(np.asarray(prior.d2_AA, np.float32), NA, NA)[None],
-                   _pad2(np.asarray(prior.d2_BB, np.float32), NB, NB)[None],
-                   _pad(np.asarray(prior.valid_A, bool), NA)[None],
-                   _pad(np.asarray(prior.valid_B, bool), NB)[None])
-    elif cfg.uses_prior:
-        pr = _no_motion_prior(kA, kB, size_A, size_B, NA, NB)
+    if prior is None and cfg.uses_prior:
+        prior = no_motion_prior(kA, kB, size_A, size_B)
+    pr = None if prior is None else jax.tree.map(lambda x: x[None], pad_prior(prior, NA, NB))
     batch = PairBatch(
-        _pad(kA, NA)[None], _pad(kB, NB)[None], _pad(dA, NA)[None], _pad(dB, NB)[None],
-        _pad(sA, NA)[None], _pad(sB, NB)[None],
+        pad_rows(kA, NA)[None], pad_rows(kB, NB)[None], pad_rows(dA, NA)[None], pad_rows(dB, NB)[None],
+        pad_rows(sA, NA)[None], pad_rows(sB, NB)[None],
         (np.arange(NA) < nA)[None], (np.arange(NB) < nB)[None],
         np.array([size_A], np.float32), np.array([size_B], np.float32), pr)
     return batch, (nA, nB)
 
-
-def _no_motion_prior(kA, kB, size_A, size_B, NA: int, NB: int) -> Prior:
-    """Prior without a motion estimate: the self prior (it needs only the keypoints) and
-    uninformative cross rows, so a prior-trained model runs the same compiled code."""
-    z = np.zeros
-    dAA = _pad2(np.asarray(self_sqdist(kA, size_A)), NA, NA)
-    dBB = _pad2(np.asarray(self_sqdist(kB, size_B)), NB, NB)
-    return Prior(z((1, NA, NB), np.float32), z((1, NB, NA), np.float32), dAA[None], dBB[None],
-                 z((1, NA), bool), z((1, NB), bool))

@@ -26,6 +26,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from jaxglue.model import MatcherConfig, MatcherParams, init_variables
+from jaxglue.version import __version__
 
 FORMAT = 1
 META = "jaxglue.json"
@@ -215,7 +216,6 @@ def save(params: MatcherParams, path: str | os.PathLike, extra: dict[str, Any] |
     `path` must not exist, be an empty folder, or be a jaxglue checkpoint holding only its own
     files (it is then replaced atomically); anything else raises ValueError and nothing is
     written. The metadata records a sha256 of every array, verified by :func:`load`."""
-    from jaxglue import __version__
 
     if not isinstance(params, MatcherParams):
         raise ValueError(f"params: expected MatcherParams, got {type(params).__name__}")

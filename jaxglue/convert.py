@@ -138,11 +138,13 @@ def from_superglue(state_dict: Mapping[str, np.ndarray], heads: int = 4,
 
 
 def with_prior(params: MatcherParams, attention: str = "probabilistic",
-               sigma_init: float = 0.1) -> MatcherParams:
+               sigma_init: float | None = None) -> MatcherParams:
     """Switch a (e.g. imported SuperGlue) model to a prior mode for fine-tuning.
 
-    The weights are kept; "probabilistic" adds the trainable log-sigma [L, 2] at `sigma_init`.
+    The weights are kept; "probabilistic" adds the trainable log-sigma [L, 2] at `sigma_init`
+    (default: the config's ``sigma_init``, the value a fresh model starts from).
     """
+    sigma_init = params.config.sigma_init if sigma_init is None else sigma_init
     if params.config.uses_prior:
         raise ValueError(f"params: the model already uses the prior ({params.config.attention!r})")
     config = dataclasses.replace(params.config, attention=attention, sigma_init=sigma_init)
@@ -161,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--heads", type=int, default=4)
     ap.add_argument("--prior", choices=("none", "direct", "probabilistic"), default="none",
                     help="switch the imported model to a prior mode (for fine-tuning)")
-    ap.add_argument("--sigma-init", type=float, default=1e-3)
+    ap.add_argument("--sigma-init", type=float, default=None,
+                    help=f"initial prior width, normalised units (default {MatcherConfig.sigma_init})")
     args = ap.parse_args(argv)
     try:
         params = from_superglue(read_state_dict(args.weights), heads=args.heads)

@@ -41,7 +41,8 @@ from jaxglue.data.motion import pose_with_error
 from jaxglue.data.pairs import EvalPair
 from jaxglue.metrics import MatchCounts, match_counts
 from jaxglue.model import MatcherParams
-from jaxglue.prior import Prior, keypoint_depth_warps, prior_from_homography
+from jaxglue.prior import Prior, prior_from_homography, prior_from_keypoint_depth
+from jaxglue.version import __version__
 
 THRESHOLDS = tuple(round(0.05 * k, 2) for k in range(20))   # F1-curve confidence thresholds
 
@@ -122,15 +123,6 @@ class EvalConfig:
 
 # ----------------------------------------------------------------------------- methods
 
-class PairPrior(NamedTuple):
-    """A prior for one pair: the model's Prior and A's predicted positions in B (pixels)."""
-
-    prior: Prior
-    pred0: np.ndarray
-    valid0: np.ndarray
-    T: np.ndarray | None
-
-
 class Method(NamedTuple):
     """name; run(pair, prior or None) -> (matches0 [N_A], scores0 [N_A] or None, model params or
     None); uses_prior: whether the prior is an input (then it runs at every noise level)."""
@@ -148,8 +140,8 @@ def model_method(name: str, params: MatcherParams, use_prior: bool = True) -> Me
     p0 = MatcherParams(params.variables, dataclasses.replace(params.config, match_threshold=0.0))
     with_prior = use_prior and params.config.uses_prior
 
-    def run(pair: EvalPair, pp: PairPrior | None):
-        prior = pp.prior if (pp is not None and with_prior) else None
+    def run(pair: EvalPair, pp: Prior | None):
+        prior = pp if with_prior else None
         r = match(p0, (pair.feats0.kpts, pair.feats1.kpts), (pair.feats0.desc, pair.feats1.desc), prior,
                   image_size=(pair.size0, pair.size1), scores=(pair.feats0.scores, pair.feats1.scores))
         return r.matches0, r.matching_scores0
@@ -165,7 +157,7 @@ def baseline_methods(cfg: EvalConfig) -> list[Method]:
                                                             seed=cfg.seed), None), False)]
     for r in cfg.guided_radii:
         def run(p, pp, r=r):
-            return baselines.guided_match(p.feats0.desc, p.feats1.desc, p.feats1.kpts, pp.pred0, pp.valid0, r,
+            return baselines.guided_match(p.feats0.desc, p.feats1.desc, p.feats1.kpts, pp.pred_AB, pp.valid_A, r,
                                           cfg.guided_ratio), None
         out.append(Method(f"guided r={r:g}px", run, True))
     return out
@@ -173,20 +165,18 @@ def baseline_methods(cfg: EvalConfig) -> list[Method]:
 
 # ----------------------------------------------------------------------------- priors
 
-def pair_prior(pair: EvalPair, level: NoiseLevel, rng: np.random.Generator) -> PairPrior:
-    """The prior of `pair` at a noise level (see :class:`NoiseLevel`)."""
+def pair_prior(pair: EvalPair, level: NoiseLevel, rng: np.random.Generator) -> Prior:
+    """The prior of `pair` at a noise level (see :class:`NoiseLevel`); its ``pred_AB`` /
+    ``valid_A`` are what the guided-search baselines search around."""
     k0, k1 = pair.feats0.kpts, pair.feats1.kpts
     if pair.kind == "homography":
         H = pair.H_prior if level.name == "dataset" else _homography_with_error(pair, level, rng)
-        pred, ok = geometry.warp_points_homography(np.asarray(k0, np.float32), np.asarray(H, np.float32))
-        return PairPrior(_np_prior(prior_from_homography(k0, k1, H, pair.size0, pair.size1)), np.asarray(pred),
-                         np.asarray(ok), None)
+        return prior_from_homography(k0, k1, H, pair.size0, pair.size1)
     T = pair.T_prior if level.name == "dataset" else pose_with_error(pair.T_gt, level.rot_deg,
                                                                       level.trans_cm / 100, rng)
     f32 = partial(np.asarray, dtype=np.float32)
-    pr, w0, v0 = keypoint_depth_warps(f32(k0), f32(pair.z0), f32(k1), f32(pair.z1), f32(pair.K0), f32(pair.K1),
-                                      f32(T), f32(pair.size0), f32(pair.size1))
-    return PairPrior(_np_prior(pr), np.asarray(w0), np.asarray(v0), T)
+    return prior_from_keypoint_depth(k0, f32(pair.z0), k1, f32(pair.z1), f32(pair.K0), f32(pair.K1), f32(T),
+                                     pair.size0, pair.size1)
 
 
 def _homography_with_error(pair: EvalPair, level: NoiseLevel, rng) -> np.ndarray:
@@ -195,10 +185,6 @@ def _homography_with_error(pair: EvalPair, level: NoiseLevel, rng) -> np.ndarray
 
     px = pair.size0[1] * math.tan(math.radians(level.rot_deg))
     return perturb_homography(pair.H_gt, pair.size0, rng, px)
-
-
-def _np_prior(pr: Prior) -> Prior:
-    return Prior(*(np.asarray(x) for x in pr))
 
 
 def _warp(kpts, z, K0, K1, T) -> tuple[np.ndarray, np.ndarray]:
@@ -348,7 +334,7 @@ def back_to_back_ms(m: Method, pairs: list, repeats: int = 3) -> float | None:
     return 1e3 * float(np.median(ts)) if ts else None
 
 
-def _draw(pair: EvalPair, m: Method, m0, pp: PairPrior, folder: Path, log) -> None:
+def _draw(pair: EvalPair, m: Method, m0, pp: Prior, folder: Path, log) -> None:
     from jaxglue import viz
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -361,7 +347,7 @@ def _draw(pair: EvalPair, m: Method, m0, pp: PairPrior, folder: Path, log) -> No
     viz.draw_matches(img0, img1, pair.feats0.kpts, pair.feats1.kpts, m0, pair.gt_matches0,
                      folder / f"{_slug(m.name)}__{stem}.png", f"{m.name}: {pair.name}")
     if m.params is not None and m.uses_prior:
-        viz.draw_attention(m.params, pair, pp.prior, pp.pred0, pp.valid0, img0, img1,
+        viz.draw_attention(m.params, pair, pp, img0, img1,
                            folder / f"attention_{_slug(m.name)}__{stem}.png")
 
 
@@ -665,7 +651,6 @@ def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, lim
     compute_dtypes: run every checkpoint in each of these matrix-product dtypes (one row each);
     None = each in the dtype it was saved with.
     """
-    from jaxglue import __version__
     from jaxglue.features import DESCRIPTOR_DIM
 
     if limit is not None and (not isinstance(limit, int) or limit < 1):

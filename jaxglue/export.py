@@ -19,15 +19,18 @@ this order (``manifest.json`` repeats them with shapes and dtypes):
     scores0, scores1  [N]    float32   detection scores (read only by keypoint_scores="detector")
     mask0, mask1      [N]    bool      True for real keypoints
     size0, size1      [2]    float32   (H, W) of each image in pixels
-    d2_AB, d2_BA      [N, N] float32   cross prior (models with a prior only), see below
-    valid_A, valid_B  [N]    bool      rows of d2_AB / d2_BA that carry information
+    pred_AB, pred_BA  [N, 2] float32   predicted positions (models with a prior only), see below
+    valid_A, valid_B  [N]    bool      rows of pred_AB / pred_BA that carry a prediction
     threshold         []     float32   on the matching probability (the model's default in
                                        manifest.json "model"/"match_threshold")
 
-``d2_AB[i, j]`` is the squared distance between keypoint i of A warped into B and keypoint j
-of B in B's normalised coordinates (x / W_B, y / H_B) -- what :func:`jaxglue.prior.cross_sqdist`
-computes; rows without a prediction are all 0 with ``valid_A[i]`` False (no motion estimate:
-everything 0 / False). The self prior is computed inside from the keypoints.
+``pred_AB[i]`` is where the motion estimate puts keypoint i of A in image B (pixels), e.g.
+warped with its depth and T_AB -- the ``pred_AB`` of a :class:`jaxglue.Prior`; ``pred_BA``
+likewise for B's keypoints in A. Rows without a prediction have ``valid_A[i]`` False (no
+motion estimate: everything False). The program derives the squared distances and the self
+prior from these and the keypoints, as the model does inside ``jaxglue.match``. Point
+predictions only: an epipolar prior (a line per keypoint) is not part of the exported
+interface.
 
 Outputs: ``matches0`` [N] int32 (index into image 1 or -1), ``matches1`` [N] int32,
 ``matching_scores0`` / ``matching_scores1`` [N] float32, ``finite`` [] bool (False: the log
@@ -59,12 +62,13 @@ import numpy as np
 
 from jaxglue.checkpoint import atomic_replace, load, make_tmp_dir, recover
 from jaxglue.model import MatcherParams, PairBatch, extract_matches, forward
-from jaxglue.prior import Prior, self_sqdist
+from jaxglue.prior import Prior
+from jaxglue.version import __version__
 
 FORMATS = ("onnx", "stablehlo")
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "jaxglue-export"
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2  # 2: the prior enters as predicted positions (pred_AB, pred_BA), not d2 matrices
 ONNX_OPSET = 23
 # Sinkhorn iterations per loop step in the exported programs (MatcherConfig.sinkhorn_unroll):
 # onnxruntime with its default (spinning) threads, N = 512: 100 Loop steps 251 ms/pair, 10
@@ -101,12 +105,10 @@ def input_specs(params: MatcherParams, n: int) -> list[TensorSpec]:
         specs.append(TensorSpec(f"size{i}", (2,), "float32", f"image {img} size (H, W) in pixels"))
     if params.config.uses_prior:
         specs += [
-            TensorSpec("d2_AB", (n, n), "float32", "squared distance of A's keypoint i warped into B to B's keypoint "
-                                                   "j, in B's normalised coordinates (x / W, y / H); 0 rows when invalid"),
-            TensorSpec("d2_BA", (n, n), "float32", "the same for B's keypoints warped into A (A's normalised "
-                                                   "coordinates)"),
-            TensorSpec("valid_A", (n,), "bool", "rows of d2_AB that carry a prediction"),
-            TensorSpec("valid_B", (n,), "bool", "rows of d2_BA that carry a prediction"),
+            TensorSpec("pred_AB", (n, 2), "float32", "where A's keypoint i is predicted in image B (pixels x, y)"),
+            TensorSpec("pred_BA", (n, 2), "float32", "where B's keypoint j is predicted in image A (pixels x, y)"),
+            TensorSpec("valid_A", (n,), "bool", "rows of pred_AB that carry a prediction"),
+            TensorSpec("valid_B", (n,), "bool", "rows of pred_BA that carry a prediction"),
         ]
     specs.append(TensorSpec("threshold", (), "float32", "match threshold on the matching probability"))
     return specs
@@ -140,13 +142,9 @@ def matcher_function(params: MatcherParams, log_assignment: bool = False, unroll
         threshold = args[-1]
         prior = None
         if uses_prior:
-            d2_AB, d2_BA, valid_A, valid_B = args[10:14]
-            # the self prior from the keypoints; padding rows/columns are 0 as in jaxglue.match
-            pair0 = mask0[:, None] & mask0[None, :]
-            pair1 = mask1[:, None] & mask1[None, :]
-            d2_AA = jnp.where(pair0, self_sqdist(kpts0, size0), 0.0)
-            d2_BB = jnp.where(pair1, self_sqdist(kpts1, size1), 0.0)
-            prior = Prior(d2_AB[None], d2_BA[None], d2_AA[None], d2_BB[None], valid_A[None], valid_B[None])
+            pred_AB, pred_BA, valid_A, valid_B = args[10:14]
+            prior = jax.tree.map(lambda x: x[None], Prior(kpts0, kpts1, pred_AB, valid_A & mask0, pred_BA,
+                                                          valid_B & mask1, size0, size1))
         batch = PairBatch(kpts0[None], kpts1[None], desc0[None], desc1[None], scores0[None], scores1[None],
                           mask0[None], mask1[None], size0[None], size1[None], prior)
         log_P = forward(params, batch)
@@ -246,7 +244,6 @@ def export(params: MatcherParams, out: str | os.PathLike, formats: Sequence[str]
 
     The folder is built next to `out` and moved into place when complete, so an interrupted
     export leaves the previous folder (or none). Returns the manifest."""
-    from jaxglue import __version__  # as checkpoint.save and evaluation record it
     formats, buckets = _check_request(formats, buckets)
     out = recover(Path(out))
     check_out_dir(out)

@@ -284,11 +284,6 @@ def pose_error(T_est: Array, T_gt: Array) -> tuple[Array, Array]:
 
 # ----------------------------------------------------------------------------- pinhole camera
 
-def intrinsics_matrix(fx, fy, cx, cy, dtype=jnp.float32) -> Array:
-    """3x3 pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (pixels, OpenCV origin)."""
-    return jnp.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=dtype)
-
-
 def project(K: Array, X: Array, min_depth: float = 1e-6) -> tuple[Array, Array]:
     """Project camera-frame points to pixels.
 

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 from jaxglue.attention import MODES, attend, merge_heads, split_heads
 from jaxglue.precision import COMPUTE_DTYPES, dense_dot_general
-from jaxglue.prior import Prior
+from jaxglue.prior import Prior, cross_sqdist, self_sqdist
 from jaxglue.sinkhorn import NEG, log_optimal_transport, optimal_transport_scaling
 
 Array = jax.Array
@@ -156,7 +156,9 @@ class PairBatch(NamedTuple):
     scores0: [B, N], scores1: [B, M] detection scores (1.0 when unknown).
     mask0: [B, N], mask1: [B, M] bool, True for real keypoints.
     size0, size1: [B, 2] image sizes (H, W) in pixels.
-    prior: a batched :class:`~jaxglue.prior.Prior` ([B, N, M] etc.) or None.
+    prior: a batched :class:`~jaxglue.prior.Prior` (pred_AB [B, N, 2], ...) built for these
+      keypoints and sizes, or None (no motion estimate). The model derives the squared
+      distances from it, and the self prior from the keypoints.
     """
 
     kpts0: Array
@@ -281,6 +283,18 @@ class Matcher(nn.Module):
             f0, f1 = f0 + kenc(x0.astype(f0.dtype)), f1 + kenc(x1.astype(f1.dtype))
 
         pr = batch.prior if cfg.uses_prior else None
+        kw_self: dict = {}
+        kw_cross: dict = {}
+        if cfg.uses_prior:
+            # the self prior needs only the keypoints; the cross prior comes from the
+            # predictions (padded rows are invalid there; padded keys are masked in attend)
+            kw_self = dict(d2_0=self_sqdist(batch.kpts0, batch.size0), d2_1=self_sqdist(batch.kpts1, batch.size1))
+        if pr is not None:
+            kw_cross = dict(
+                d2_0=cross_sqdist(pr.pred_AB, pr.valid_A, batch.kpts1, batch.size1, pr.metric_AB),
+                valid_0=pr.valid_A & batch.mask0,
+                d2_1=cross_sqdist(pr.pred_BA, pr.valid_B, batch.kpts0, batch.size0, pr.metric_BA),
+                valid_1=pr.valid_B & batch.mask1)
         if cfg.attention == "probabilistic":
             # sigma = exp(log_sigma) > 0 always; [L, 2] = (self, cross) per layer
             log_sigma = self.param("log_sigma", nn.initializers.constant(jnp.log(cfg.sigma_init)),
@@ -290,15 +304,12 @@ class Matcher(nn.Module):
             sigmas = jnp.full((cfg.layers, 2), cfg.direct_sigma)
 
         for layer in range(cfg.layers):
-            kw_self = kw_cross = {}
-            if pr is not None:
-                kw_self = dict(d2_0=pr.d2_AA, d2_1=pr.d2_BB, sigma=sigmas[layer, 0])
-                kw_cross = dict(d2_0=pr.d2_AB, valid_0=pr.valid_A, d2_1=pr.d2_BA,
-                                valid_1=pr.valid_B, sigma=sigmas[layer, 1])
+            s_self = dict(kw_self, sigma=sigmas[layer, 0]) if cfg.uses_prior else {}
+            s_cross = dict(kw_cross, sigma=sigmas[layer, 1]) if pr is not None else {}
             f0, f1 = AttentionalStep(cfg, name=f"layers_{2 * layer}")(
-                f0, f1, batch.mask0, batch.mask1, False, **kw_self)
+                f0, f1, batch.mask0, batch.mask1, False, **s_self)
             f0, f1 = AttentionalStep(cfg, name=f"layers_{2 * layer + 1}")(
-                f0, f1, batch.mask0, batch.mask1, True, **kw_cross)
+                f0, f1, batch.mask0, batch.mask1, True, **s_cross)
 
         # the score matrix stays float32 in every compute dtype: |S| reaches tens, and bf16's
         # 3 significant digits there would move log P by ~0.1
@@ -357,13 +368,8 @@ def extract_matches(log_P: Array, mask0: Array, mask1: Array, threshold: float):
 def init_variables(config: MatcherConfig, key: Array) -> Any:
     """Fresh weights for `config` (shapes do not depend on the keypoint count)."""
     n, C = 4, config.descriptor_dim
-    prior = None
-    if config.uses_prior:
-        z = jnp.zeros((1, n, n))
-        v = jnp.ones((1, n), bool)
-        prior = Prior(z, z, z, z, v, v)
-    dummy = PairBatch(jnp.zeros((1, n, 2)), jnp.zeros((1, n, 2)), jnp.zeros((1, n, C)),
-                      jnp.zeros((1, n, C)), jnp.ones((1, n)), jnp.ones((1, n)),
-                      jnp.ones((1, n), bool), jnp.ones((1, n), bool),
-                      jnp.array([[480.0, 640.0]]), jnp.array([[480.0, 640.0]]), prior)
+    k, v, size = jnp.zeros((1, n, 2)), jnp.ones((1, n), bool), jnp.array([[480.0, 640.0]])
+    prior = Prior(k, k, k, v, k, v, size, size) if config.uses_prior else None
+    dummy = PairBatch(k, k, jnp.zeros((1, n, C)), jnp.zeros((1, n, C)), jnp.ones((1, n)), jnp.ones((1, n)),
+                      v, v, size, size, prior)
     return Matcher(config).init(key, dummy)

@@ -1,25 +1,34 @@
 """The spatial distribution prior: where each keypoint is expected to be in the other image.
 
 A motion estimate (IMU/odometry pose ``T_AB`` with depth, a homography, or a pose without
-depth) predicts, for keypoint i of A, a location in B. The prior handed to the matcher is the
-matrix of squared distances d2[i, j] between that prediction and keypoint j of B; attention
-adds ``-d2 / sigma`` to its logits. All distances are taken in coordinates normalised by the
-image size, x = u / W, y = v / H, so sigma is in normalised units (the paper's 0.1).
+depth) predicts, for keypoint i of A, a location in B. A :class:`Prior` carries those
+predictions (and the keypoints and image sizes they were made for); the matcher derives the
+squared distances d2[i, j] between prediction i and keypoint j of B inside its compiled
+forward pass, and attention adds ``-d2 / sigma`` to its logits. All distances are taken in
+coordinates normalised by the image size, x = u / W, y = v / H, so sigma is in normalised
+units (the paper's 0.1).
 
 Decisions the paper leaves open:
 
 * A keypoint without a usable prediction (invalid depth, warp behind the camera, a degenerate
   epipolar line) gets an *uninformative* row: all zeros, i.e. no bias, so softmax over j is
   the plain attention. ``Prior.valid_A`` / ``valid_B`` record which rows are informative.
-* Self prior: d2 between keypoints of the same image (same normalisation).
+* Self prior: d2 between keypoints of the same image (same normalisation). It needs nothing
+  but the keypoints, so the model computes it itself; :attr:`Prior.d2_AA` shows it.
 * Depth-free prior (monocular VIO, beyond the paper): d2 is the squared distance of keypoint j
-  of B to the epipolar line of keypoint i of A under T_AB. For a (near) zero baseline the
-  epipolar geometry degenerates; the prediction then is the rotation-only homography
-  ``K_B R K_A^-1``, which is exact for a pure rotation.
+  of B to the epipolar line of keypoint i of A under T_AB, expressed as a per-row metric (see
+  :class:`Prior`). For a (near) zero baseline the epipolar geometry degenerates; the
+  prediction then is the rotation-only homography ``K_B R K_A^-1``, exact for a pure rotation.
+
+Every builder takes (kpts_A, kpts_B, <motion model>, ..., size_A, size_B) with sizes (H, W);
+checks run on the host, the warp itself is compiled once per keypoint bucket
+(:data:`jaxglue.padding.BUCKETS`), so a SLAM loop with a varying keypoint count does not
+recompile.
 """
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -29,31 +38,72 @@ import numpy as np
 from jaxglue import checks
 from jaxglue.geometry import (fundamental_matrix, sample_depth, se3_inverse,
                               warp_points_homography, warp_points_with_depth)
+from jaxglue.padding import bucket_size, pad_rows
 
 Array = jax.Array
 
 
 class Prior(NamedTuple):
-    """Everything the matcher needs from a motion estimate (a pytree of arrays).
+    """A motion estimate's predictions for one pair (a pytree of arrays; a batch of pairs
+    carries a leading [B] on every field).
 
-    d2_AB: [N_A, N_B] squared normalised distance of A's prediction in B to B's keypoints.
-    d2_BA: [N_B, N_A] the same for B's keypoints predicted in A.
-    d2_AA: [N_A, N_A], d2_BB: [N_B, N_B] self prior (intra-image squared distances).
-    valid_A: [N_A] bool, rows of d2_AB that carry information (others are all 0).
-    valid_B: [N_B] bool, rows of d2_BA that carry information.
+    kpts_A: [N_A, 2], kpts_B: [N_B, 2] the keypoints (pixels) the prior was built for;
+      ``jaxglue.match`` refuses a prior built for other keypoints.
+    pred_AB: [N_A, 2] where A's keypoint i is expected in B (pixels; 0 where not valid_A).
+    valid_A: [N_A] bool, rows with a prediction; the others are uninformative.
+    pred_BA: [N_B, 2], valid_B: [N_B] the same for B's keypoints predicted in A.
+    size_A, size_B: [2] (H, W) of the images, which normalise every distance.
+    metric_AB: None (a point prediction: d2 is the squared distance to pred_AB) or
+      [N_A, 2, 2] matrices M_i with d2_ij = |M_i (x_j - p_i)|^2 in normalised coordinates:
+      M_i = [[n_x, n_y], [0, 0]] is the squared distance to the line through p_i with unit
+      normal n (the epipolar prior); the identity is a point prediction again.
+    metric_BA: None or [N_B, 2, 2], likewise.
     """
 
-    d2_AB: Array
-    d2_BA: Array
-    d2_AA: Array
-    d2_BB: Array
+    kpts_A: Array
+    kpts_B: Array
+    pred_AB: Array
     valid_A: Array
+    pred_BA: Array
     valid_B: Array
+    size_A: Array
+    size_B: Array
+    metric_AB: Array | None = None
+    metric_BA: Array | None = None
+
+    @property
+    def d2_AB(self) -> Array:
+        """[..., N_A, N_B] squared normalised distance of A's predictions to B's keypoints."""
+        return cross_sqdist(self.pred_AB, self.valid_A, self.kpts_B, self.size_B, self.metric_AB)
+
+    @property
+    def d2_BA(self) -> Array:
+        """[..., N_B, N_A] the same for B's predictions in A."""
+        return cross_sqdist(self.pred_BA, self.valid_B, self.kpts_A, self.size_A, self.metric_BA)
+
+    @property
+    def d2_AA(self) -> Array:
+        """[..., N_A, N_A] self prior of A (what the model computes from the keypoints)."""
+        return self_sqdist(self.kpts_A, self.size_A)
+
+    @property
+    def d2_BB(self) -> Array:
+        """[..., N_B, N_B] self prior of B."""
+        return self_sqdist(self.kpts_B, self.size_B)
+
+    def swapped(self) -> "Prior":
+        """The prior of the pair (B, A)."""
+        return Prior(self.kpts_B, self.kpts_A, self.pred_BA, self.valid_B, self.pred_AB, self.valid_A,
+                     self.size_B, self.size_A, self.metric_BA, self.metric_AB)
+
+    def numpy(self) -> "Prior":
+        """The same prior with NumPy arrays (for stacking, padding, saving)."""
+        return jax.tree.map(np.asarray, self)
 
 
 def _size_wh(size, dtype) -> Array:
-    """(H, W) -> array [W, H] used to normalise (u, v)."""
-    return jnp.asarray(size, dtype)[::-1]
+    """(H, W) [..., 2] -> [..., 1, 2] as (W, H), to divide [..., N, 2] pixels by."""
+    return jnp.asarray(size, dtype)[..., None, ::-1]
 
 
 def _check_size(name: str, size) -> None:
@@ -65,7 +115,7 @@ def _check_size(name: str, size) -> None:
 
 
 def normalize_keypoints(kpts: Array, size) -> Array:
-    """Pixels [..., N, 2] -> normalised (u / W, v / H) for an image of size (H, W)."""
+    """Pixels [..., N, 2] -> normalised (u / W, v / H) for images of size (H, W) [..., 2]."""
     kpts = jnp.asarray(kpts)
     return kpts / _size_wh(size, kpts.dtype)
 
@@ -79,81 +129,174 @@ def sqdist(x: Array, y: Array) -> Array:
     return jnp.sum(d * d, -1)
 
 
-def cross_sqdist(kpts_pred: Array, valid: Array, kpts_other: Array, size_other) -> Array:
+def cross_sqdist(kpts_pred: Array, valid: Array, kpts_other: Array, size_other,
+                 metric: Array | None = None) -> Array:
     """Cross prior from predicted positions.
 
     Args:
       kpts_pred: [..., N, 2] predicted pixel positions in the other image.
       valid: [..., N] bool, False rows become uninformative (all zeros).
       kpts_other: [..., M, 2] the other image's keypoints (pixels).
-      size_other: (H, W) of the other image.
+      size_other: (H, W) [..., 2] of the other image.
+      metric: None or [..., N, 2, 2], see :class:`Prior`.
 
     Returns:
       d2: [..., N, M] in normalised units.
     """
-    d2 = sqdist(normalize_keypoints(kpts_pred, size_other), normalize_keypoints(kpts_other, size_other))
-    return jnp.where(valid[..., :, None], d2, 0.0)
+    x_pred = normalize_keypoints(kpts_pred, size_other)
+    x_other = normalize_keypoints(kpts_other, size_other)
+    if metric is None:
+        d2 = sqdist(x_pred, x_other)
+    else:
+        d = x_other[..., None, :, :] - x_pred[..., :, None, :]           # [..., N, M, 2]
+        md = jnp.einsum("...nij,...nmj->...nmi", jnp.asarray(metric, d.dtype), d)
+        d2 = jnp.sum(md * md, -1)
+    return jnp.where(jnp.asarray(valid, bool)[..., :, None], d2, 0.0)
 
 
 def self_sqdist(kpts: Array, size) -> Array:
-    """Self prior: [..., N, 2] pixels -> [..., N, N] squared normalised distances."""
+    """Self prior: [..., N, 2] pixels, size (H, W) [..., 2] -> [..., N, N] squared normalised
+    distances."""
     x = normalize_keypoints(kpts, size)
     return sqdist(x, x)
 
 
-def epipolar_sqdist(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_AB: Array,
-                    size_B, min_baseline: float = 1e-6) -> tuple[Array, Array]:
-    """Squared normalised distance of each keypoint of B to the epipolar line of each of A.
+def epipolar_lines(kpts_A: Array, K_A: Array, K_B: Array, T_AB: Array, size_B,
+                   min_baseline: float = 1e-6) -> tuple[Array, Array, Array]:
+    """The epipolar line in B of each keypoint of A, as a point and a metric (see :class:`Prior`).
 
     Args:
-      kpts_A: [N, 2], kpts_B: [M, 2] pixels.  K_A, K_B: [3, 3].  T_AB: [4, 4] (X_B = R X_A + t).
+      kpts_A: [N, 2] pixels.  K_A, K_B: [3, 3].  T_AB: [4, 4] (X_B = R X_A + t).
       size_B: (H, W) of image B; the line distance is measured in B's normalised coordinates.
       min_baseline: if |t| <= min_baseline (in T_AB's units) the rotation-only homography
-        K_B R K_A^-1 is used instead (exact for a pure rotation).
+        K_B R K_A^-1 predicts a point instead (exact for a pure rotation).
 
     Returns:
-      d2: [N, M]; valid: [N] bool (False rows are all zeros).
+      pred: [N, 2] pixels, the point of each line closest to B's image centre (or the
+        rotation-only prediction); metric: [N, 2, 2]; valid: [N] bool (False: degenerate line;
+        pred 0, metric identity).
     """
-    kpts_A, kpts_B = jnp.asarray(kpts_A), jnp.asarray(kpts_B)
+    kpts_A = jnp.asarray(kpts_A)
     dtype = kpts_A.dtype
     K_A, K_B, T_AB = (jnp.asarray(v, dtype) for v in (K_A, K_B, T_AB))
-    wh = _size_wh(size_B, dtype)
+    wh = jnp.asarray(size_B, dtype)[::-1]
     F = fundamental_matrix(K_A, K_B, T_AB)
     pA = jnp.concatenate([kpts_A, jnp.ones_like(kpts_A[:, :1])], -1)
     lines = pA @ F.T  # [N, 3]: a u + b v + c = 0 in B's pixels
     # in normalised coordinates u = W x, v = H y: (a W) x + (b H) y + c = 0
     ln = lines * jnp.concatenate([wh, jnp.ones((1,), dtype)])
     nrm2 = jnp.sum(ln[:, :2] ** 2, -1)
-    scale2 = jnp.sum(ln**2, -1)
-    ok_line = nrm2 > 1e-12 * jnp.maximum(scale2, jnp.finfo(dtype).tiny)
-    xB = normalize_keypoints(kpts_B, size_B)
-    xBh = jnp.concatenate([xB, jnp.ones_like(xB[:, :1])], -1)
-    num = (ln @ xBh.T) ** 2
-    d2_epi = num / jnp.where(ok_line, nrm2, 1.0)[:, None]
-    # degenerate baseline: pure-rotation homography
+    ok_line = nrm2 > 1e-12 * jnp.maximum(jnp.sum(ln**2, -1), jnp.finfo(dtype).tiny)
+    inv = jax.lax.rsqrt(jnp.where(ok_line, nrm2, 1.0))
+    n, c = ln[:, :2] * inv[:, None], ln[:, 2] * inv                    # unit normal, offset
+    centre = jnp.full((2,), 0.5, dtype)
+    foot = centre - (n @ centre + c)[:, None] * n                       # [N, 2] normalised
+    metric_line = jnp.stack([n, jnp.zeros_like(n)], -2)                 # rows [n; 0]
+    # degenerate baseline: pure-rotation homography, a point prediction
     H_inf = K_B @ T_AB[:3, :3] @ jnp.linalg.inv(K_A)
-    pred, ok_h = warp_points_homography(kpts_A, H_inf)
-    d2_rot = sqdist(normalize_keypoints(pred, size_B), xB)
+    pred_h, ok_h = warp_points_homography(kpts_A, H_inf)
     rot_only = jnp.linalg.norm(T_AB[:3, 3]) <= min_baseline
-    d2 = jnp.where(rot_only, d2_rot, d2_epi)
-    valid = jnp.where(rot_only, ok_h, ok_line) & jnp.all(jnp.isfinite(d2), -1)
-    return jnp.where(valid[:, None], d2, 0.0), valid
+    eye = jnp.broadcast_to(jnp.eye(2, dtype=dtype), metric_line.shape)
+    pred = jnp.where(rot_only, pred_h, foot * wh)
+    metric = jnp.where(rot_only, eye, metric_line)
+    valid = (jnp.where(rot_only, ok_h, ok_line) & jnp.all(jnp.isfinite(pred), -1)
+             & jnp.all(jnp.isfinite(metric), (-2, -1)))
+    return (jnp.where(valid[:, None], pred, 0.0), jnp.where(valid[:, None, None], metric, eye), valid)
+
+
+def epipolar_sqdist(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_AB: Array,
+                    size_B, min_baseline: float = 1e-6) -> tuple[Array, Array]:
+    """Squared normalised distance of each keypoint of B to the epipolar line of each of A.
+
+    kpts_A: [N, 2], kpts_B: [M, 2] pixels; see :func:`epipolar_lines` for the rest.
+    Returns d2: [N, M]; valid: [N] bool (False rows are all zeros).
+    """
+    pred, metric, valid = epipolar_lines(kpts_A, K_A, K_B, T_AB, size_B, min_baseline)
+    return cross_sqdist(pred, valid, kpts_B, size_B, metric), valid
 
 
 # ----------------------------------------------------------------------------- builders
 
 def _check_kpts(name: str, kpts, dims, key: str) -> Array:
-    kpts = jnp.asarray(kpts)
+    kpts = np.asarray(kpts) if checks.is_concrete(kpts) else jnp.asarray(kpts)
     checks.check_shape(name, kpts, (key, 2), dims)
     checks.check_floating(name, kpts)
     checks.check_nonempty(name, kpts)
     checks.check_finite(name, kpts)
-    return kpts
+    # the dtype jnp.asarray would give (float64 -> float32 unless jax_enable_x64)
+    return kpts.astype(jax.dtypes.canonicalize_dtype(kpts.dtype)) if isinstance(kpts, np.ndarray) else kpts
 
 
-def _assemble(kpts_A, kpts_B, d2_AB, valid_A, d2_BA, valid_B, size_A, size_B) -> Prior:
-    return Prior(d2_AB, d2_BA, self_sqdist(kpts_A, size_A), self_sqdist(kpts_B, size_B),
-                 valid_A, valid_B)
+def _concrete(*xs) -> bool:
+    return all(x is None or checks.is_concrete(x) for x in xs)
+
+
+def _run_bucketed(core, rows_A: tuple, rows_B: tuple, shared: tuple, **static):
+    """``core(*rows_A, *rows_B, *shared, **static)`` -> (pred_AB, valid_A, pred_BA, valid_B,
+    metric_AB, metric_BA), with the per-keypoint inputs padded to their bucket (one
+    compilation per bucket, not per keypoint count) and the outputs cropped to NumPy.
+    Under a trace (the builder inside the caller's jit) the core runs on the arrays as given."""
+    if not _concrete(*rows_A, *rows_B, *shared):
+        return core(*rows_A, *rows_B, *shared, **static)
+    nA, nB = len(rows_A[0]), len(rows_B[0])
+    NA, NB = bucket_size(nA), bucket_size(nB)
+    out = core(*(pad_rows(np.asarray(x), NA) for x in rows_A), *(pad_rows(np.asarray(x), NB) for x in rows_B),
+               *shared, **static)
+    pred_AB, valid_A, pred_BA, valid_B, metric_AB, metric_BA = (None if x is None else np.asarray(x) for x in out)
+    crop = lambda x, n: None if x is None else x[:n]  # noqa: E731
+    return (crop(pred_AB, nA), crop(valid_A, nA), crop(pred_BA, nB), crop(valid_B, nB),
+            crop(metric_AB, nA), crop(metric_BA, nB))
+
+
+def _make(kpts_A, kpts_B, out, size_A, size_B) -> Prior:
+    pred_AB, valid_A, pred_BA, valid_B, metric_AB, metric_BA = out
+    dtype = kpts_A.dtype
+    as_size = (lambda s: np.asarray(s, dtype)) if _concrete(size_A, size_B) else (lambda s: jnp.asarray(s, dtype))
+    return Prior(kpts_A, kpts_B, pred_AB, valid_A, pred_BA, valid_B, as_size(size_A), as_size(size_B),
+                 metric_AB, metric_BA)
+
+
+def _clean(pred: Array, valid: Array) -> tuple[Array, Array]:
+    """valid only where the prediction is finite; invalid predictions set to 0."""
+    valid = jnp.asarray(valid, bool) & jnp.all(jnp.isfinite(pred), -1)
+    return jnp.where(valid[..., None], pred, 0.0), valid
+
+
+def _warp_both(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB):
+    pred_AB, _, valid_A = warp_points_with_depth(kpts_A, z_A, K_A, K_B, T_AB)
+    pred_AB, valid_A = _clean(pred_AB, valid_A & (z_A > 0))
+    if z_B is None:
+        pred_BA, valid_B = jnp.zeros_like(kpts_B), jnp.zeros(kpts_B.shape[0], bool)
+    else:
+        pred_BA, _, valid_B = warp_points_with_depth(kpts_B, z_B, K_B, K_A, se3_inverse(T_AB))
+        pred_BA, valid_B = _clean(pred_BA, valid_B & (z_B > 0))
+    return pred_AB, valid_A, pred_BA, valid_B, None, None
+
+
+@partial(jax.jit, static_argnames=("depth_mode",))
+def _depth_core(kpts_A, kpts_B, depth_A, depth_B, K_A, K_B, T_AB, depth_mode):
+    z_A, _ = sample_depth(depth_A, kpts_A, depth_mode)
+    z_B = None if depth_B is None else sample_depth(depth_B, kpts_B, depth_mode)[0]
+    return _warp_both(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB)
+
+
+@jax.jit
+def _keypoint_depth_core(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB):
+    return _warp_both(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB)
+
+
+@jax.jit
+def _homography_core(kpts_A, kpts_B, H_AB):
+    pred_AB, valid_A = _clean(*warp_points_homography(kpts_A, H_AB))
+    pred_BA, valid_B = _clean(*warp_points_homography(kpts_B, jnp.linalg.inv(H_AB)))
+    return pred_AB, valid_A, pred_BA, valid_B, None, None
+
+
+@partial(jax.jit, static_argnames=("min_baseline",))
+def _epipolar_core(kpts_A, kpts_B, K_A, K_B, T_AB, size_A, size_B, min_baseline):
+    pred_AB, metric_AB, valid_A = epipolar_lines(kpts_A, K_A, K_B, T_AB, size_B, min_baseline)
+    pred_BA, metric_BA, valid_B = epipolar_lines(kpts_B, K_B, K_A, se3_inverse(T_AB), size_A, min_baseline)
+    return pred_AB, valid_A, pred_BA, valid_B, metric_AB, metric_BA
 
 
 def prior_from_warps(kpts_A: Array, kpts_B: Array, kpts_AB: Array, valid_A: Array,
@@ -162,6 +305,7 @@ def prior_from_warps(kpts_A: Array, kpts_B: Array, kpts_AB: Array, valid_A: Arra
 
     kpts_A: [N_A, 2], kpts_B: [N_B, 2] pixels; kpts_AB: [N_A, 2] A's predictions in B with
     valid_A: [N_A]; kpts_BA: [N_B, 2] B's predictions in A with valid_B: [N_B]; sizes (H, W).
+    Non-finite predictions are marked invalid.
     """
     dims: dict = {}
     kpts_A = _check_kpts("kpts_A", kpts_A, dims, "N_A")
@@ -172,12 +316,15 @@ def prior_from_warps(kpts_A: Array, kpts_B: Array, kpts_AB: Array, valid_A: Arra
     checks.check_shape("valid_B", valid_B, ("N_B",), dims)
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
-    valid_A = jnp.asarray(valid_A, bool) & jnp.all(jnp.isfinite(kpts_AB), -1)
-    valid_B = jnp.asarray(valid_B, bool) & jnp.all(jnp.isfinite(kpts_BA), -1)
-    kpts_AB = jnp.where(valid_A[:, None], kpts_AB, 0.0)
-    kpts_BA = jnp.where(valid_B[:, None], kpts_BA, 0.0)
-    return _assemble(kpts_A, kpts_B, cross_sqdist(kpts_AB, valid_A, kpts_B, size_B), valid_A,
-                     cross_sqdist(kpts_BA, valid_B, kpts_A, size_A), valid_B, size_A, size_B)
+    if _concrete(kpts_AB, kpts_BA, valid_A, valid_B):
+        def clean(pred, valid):
+            pred = np.asarray(pred, np.float32)
+            valid = np.asarray(valid, bool) & np.all(np.isfinite(pred), -1)
+            return np.where(valid[:, None], pred, np.float32(0)), valid
+    else:
+        clean = _clean
+    out = (*clean(kpts_AB, valid_A), *clean(kpts_BA, valid_B), None, None)
+    return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 
 def prior_from_depth(kpts_A: Array, kpts_B: Array, depth_A: Array, depth_B: Array | None,
@@ -220,18 +367,53 @@ def prior_from_depth(kpts_A: Array, kpts_B: Array, depth_A: Array, depth_B: Arra
             raise ValueError(f"{name}: a {np.shape(depth)[1]}x{np.shape(depth)[0]} (W x H) depth map for a "
                              f"{int(size[1])}x{int(size[0])} image (size_{name[-1]} = (H, W) = {tuple(size)}); the "
                              f"depth must be registered to the image at its resolution (K applies to both)")
-    K_A, K_B, T_AB = (jnp.asarray(v, dtype) for v in (K_A, K_B, T_AB))
-    z_A, _ = sample_depth(jnp.asarray(depth_A, dtype), kpts_A, depth_mode)
-    kpts_AB, _, valid_A = warp_points_with_depth(kpts_A, z_A, K_A, K_B, T_AB)
-    if depth_B is None:
-        valid_B = jnp.zeros(kpts_B.shape[0], bool)
-        kpts_BA = kpts_B
-    else:
-        z_B, _ = sample_depth(jnp.asarray(depth_B, dtype), kpts_B, depth_mode)
-        T_BA = se3_inverse(T_AB)
-        kpts_BA, _, valid_B = warp_points_with_depth(kpts_B, z_B, K_B, K_A, T_BA)
-    return _assemble(kpts_A, kpts_B, cross_sqdist(kpts_AB, valid_A, kpts_B, size_B), valid_A,
-                     cross_sqdist(kpts_BA, valid_B, kpts_A, size_A), valid_B, size_A, size_B)
+    if depth_mode not in ("bilinear", "nearest"):
+        raise ValueError(f"depth_mode: expected 'bilinear' or 'nearest', got {depth_mode!r}")
+    as_arr = np.asarray if _concrete(depth_A, depth_B, K_A, K_B, T_AB) else jnp.asarray
+    depth_A = as_arr(depth_A, dtype)
+    depth_B = None if depth_B is None else as_arr(depth_B, dtype)
+    K_A, K_B, T_AB = (as_arr(v, dtype) for v in (K_A, K_B, T_AB))
+    out = _run_bucketed(_depth_core, (kpts_A,), (kpts_B,), (depth_A, depth_B, K_A, K_B, T_AB),
+                        depth_mode=depth_mode)
+    return _make(kpts_A, kpts_B, out, size_A, size_B)
+
+
+def prior_from_keypoint_depth(kpts_A: Array, z_A: Array, kpts_B: Array, z_B: Array | None,
+                              K_A: Array, K_B: Array, T_AB: Array, size_A, size_B) -> Prior:
+    """The paper's prior from depth known at the keypoints (SLAM map points, stereo, or a
+    depth map sampled once): warp with z and the estimated motion T_AB.
+
+    Args:
+      kpts_A: [N_A, 2], kpts_B: [N_B, 2] pixels.
+      z_A: [N_A], z_B: [N_B] z-depth of each keypoint in metres, 0 = unknown (that row is
+        uninformative); z_B = None when only A's depths are known.
+      K_A, K_B: [3, 3].  T_AB: [4, 4] estimated motion, X_B = R X_A + t.
+      size_A, size_B: (H, W) of the images.
+
+    Returns:
+      Prior (the same as :func:`prior_from_depth` with the depth maps sampled at the keypoints).
+    """
+    dims: dict = {}
+    kpts_A = _check_kpts("kpts_A", kpts_A, dims, "N_A")
+    kpts_B = _check_kpts("kpts_B", kpts_B, dims, "N_B")
+    dtype = kpts_A.dtype
+    as_arr = np.asarray if _concrete(z_A, z_B, K_A, K_B, T_AB) else jnp.asarray
+    z_A = as_arr(z_A, dtype)
+    checks.check_shape("z_A", z_A, ("N_A",), dims)
+    checks.check_finite("z_A", z_A)
+    z_B = as_arr(np.zeros(kpts_B.shape[0]) if z_B is None else z_B, dtype)
+    checks.check_shape("z_B", z_B, ("N_B",), dims)
+    checks.check_finite("z_B", z_B)
+    if checks.is_concrete(z_A) and (np.any(np.asarray(z_A) < 0) or np.any(np.asarray(z_B) < 0)):
+        raise ValueError("z_A / z_B: depths must be >= 0 (0 = unknown)")
+    checks.check_intrinsics("K_A", K_A)
+    checks.check_intrinsics("K_B", K_B)
+    checks.check_pose("T_AB", T_AB)
+    _check_size("size_A", size_A)
+    _check_size("size_B", size_B)
+    K_A, K_B, T_AB = (as_arr(v, dtype) for v in (K_A, K_B, T_AB))
+    out = _run_bucketed(_keypoint_depth_core, (kpts_A, z_A), (kpts_B, z_B), (K_A, K_B, T_AB))
+    return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 
 def prior_from_homography(kpts_A: Array, kpts_B: Array, H_AB: Array, size_A, size_B) -> Prior:
@@ -249,11 +431,9 @@ def prior_from_homography(kpts_A: Array, kpts_B: Array, H_AB: Array, size_A, siz
         raise ValueError("H_AB: homography is singular (det ~ 0)")
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
-    H = jnp.asarray(H_AB, kpts_A.dtype)
-    kpts_AB, valid_A = warp_points_homography(kpts_A, H)
-    kpts_BA, valid_B = warp_points_homography(kpts_B, jnp.linalg.inv(H))
-    return _assemble(kpts_A, kpts_B, cross_sqdist(kpts_AB, valid_A, kpts_B, size_B), valid_A,
-                     cross_sqdist(kpts_BA, valid_B, kpts_A, size_A), valid_B, size_A, size_B)
+    H = (np.asarray if checks.is_concrete(H_AB) else jnp.asarray)(H_AB, kpts_A.dtype)
+    out = _run_bucketed(_homography_core, (kpts_A,), (kpts_B,), (H,))
+    return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 
 def prior_from_epipolar(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_AB: Array,
@@ -261,7 +441,8 @@ def prior_from_epipolar(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_
     """Depth-free prior: distances to epipolar lines under the estimated motion T_AB.
 
     kpts_A: [N_A, 2], kpts_B: [N_B, 2] pixels; K_A, K_B: [3, 3]; T_AB: [4, 4]; sizes (H, W).
-    See :func:`epipolar_sqdist` (including the zero-baseline fallback).
+    See :func:`epipolar_lines` (including the zero-baseline fallback). The prior carries a
+    line metric per row (``metric_AB`` / ``metric_BA``).
     """
     dims: dict = {}
     kpts_A = _check_kpts("kpts_A", kpts_A, dims, "N_A")
@@ -271,59 +452,33 @@ def prior_from_epipolar(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_
     checks.check_pose("T_AB", T_AB)
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
-    T_BA = se3_inverse(jnp.asarray(T_AB, kpts_A.dtype))
-    d2_AB, valid_A = epipolar_sqdist(kpts_A, kpts_B, K_A, K_B, T_AB, size_B, min_baseline)
-    d2_BA, valid_B = epipolar_sqdist(kpts_B, kpts_A, K_B, K_A, T_BA, size_A, min_baseline)
-    return _assemble(kpts_A, kpts_B, d2_AB, valid_A, d2_BA, valid_B, size_A, size_B)
-
-
-@jax.jit
-def keypoint_depth_warps(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB, size_A, size_B):
-    """Compiled core of :func:`prior_from_keypoint_depth` (no input checks).
-
-    Returns (Prior, kpts_AB [N_A, 2], valid_A [N_A]): the prior and A's predicted positions in
-    B, which guided-search baselines need as well. One compilation per keypoint count; the
-    eager version spends ~30 ms per pair dispatching small ops.
-    """
-    kpts_AB, _, valid_A = warp_points_with_depth(kpts_A, z_A, K_A, K_B, T_AB)
-    kpts_BA, _, valid_B = warp_points_with_depth(kpts_B, z_B, K_B, K_A, se3_inverse(T_AB))
-    valid_A, valid_B = valid_A & (z_A > 0), valid_B & (z_B > 0)
-    prior = _assemble(kpts_A, kpts_B, cross_sqdist(kpts_AB, valid_A, kpts_B, size_B), valid_A,
-                      cross_sqdist(kpts_BA, valid_B, kpts_A, size_A), valid_B, size_A, size_B)
-    return prior, kpts_AB, valid_A
-
-
-def prior_from_keypoint_depth(kpts_A: Array, z_A: Array, kpts_B: Array, z_B: Array | None,
-                              K_A: Array, K_B: Array, T_AB: Array, size_A, size_B) -> Prior:
-    """The paper's prior from depth known at the keypoints (SLAM map points, stereo, or a
-    depth map sampled once): warp with z and the estimated motion T_AB.
-
-    Args:
-      kpts_A: [N_A, 2], kpts_B: [N_B, 2] pixels.
-      z_A: [N_A], z_B: [N_B] z-depth of each keypoint in metres, 0 = unknown (that row is
-        uninformative); z_B = None when only A's depths are known.
-      K_A, K_B: [3, 3].  T_AB: [4, 4] estimated motion, X_B = R X_A + t.
-      size_A, size_B: (H, W) of the images.
-
-    Returns:
-      Prior (same as :func:`prior_from_depth` with the depth maps sampled at the keypoints).
-    """
-    dims: dict = {}
-    kpts_A = _check_kpts("kpts_A", kpts_A, dims, "N_A")
-    kpts_B = _check_kpts("kpts_B", kpts_B, dims, "N_B")
     dtype = kpts_A.dtype
-    z_A = jnp.asarray(z_A, dtype)
-    checks.check_shape("z_A", z_A, ("N_A",), dims)
-    checks.check_finite("z_A", z_A)
-    z_B = jnp.zeros(kpts_B.shape[0], dtype) if z_B is None else jnp.asarray(z_B, dtype)
-    checks.check_shape("z_B", z_B, ("N_B",), dims)
-    checks.check_finite("z_B", z_B)
-    if checks.is_concrete(z_A) and (np.any(np.asarray(z_A) < 0) or np.any(np.asarray(z_B) < 0)):
-        raise ValueError("z_A / z_B: depths must be >= 0 (0 = unknown)")
-    checks.check_intrinsics("K_A", K_A)
-    checks.check_intrinsics("K_B", K_B)
-    checks.check_pose("T_AB", T_AB)
-    _check_size("size_A", size_A)
-    _check_size("size_B", size_B)
-    K_A, K_B, T_AB, sA, sB = (jnp.asarray(v, dtype) for v in (K_A, K_B, T_AB, size_A, size_B))
-    return keypoint_depth_warps(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB, sA, sB)[0]
+    as_arr = np.asarray if _concrete(K_A, K_B, T_AB, size_A, size_B) else jnp.asarray
+    shared = tuple(as_arr(v, dtype) for v in (K_A, K_B, T_AB, size_A, size_B))
+    out = _run_bucketed(_epipolar_core, (kpts_A,), (kpts_B,), shared, min_baseline=float(min_baseline))
+    return _make(kpts_A, kpts_B, out, size_A, size_B)
+
+
+def no_motion_prior(kpts_A, kpts_B, size_A, size_B) -> Prior:
+    """A prior without a motion estimate: every row uninformative (the model keeps its self
+    prior, which needs only the keypoints). ``jaxglue.match(prior=None)`` runs this, so a
+    prior-trained model uses the same compiled code with and without an estimate."""
+    kA, kB = np.asarray(kpts_A, np.float32), np.asarray(kpts_B, np.float32)
+    return Prior(kA, kB, np.zeros_like(kA), np.zeros(len(kA), bool), np.zeros_like(kB), np.zeros(len(kB), bool),
+                 np.asarray(size_A, np.float32), np.asarray(size_B, np.float32))
+
+
+def pad_prior(prior: Prior, NA: int, NB: int) -> Prior:
+    """One pair's prior (NumPy) padded to NA / NB keypoints: padded rows are uninformative."""
+    f32 = lambda x, n: pad_rows(np.asarray(x, np.float32), n)  # noqa: E731
+    metric = lambda m, n: None if m is None else pad_rows(np.asarray(m, np.float32), n, np.eye(2))  # noqa: E731
+    return Prior(f32(prior.kpts_A, NA), f32(prior.kpts_B, NB), f32(prior.pred_AB, NA),
+                 pad_rows(np.asarray(prior.valid_A, bool), NA), f32(prior.pred_BA, NB),
+                 pad_rows(np.asarray(prior.valid_B, bool), NB),
+                 np.asarray(prior.size_A, np.float32), np.asarray(prior.size_B, np.float32),
+                 metric(prior.metric_AB, NA), metric(prior.metric_BA, NB))
+
+
+def stack_priors(priors) -> Prior:
+    """Priors of equal padded shapes -> one batched prior (a leading [B] on every field)."""
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *priors)

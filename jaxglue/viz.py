@@ -88,13 +88,14 @@ def cross_attention(params, pair, prior) -> list[np.ndarray]:
     return out
 
 
-def draw_attention(params, pair, prior, pred0, valid0, img0, img1, path: Path, queries: int = 3) -> Path | None:
+def draw_attention(params, pair, prior, img0, img1, path: Path, queries: int = 3) -> Path | None:
     """The attention figure for a prior model (see the module docstring); None if no keypoint
     of A has both a GT match and a prior prediction."""
     from jaxglue.model import sigmas
 
     gt = np.asarray(pair.gt_matches0)
-    cand = np.nonzero((gt >= 0) & np.asarray(valid0, bool))[0]
+    pred0 = np.asarray(prior.pred_AB)
+    cand = np.nonzero((gt >= 0) & np.asarray(prior.valid_A, bool))[0]
     if len(cand) == 0:
         return None
     qs = cand[np.linspace(0, len(cand) - 1, min(queries, len(cand))).round().astype(int)]

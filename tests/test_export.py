@@ -60,8 +60,7 @@ def _feeds(params, n, kpts, desc, prior, threshold=None):
                  size0=np.array(SIZE, np.float32), size1=np.array(SIZE, np.float32),
                  threshold=np.array(params.config.match_threshold if threshold is None else threshold, np.float32))
     if params.config.uses_prior:
-        feeds.update(d2_AB=np.pad(np.asarray(prior.d2_AB, np.float32), [(0, n - nA), (0, n - nB)]),
-                     d2_BA=np.pad(np.asarray(prior.d2_BA, np.float32), [(0, n - nB), (0, n - nA)]),
+        feeds.update(pred_AB=pad(prior.pred_AB).astype(np.float32), pred_BA=pad(prior.pred_BA).astype(np.float32),
                      valid_A=pad(prior.valid_A).astype(bool), valid_B=pad(prior.valid_B).astype(bool))
     return feeds
 
@@ -202,7 +201,7 @@ def test_model_without_prior_has_no_prior_inputs(rng, tmp_path):
                                                 sinkhorn_iterations=10, match_threshold=0.01, bin_score_init=-2.0), 1)
     model = ex.to_onnx(params, 32, log_assignment=True)
     sess = _session(model.SerializeToString())
-    assert not {"d2_AB", "d2_BA", "valid_A", "valid_B"} & {i.name for i in sess.get_inputs()}
+    assert not {"pred_AB", "pred_BA", "valid_A", "valid_B"} & {i.name for i in sess.get_inputs()}
     kpts, desc, _ = _pair(rng, 30, 25)
     outs = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, _feeds(params, 32, kpts, desc, None))))
     assert _check_against_match(params, outs, kpts, desc, None) >= 3

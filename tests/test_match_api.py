@@ -11,7 +11,7 @@ import pytest
 
 import jaxglue
 from jaxglue import api, losses, model
-from jaxglue.prior import Prior, prior_from_homography
+from jaxglue.prior import Prior, pad_prior, prior_from_homography, stack_priors
 
 SIZE = (480, 640)
 SMALL = jaxglue.MatcherConfig(descriptor_dim=32, model_dim=64, layers=2, sinkhorn_iterations=50)
@@ -34,13 +34,13 @@ def make_pair(rng, nA=40, nB=35, C=32, shift=(6.0, -4.0)):
 
 
 def permute_prior(pr: Prior, pA, pB) -> Prior:
-    return Prior(np.asarray(pr.d2_AB)[pA][:, pB], np.asarray(pr.d2_BA)[pB][:, pA],
-                 np.asarray(pr.d2_AA)[pA][:, pA], np.asarray(pr.d2_BB)[pB][:, pB],
-                 np.asarray(pr.valid_A)[pA], np.asarray(pr.valid_B)[pB])
+    pr = pr.numpy()
+    return pr._replace(kpts_A=pr.kpts_A[pA], kpts_B=pr.kpts_B[pB], pred_AB=pr.pred_AB[pA], valid_A=pr.valid_A[pA],
+                       pred_BA=pr.pred_BA[pB], valid_B=pr.valid_B[pB])
 
 
 def swap_prior(pr: Prior) -> Prior:
-    return Prior(pr.d2_BA, pr.d2_AB, pr.d2_BB, pr.d2_AA, pr.valid_B, pr.valid_A)
+    return pr.swapped()
 
 
 def test_config_validation():
@@ -109,15 +109,14 @@ def test_result_independent_of_padding(params, rng):
     def pad(x, n, junk):
         return np.concatenate([x, junk(size=(n - len(x),) + x.shape[1:])])
 
-    def pad2(x, n, m):
-        out = rng.uniform(0, 5, size=(n, m))
-        out[:x.shape[0], :x.shape[1]] = x
-        return out
-
-    prp = Prior(pad2(pr.d2_AB, NA, NB)[None], pad2(pr.d2_BA, NB, NA)[None], pad2(pr.d2_AA, NA, NA)[None],
-                pad2(pr.d2_BB, NB, NB)[None], (np.arange(NA) < 40)[None], (np.arange(NB) < 35)[None])
+    junk = lambda size: rng.uniform(0, 400, size)  # noqa: E731
+    kA_p, kB_p = pad(np.asarray(pr.kpts_A, float), NA, junk), pad(np.asarray(pr.kpts_B, float), NB, junk)
+    # junk predictions in the padding too (their rows are invalid)
+    prp = jax.tree.map(lambda x: x[None], Prior(kA_p, kB_p, pad(np.asarray(pr.pred_AB, float), NA, junk),
+                                                np.arange(NA) < 40, pad(np.asarray(pr.pred_BA, float), NB, junk),
+                                                np.arange(NB) < 35, np.array(SIZE, float), np.array(SIZE, float)))
     batch = model.PairBatch(
-        pad(kA, NA, lambda size: rng.uniform(0, 400, size))[None], pad(kB, NB, lambda size: rng.uniform(0, 400, size))[None],
+        kA_p[None], kB_p[None],
         pad(dA, NA, rng.normal)[None], pad(dB, NB, rng.normal)[None],
         np.ones((1, NA)), np.ones((1, NB)), (np.arange(NA) < 40)[None], (np.arange(NB) < 35)[None],
         np.array([SIZE], float), np.array([SIZE], float), prp)
@@ -160,11 +159,7 @@ def test_batched_equals_single(params, rng):
     def stack(f):
         return np.stack([f(p) for p in pairs])
 
-    prior = Prior(stack(lambda p: np.pad(p[4].d2_AB, [(0, N - len(p[0])), (0, M - len(p[1]))])),
-                  stack(lambda p: np.pad(p[4].d2_BA, [(0, M - len(p[1])), (0, N - len(p[0]))])),
-                  stack(lambda p: np.pad(p[4].d2_AA, [(0, N - len(p[0]))] * 2)),
-                  stack(lambda p: np.pad(p[4].d2_BB, [(0, M - len(p[1]))] * 2)),
-                  stack(lambda p: padded(np.asarray(p[4].valid_A), N)), stack(lambda p: padded(np.asarray(p[4].valid_B), M)))
+    prior = stack_priors([pad_prior(p[4], N, M) for p in pairs])
     batch = model.PairBatch(stack(lambda p: padded(p[0], N)), stack(lambda p: padded(p[1], M)),
                             stack(lambda p: padded(p[2], N)), stack(lambda p: padded(p[3], M)),
                             np.ones((B, N)), np.ones((B, M)),
@@ -201,8 +196,13 @@ def test_bad_input(params, rng):
         m((kA, kB), (dA, dB), pr)
     with pytest.raises(ValueError, match=r"kpts\[1\]: keypoint .* lies far outside"):
         m((kA, kB[:, ::-1] * 2), (dA, dB), pr, image_size=SIZE)
-    with pytest.raises(ValueError, match="prior.d2_AB: expected shape"):
+    with pytest.raises(ValueError, match="prior.kpts_B: expected shape"):
         m((kA, kB[:-1]), (dA, dB[:-1]), pr, image_size=SIZE)
+    # the right shapes but built for other keypoints (reordered) or another image size
+    with pytest.raises(ValueError, match=r"prior: built for other keypoints than kpts\[1\] \(keypoint 0 is"):
+        m((kA, kB[::-1]), (dA, dB[::-1]), pr, image_size=SIZE)
+    with pytest.raises(ValueError, match=r"prior: built for image size \(H, W\) = \(480.0, 640.0\) of A"):
+        m((kA, kB), (dA, dB), pr, image_size=(960, 1280))
     with pytest.raises(ValueError, match="kpts: expected a pair"):
         m(kA, (dA, dB), pr, image_size=SIZE)
     with pytest.raises(ValueError, match="params: expected MatcherParams"):
@@ -211,7 +211,9 @@ def test_bad_input(params, rng):
     with pytest.raises(ValueError, match="prior: this model was built with attention='none'"):
         jaxglue.match(plain, (kA, kB), (dA, dB), pr, image_size=SIZE)
     # slightly outside the image (undistortion) is accepted
-    jaxglue.match(params, (kA - [25.0, 0.0], kB), (dA, dB), pr, image_size=SIZE)
+    shifted = kA - [25.0, 0.0]
+    jaxglue.match(params, (shifted, kB), (dA, dB), prior_from_homography(shifted, kB, np.eye(3), SIZE, SIZE),
+                  image_size=SIZE)
 
 
 @pytest.mark.parametrize("mode,heads", [("none", 4), ("direct", 1), ("probabilistic", 1), ("probabilistic", 2)])

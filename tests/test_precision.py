@@ -120,7 +120,6 @@ def test_bf16_training_gradient_points_like_float32(rng):
     """Mixed-precision gradients of the projection loss: cosine > 0.99 with the float32 ones."""
     from jaxglue.data.pairs import TrainingBatch
     from jaxglue.model import PairBatch
-    from jaxglue.prior import Prior
 
     cfg = MatcherConfig(descriptor_dim=32, model_dim=32, layers=1, sinkhorn_iterations=20,
                         keypoint_encoder_layers=(16, 32))
@@ -129,7 +128,7 @@ def test_bf16_training_gradient_points_like_float32(rng):
     n = len(kA)
     pairs = PairBatch(f32(kA), f32(kB), f32(dA), f32(dB), jnp.ones((1, n)), jnp.ones((1, n)),
                       jnp.ones((1, n), bool), jnp.ones((1, n), bool), f32(size), f32(size),
-                      Prior(*(jnp.asarray(x)[None] for x in pr)))
+                      jax.tree.map(lambda x: jnp.asarray(x)[None], pr))
     gt = jnp.arange(n, dtype=jnp.int32)[None]
     dist = jnp.where(jnp.eye(n, dtype=bool), 0.5, jnp.inf)[None].astype(jnp.float32)
     batch = TrainingBatch(pairs, gt, gt, dist)

@@ -27,6 +27,18 @@ def np_cross_sqdist(pred, valid, other, size):
     return out
 
 
+def assert_priors_close(a: P.Prior, b: P.Prior, atol: float) -> None:
+    """Every field (None in both or close) and the squared distances derived from them."""
+    for name in P.Prior._fields:
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None) == (y is None), name
+        if x is not None:
+            np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), rtol=1e-5, atol=atol,
+                                       err_msg=name)  # pixels: float32 rounding at 512 px is 3e-5
+    for name in ("d2_AB", "d2_BA", "d2_AA", "d2_BB"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=atol, err_msg=name)
+
+
 def plane_depth(Kc, n, d, size):
     vv, uu = np.mgrid[0:size[0], 0:size[1]].astype(np.float64)
     rays = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(Kc).T
@@ -178,20 +190,18 @@ def test_jit_vmap_and_prior_from_warps_agree(rng):
     out = batched(kA, kB, dA, dB, T)
     for i in range(3):
         one = P.prior_from_depth(kA[i], kB[i], dA[i], dB[i], Kf, Kf, T[i])
-        for a, b in zip(one, jax.tree.map(lambda x: x[i], out)):
-            np.testing.assert_allclose(a, b, atol=1e-6)
+        assert_priors_close(one, jax.tree.map(lambda x: x[i], out), 1e-6)
         # the same prior from precomputed warps
         wA, vA = g.warp_points(kA[i], dA[i], Kf, Kf, T[i])
         wB, vB = g.warp_points(kB[i], dB[i], Kf, Kf, g.se3_inverse(T[i]))
         pw = P.prior_from_warps(kA[i], kB[i], wA, vA, wB, vB, SIZE, SIZE)
-        for a, b in zip(one, pw):
-            np.testing.assert_allclose(a, b, atol=1e-6)
+        assert_priors_close(one, pw, 1e-6)
 
 
 def test_prior_is_a_pytree():
     pr = P.prior_from_homography(np.zeros((3, 2)) + 5, np.zeros((4, 2)) + 5, np.eye(3), SIZE, SIZE)
     leaves = jax.tree.leaves(pr)
-    assert len(leaves) == 6
+    assert len(leaves) == 8  # kpts, predictions, validity and sizes of both sides (no metric)
     doubled = jax.tree.map(lambda x: x * 2 if x.dtype != bool else x, pr)
     assert isinstance(doubled, P.Prior)
 

@@ -121,10 +121,12 @@ def test_bad_values_are_errors_naming_the_argument(params):
     with pytest.raises(ValueError, match=r"desc\[0\]: expected real numbers"):
         jaxglue.match(params, (kA, kB), (dA.astype(str), dB), None, image_size=SIZE)
     pr = priors.prior_from_homography(kA, kB, np.eye(3), SIZE, SIZE)
-    bad = pr._replace(d2_AB=np.asarray(pr.d2_AB).copy())
-    bad.d2_AB[2, 3] = -1.0
-    with pytest.raises(ValueError, match=r"prior.d2_AB: squared distances must be >= 0, got -1 at index \(2, 3\)"):
+    bad = pr._replace(pred_AB=np.asarray(pr.pred_AB).copy())
+    bad.pred_AB[2, 1] = np.nan
+    with pytest.raises(ValueError, match=r"prior.pred_AB: contains 1 non-finite"):
         jaxglue.match(params, (kA, kB), (dA, dB), bad, image_size=SIZE)
+    with pytest.raises(ValueError, match=r"prior.valid_B: expected a bool array"):
+        jaxglue.match(params, (kA, kB), (dA, dB), pr._replace(valid_B=np.ones(len(kB))), image_size=SIZE)
 
 
 def test_nan_inside_the_model_is_an_error_not_no_matches(params):
@@ -153,10 +155,10 @@ def test_match_batch_validates_values_like_match(params):
         jaxglue.match_batch(params, batch._replace(size1=np.zeros_like(batch.size1)))
     with pytest.raises(ValueError, match="batch.mask0: expected a bool mask"):
         jaxglue.match_batch(params, batch._replace(mask0=batch.mask0.astype(np.float32)))
-    d2 = np.asarray(batch.prior.d2_AA).copy()
-    d2[0, 1, 2] = -5.0
-    with pytest.raises(ValueError, match=r"batch.prior.d2_AA: squared distances must be >= 0"):
-        jaxglue.match_batch(params, batch._replace(prior=batch.prior._replace(d2_AA=d2)))
+    pred = np.asarray(batch.prior.pred_BA).copy()
+    pred[0, 1, 0] = np.inf
+    with pytest.raises(ValueError, match=r"batch.prior.pred_BA: contains 1 non-finite"):
+        jaxglue.match_batch(params, batch._replace(prior=batch.prior._replace(pred_BA=pred)))
     big = batch._replace(desc0=batch.desc0 * np.float32(1e19), desc1=batch.desc1 * np.float32(1e19))
     with pytest.raises(ValueError, match="match_batch: the model's log assignment is not finite"):
         jaxglue.match_batch(params, big)
@@ -192,9 +194,11 @@ def _prior_for(kind, kA, kB, size, rng):
         if abs(np.linalg.det(Hm)) < 1e-6:
             Hm = np.eye(3)
         return priors.prior_from_homography(kA, kB, Hm * rng.choice([-1.0, 1.0]), size, size)
-    f = lambda n, m: np.abs(rng.normal(size=(n, m)) * 10 ** rng.uniform(-6, 6)).astype(np.float32)
-    return Prior(f(len(kA), len(kB)), f(len(kB), len(kA)), f(len(kA), len(kA)), f(len(kB), len(kB)),
-                 rng.uniform(size=len(kA)) < 0.7, rng.uniform(size=len(kB)) < 0.7)
+    # predictions anywhere from sub-pixel to 1e6 px away from the image: d2 over ~20 decades
+    f = lambda n: (rng.normal(size=(n, 2)) * 10 ** rng.uniform(-3, 6)).astype(np.float32)
+    sz = np.array(size, np.float32)
+    return Prior(kA, kB, f(len(kA)), rng.uniform(size=len(kA)) < 0.7, f(len(kB)), rng.uniform(size=len(kB)) < 0.7,
+                 sz, sz)
 
 
 @FUZZ
@@ -235,12 +239,12 @@ def test_fuzz_one_bad_value_is_an_error_naming_its_argument(params, case, where,
     elif where == "scores":
         sA[pick % len(sA)] = bad
     elif len(kB):
-        d2 = pr.d2_AB.copy()
-        d2[pick % len(kA), pick % len(kB)] = bad
-        pr = pr._replace(d2_AB=d2)
+        pred = pr.pred_AB.copy()
+        pred[pick % len(kA), pick % 2] = bad
+        pr = pr._replace(pred_AB=pred)
     else:
         return
-    name = {"kpts": r"kpts\[0\]", "desc": r"desc\[0\]", "scores": r"scores\[0\]", "prior": r"prior\.d2_AB"}[where]
+    name = {"kpts": r"kpts\[0\]", "desc": r"desc\[0\]", "scores": r"scores\[0\]", "prior": r"prior\.pred_AB"}[where]
     with pytest.raises(ValueError, match=name):
         jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=size,
                       scores=(sA, np.ones(len(kB), np.float32)))

@@ -206,9 +206,3 @@ class HomographyDataset:
         return EvalPair(p.name, "homography", f0, f1, tuple(int(x) for x in s0), tuple(int(x) for x in s1),
                         np.asarray(gt.matches0), f"H with {self.corner_noise_px:g} px corner noise", images,
                         H_gt=np.asarray(p.H, np.float64), H_prior=self.noisy_H(k, s0))
-
-    def batches(self, batch_size: int, n: int, shuffle: bool = True, seed: int = 0,
-                drop_last: bool = True, prefetch: int = 2):
-        from jaxglue.data.pairs import iterate_batches
-
-        return iterate_batches(self.example, len(self), batch_size, n, shuffle, seed, drop_last, prefetch)

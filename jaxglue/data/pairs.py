@@ -37,7 +37,8 @@ from jaxglue.data.common import DataError, Sequence
 from jaxglue.features import FeatureConfig, Features, extract
 from jaxglue.metrics import mutual_nearest_neighbour
 from jaxglue.model import PairBatch
-from jaxglue.prior import Prior, keypoint_depth_warps
+from jaxglue.padding import pad_rows
+from jaxglue.prior import Prior, pad_prior, prior_from_keypoint_depth, stack_priors
 
 
 @dataclasses.dataclass(frozen=True)
@@ -384,10 +385,9 @@ class PairDataset:
                      / f"{r.i:06d}_{r.j:06d}.npz")
         size = seq.image_size
         f32 = np.float32
-        pr, _, _ = keypoint_depth_warps(fa.kpts, za, fb.kpts, zb, seq.K.astype(f32), seq.K.astype(f32),
-                                        self.prior_pose(k, draw).astype(f32), np.array(size, f32),
-                                        np.array(size, f32))
-        return pad_example(fa, fb, Prior(*(np.asarray(x) for x in pr)), gt, size, size, n)
+        pr = prior_from_keypoint_depth(fa.kpts, za, fb.kpts, zb, seq.K.astype(f32), seq.K.astype(f32),
+                                       self.prior_pose(k, draw).astype(f32), size, size)
+        return pad_example(fa, fb, pr, gt, size, size, n)
 
     def eval_pair(self, k: int) -> EvalPair:
         """Pair k unpadded, for evaluation (DataError if its frames cannot be read)."""
@@ -411,7 +411,7 @@ class PairDataset:
 
 def collate(examples: list) -> TrainingBatch:
     fields = [np.stack([e[0][f] for e in examples]) for f in range(10)]
-    prior = Prior(*(np.stack([np.asarray(e[1][f]) for e in examples]) for f in range(6)))
+    prior = stack_priors([e[1] for e in examples])
     return TrainingBatch(PairBatch(*fields, prior), np.stack([e[2] for e in examples]).astype(np.int32),
                          np.stack([e[3] for e in examples]).astype(np.int32), np.stack([e[4] for e in examples]))
 
@@ -469,14 +469,9 @@ def pad_example(fa: Features, fb: Features, pr: Prior, gt: PairGT, size_a, size_
         raise DataError(f"pair has {max(na, nb)} keypoints, more than the batch size {n}")
 
     def pad(x, value=0):
-        return np.pad(np.asarray(x), [(0, n - len(x))] + [(0, 0)] * (np.ndim(x) - 1), constant_values=value)
+        return pad_rows(x, n, value)
 
-    def pad2(x):
-        x = np.asarray(x)
-        return np.pad(x, [(0, n - x.shape[0]), (0, n - x.shape[1])])
-
-    prior = Prior(pad2(pr.d2_AB), pad2(pr.d2_BA), pad2(pr.d2_AA), pad2(pr.d2_BB),
-                  pad(pr.valid_A, False), pad(pr.valid_B, False))
+    prior = pad_prior(pr, n, n)
     fields = (pad(fa.kpts), pad(fb.kpts), pad(fa.desc), pad(fb.desc), pad(fa.scores), pad(fb.scores),
               np.arange(n) < na, np.arange(n) < nb, np.array(size_a, np.float32), np.array(size_b, np.float32))
     dist = np.full((n, n), np.inf, np.float32)

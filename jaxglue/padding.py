@@ -1,0 +1,32 @@
+"""Keypoint-count buckets and padding, shared by ``jaxglue.match``, the prior builders and the
+data loaders: compiled code is reused for every keypoint count within a bucket."""
+
+from __future__ import annotations
+
+import numpy as np
+
+BUCKETS: tuple[int, ...] = (32, 64, 128, 256, 512, 768, 1024, 1536, 2048, 3072, 4096)
+
+
+def bucket_size(n: int) -> int:
+    """Smallest bucket >= n (multiples of 1024 beyond the largest bucket)."""
+    for b in BUCKETS:
+        if n <= b:
+            return b
+    return int(np.ceil(n / 1024) * 1024)
+
+
+def pad_rows(x, n: int, value=0) -> np.ndarray:
+    """[K, ...] -> [n, ...] (n >= K), new rows filled with `value` (a scalar or an array of the
+    row shape, e.g. an identity matrix)."""
+    x = np.asarray(x)
+    if n < x.shape[0]:
+        raise ValueError(f"cannot pad {x.shape[0]} rows to {n}")
+    fill = np.broadcast_to(np.asarray(value, x.dtype), (n - x.shape[0], *x.shape[1:]))
+    return np.concatenate([x, fill], 0)
+
+
+def pad_square(x, n: int, m: int) -> np.ndarray:
+    """[K, L] -> [n, m] zero-padded (n >= K, m >= L)."""
+    x = np.asarray(x)
+    return np.pad(x, [(0, n - x.shape[0]), (0, m - x.shape[1])])
