@@ -12,65 +12,70 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
+# the defaults below are the config dataclasses' own (one source of truth)
+from jaxglue.data.splits import DataConfig
+from jaxglue.model import MatcherConfig
+from jaxglue.training import TrainConfig, TrainingError, train
+
 
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description="Train a jaxglue matcher (IMU/odometry prior + attentional GNN).",
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     d = ap.add_argument_group("data")
-    d.add_argument("--dataset", default="synthetic",
+    d.add_argument("--dataset", default=DataConfig.dataset,
                    help="synthetic | eth3d | tum | interiornet | hpatches | homography, or several joined by commas")
     d.add_argument("--data-root", default=None, help="dataset folder(s), comma-separated, one per non-synthetic dataset")
-    d.add_argument("--cache-dir", default="cache", help="generated data, features and pair lists")
-    d.add_argument("--keypoints", type=int, default=512, help="keypoints per image (random fill when fewer)")
-    d.add_argument("--extractor", choices=("sift", "orb"), default="sift")
+    d.add_argument("--cache-dir", default=DataConfig.cache_dir, help="generated data, features and pair lists")
+    d.add_argument("--keypoints", type=int, default=DataConfig.keypoints, help="keypoints per image (random fill when fewer)")
+    d.add_argument("--extractor", choices=("sift", "orb"), default=DataConfig.extractor)
     d.add_argument("--max-pairs", type=int, default=None, help="pairs per sequence (default: the paper's per dataset)")
     d.add_argument("--max-eval-pairs", type=int, default=None,
                    help="pairs per sequence in the validation and test splits (default: as --max-pairs)")
-    d.add_argument("--synthetic-sequences", type=int, default=6)
-    d.add_argument("--synthetic-duration", type=float, default=8.0, help="seconds per synthetic sequence")
+    d.add_argument("--synthetic-sequences", type=int, default=DataConfig.synthetic_sequences)
+    d.add_argument("--synthetic-duration", type=float, default=DataConfig.synthetic_duration_s, help="seconds per synthetic sequence")
     d.add_argument("--texture-dir", default=None,
                    help="folder of photographs mixed into the synthetic world's textures (read offline)")
-    d.add_argument("--prior-noise-deg", type=float, default=2.0,
+    d.add_argument("--prior-noise-deg", type=float, default=DataConfig.prior_noise_deg,
                    help="training prior = GT pose + U(0, this) degrees of rotation error (new draw every epoch)")
-    d.add_argument("--prior-noise-cm", type=float, default=4.0,
+    d.add_argument("--prior-noise-cm", type=float, default=DataConfig.prior_noise_cm,
                    help="... + U(0, this) cm of translation error; 0 and 0 = the pairs' own (IMU / perturbed) priors")
     d.add_argument("--test-frames", default=None,
                    help="test frames of one-sequence datasets, NAME=START:END items (e.g. 'tum=450:540'); "
                         "default: the last 20 %% of the frames")
-    d.add_argument("--guard-frames", type=int, default=30, help="frames dropped between test and train/val frames")
+    d.add_argument("--guard-frames", type=int, default=DataConfig.guard_frames, help="frames dropped between test and train/val frames")
     d.add_argument("--refine-gt", action="store_true",
                    help="re-estimate each pair's GT pose from correspondences near the GT prediction (TUM mocap)")
     m = ap.add_argument_group("model")
-    m.add_argument("--prior", choices=("none", "direct", "probabilistic"), default="probabilistic")
-    m.add_argument("--layers", type=int, default=2, help="each layer = one self and one cross step")
+    m.add_argument("--prior", choices=("none", "direct", "probabilistic"), default=MatcherConfig.attention)
+    m.add_argument("--layers", type=int, default=MatcherConfig.layers, help="each layer = one self and one cross step")
     m.add_argument("--heads", type=int, default=None, help="attention heads (default: 1 with a prior, 4 without)")
-    m.add_argument("--model-dim", type=int, default=256)
-    m.add_argument("--keypoint-encoder", action=argparse.BooleanOptionalAction, default=True)
-    m.add_argument("--keypoint-scores", choices=("ignored", "detector"), default="ignored",
+    m.add_argument("--model-dim", type=int, default=MatcherConfig.model_dim)
+    m.add_argument("--keypoint-encoder", action=argparse.BooleanOptionalAction, default=MatcherConfig.keypoint_encoder)
+    m.add_argument("--keypoint-scores", choices=("ignored", "detector"), default=MatcherConfig.keypoint_scores,
                    help="the encoder's score input: ignored (always 1; any detector works) or the detector's "
                         "scores (then jaxglue.match requires scores=)")
-    m.add_argument("--sinkhorn-iterations", type=int, default=100)
-    m.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default="float32",
+    m.add_argument("--sinkhorn-iterations", type=int, default=MatcherConfig.sinkhorn_iterations)
+    m.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default=MatcherConfig.compute_dtype,
                    help="matrix-product dtype: bfloat16 = mixed precision (float32 weights, bf16 "
                         "products on the CPU's AMX/AVX512-BF16 units), ~2x faster here; see README 'Speed'")
-    m.add_argument("--sigma-init", type=float, default=1e-3,
+    m.add_argument("--sigma-init", type=float, default=MatcherConfig.sigma_init,
                    help="initial prior width sigma (normalised units; 10 px in 640 px is d2 = 2.4e-4)")
     t = ap.add_argument_group("training")
-    t.add_argument("--loss", choices=("projection", "matching"), default="projection")
-    t.add_argument("--batch-size", type=int, default=8)
-    t.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate")
-    t.add_argument("--epochs", type=int, default=300)
-    t.add_argument("--patience", type=int, default=20, help="early stop after this many epochs without val improvement")
+    t.add_argument("--loss", choices=("projection", "matching"), default=TrainConfig.loss)
+    t.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
+    t.add_argument("--lr", type=float, default=TrainConfig.lr, help="Adam learning rate")
+    t.add_argument("--epochs", type=int, default=TrainConfig.epochs)
+    t.add_argument("--patience", type=int, default=TrainConfig.patience, help="early stop after this many epochs without val improvement")
     t.add_argument("--max-minutes", type=float, default=None,
                    help="training-loop budget (default: 10 for --dataset synthetic, unlimited otherwise)")
     t.add_argument("--max-steps", type=int, default=None, help="train exactly this many steps in all (0 = none)")
-    t.add_argument("--save-every-minutes", type=float, default=10.0,
+    t.add_argument("--save-every-minutes", type=float, default=TrainConfig.save_every_minutes,
                    help="also save the training state inside epochs this often (0 = only at epoch ends)")
-    t.add_argument("--save-every-steps", type=int, default=0, help="... or every this many steps (0 = off)")
-    t.add_argument("--val-pairs", type=int, default=200, help="validation pairs evaluated per epoch")
-    t.add_argument("--sigma-lr-multiplier", type=float, default=100.0,
+    t.add_argument("--save-every-steps", type=int, default=TrainConfig.save_every_steps, help="... or every this many steps (0 = off)")
+    t.add_argument("--val-pairs", type=int, default=TrainConfig.val_pairs, help="validation pairs evaluated per epoch")
+    t.add_argument("--sigma-lr-multiplier", type=float, default=TrainConfig.sigma_lr_multiplier,
                    help="learning-rate factor for the prior widths log(sigma)")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=int, default=TrainConfig.seed)
     r = ap.add_argument_group("run")
     r.add_argument("--workdir", default=None, help="run folder (default: runs/<dataset>-<time>)")
     r.add_argument("--resume", action="store_true", help="continue the run in --workdir exactly")
@@ -98,8 +103,6 @@ def init_distributed(args) -> None:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from jaxglue.model import MatcherConfig
-    from jaxglue.training import DataConfig, TrainConfig, TrainingError, train
 
     if args.resume and not args.workdir:
         print("error: --resume needs --workdir", file=sys.stderr)

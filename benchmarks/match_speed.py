@@ -158,7 +158,7 @@ def breakdown_one(args, dtype: str) -> dict:
     batch, _ = pad_pair(params, kpts, desc, prior, image_size=SIZE)
     _, t_put = median_time(lambda: jax.block_until_ready(jax.device_put(batch)), R)
     dev = jax.device_put(batch)
-    run_padded = lambda: jax.block_until_ready(_match_padded(params, dev, False))
+    run_padded = lambda: jax.block_until_ready(_match_padded(params, dev, np.float32(params.config.match_threshold), False))
     _, t_padded = median_time(run_padded, R)
     fwd = jax.jit(forward)
     _, t_fwd = median_time(lambda: fwd(params, dev).block_until_ready(), R)

@@ -35,6 +35,8 @@ class MatchResult(NamedTuple):
     matches0: [N_A] int, index into B's keypoints or -1.   matches1: [N_B] likewise.
     matching_scores0: [N_A] float in [0, 1] (0 when unmatched).   matching_scores1: [N_B].
     log_assignment: [N_A + 1, N_B + 1] (last row/column = dustbins), only when requested.
+    matches: [K, 2] int (i in A, j in B) and scores: [K] (LightGlue's layout), one pair only
+    (None from ``match_batch``).
     """
 
     matches0: np.ndarray
@@ -42,6 +44,8 @@ class MatchResult(NamedTuple):
     matching_scores0: np.ndarray
     matching_scores1: np.ndarray
     log_assignment: np.ndarray | None = None
+    matches: np.ndarray | None = None
+    scores: np.ndarray | None = None
 
 
 def init(config: MatcherConfig | None = None, key: jax.Array | int = 0) -> MatcherParams:
@@ -72,11 +76,12 @@ def _forward_chunked(params: MatcherParams, batch: PairBatch, chunk: int):
 
 
 @partial(jax.jit, static_argnames=("with_log_assignment",))
-def _match_padded(params: MatcherParams, batch: PairBatch, with_log_assignment: bool):
+def _match_padded(params: MatcherParams, batch: PairBatch, threshold, with_log_assignment: bool):
     """(matches0, matches1, scores0, scores1, log_P or None, finite [B]): `finite` says that
-    every real entry of each pair's log assignment is finite (checked by the callers)."""
+    every real entry of each pair's log assignment is finite (checked by the callers).
+    `threshold` is traced: a new value does not recompile."""
     log_P = _forward_chunked(params, batch, BATCH_CHUNK)
-    m0, m1, s0, s1 = extract_matches(log_P, batch.mask0, batch.mask1, params.config.match_threshold)
+    m0, m1, s0, s1 = extract_matches(log_P, batch.mask0, batch.mask1, threshold)
     row_ok = jnp.concatenate([batch.mask0, jnp.ones_like(batch.mask0[:, :1])], 1)
     col_ok = jnp.concatenate([batch.mask1, jnp.ones_like(batch.mask1[:, :1])], 1)
     ok = row_ok[:, :, None] & col_ok[:, None, :]
@@ -106,13 +111,27 @@ def _raise_if_not_finite(finite, batch: PairBatch, where: str) -> None:
                      f"{'; '.join(clues)}. Check desc, kpts, image_size and prior; nothing was matched")
 
 
-def match_batch(params: MatcherParams, batch: PairBatch, with_log_assignment: bool = False) -> MatchResult:
-    """Match B padded pairs at once (jit-compiled per padded shape).
+def match_batch(params: MatcherParams, batch, return_log_assignment: bool = False, *,
+                threshold: float | None = None):
+    """Match several pairs in one compiled call.
 
-    Returns a :class:`MatchResult` of JAX arrays with a leading batch dim; padded entries of
-    matches are -1 and their scores 0.
+    Args:
+      batch: either a list of pairs, each a dict of :func:`match`'s arguments (``kpts``,
+        ``desc``, ``image_size``, optional ``prior`` and ``scores``), or a padded
+        :class:`~jaxglue.model.PairBatch` (leading [B]; the data loaders build these).
+      return_log_assignment: also return the log assignment.
+      threshold: on the matching probability (default: the model's ``match_threshold``).
+
+    Returns:
+      For a list: a list of :class:`MatchResult` of NumPy arrays, each exactly what
+      :func:`match` returns for that pair (all pairs are padded to the largest buckets among
+      them and run together). For a PairBatch: one :class:`MatchResult` of JAX arrays with
+      the leading batch dim; padded entries of matches are -1 and their scores 0.
     """
+    if not isinstance(batch, PairBatch):
+        return _match_list(params, batch, return_log_assignment, threshold)
     _check_params(params)
+    threshold = _threshold(params, threshold)
     B = checks.check_shape("batch.kpts0", batch.kpts0, ("B", "N", 2))
     checks.check_shape("batch.kpts1", batch.kpts1, ("B", "M", 2), B)
     checks.check_shape("batch.desc0", batch.desc0, ("B", "N", params.config.descriptor_dim), B)
@@ -126,9 +145,63 @@ def match_batch(params: MatcherParams, batch: PairBatch, with_log_assignment: bo
     if batch.prior is not None:
         _check_prior_shapes(batch.prior, B, "batch.prior.")
     _check_batch_values(batch)
-    *out, finite = _match_padded(params, batch, with_log_assignment)
+    *out, finite = _match_padded(params, batch, threshold, return_log_assignment)
     _raise_if_not_finite(finite, batch, "match_batch")
     return MatchResult(*out)
+
+
+_PAIR_KEYS = ("kpts", "desc", "prior", "image_size", "scores")
+
+
+def _match_list(params: MatcherParams, pairs, return_log_assignment: bool, threshold) -> list[MatchResult]:
+    _check_params(params)
+    if isinstance(pairs, (str, bytes, dict)) or not isinstance(pairs, Sequence):
+        raise ValueError(f"batch: expected a list of pairs (dicts of match's arguments) or a PairBatch, got "
+                         f"{type(pairs).__name__}")
+    padded, results = [], [None] * len(pairs)
+    for k, pair in enumerate(pairs):
+        if not isinstance(pair, dict) or set(pair) - set(_PAIR_KEYS) or not {"kpts", "desc"} <= set(pair):
+            raise ValueError(f"batch[{k}]: expected a dict with kpts, desc, image_size and optionally prior, scores "
+                             f"(match's arguments), got {pair if not isinstance(pair, dict) else sorted(pair)!r}")
+        try:
+            b, counts = pad_pair(params, pair["kpts"], pair["desc"], pair.get("prior"),
+                                 image_size=pair.get("image_size"), scores=pair.get("scores"))
+        except ValueError as e:
+            raise ValueError(f"batch[{k}]: {e}") from None
+        if b is None:  # 0 keypoints on a side: match's answer without the model
+            results[k] = match(params, pair["kpts"], pair["desc"], pair.get("prior"), image_size=pair.get("image_size"),
+                               scores=pair.get("scores"), threshold=threshold,
+                               return_log_assignment=return_log_assignment)
+        else:
+            padded.append((k, b, counts))
+    if padded:
+        NA = max(b.kpts0.shape[1] for _, b, _ in padded)
+        NB = max(b.kpts1.shape[1] for _, b, _ in padded)
+        batch = jax.tree.map(lambda *x: np.concatenate(x), *[_repad(b, NA, NB) for _, b, _ in padded])
+        m0, m1, s0, s1, log_P, finite = _match_padded(params, batch, _threshold(params, threshold),
+                                                      return_log_assignment)
+        _raise_if_not_finite(finite, batch, "match_batch")
+        m0, m1, s0, s1 = (np.asarray(x) for x in (m0, m1, s0, s1))
+        log_P = None if log_P is None else np.asarray(log_P)
+        for r, (k, _, (nA, nB)) in enumerate(padded):
+            results[k] = _crop_result(m0[r], m1[r], s0[r], s1[r], None if log_P is None else log_P[r], nA, nB)
+    return results
+
+
+def _repad(batch: PairBatch, NA: int, NB: int) -> PairBatch:
+    """A [1, ...] padded pair padded further to NA / NB keypoints (padding stays padding)."""
+    rows = lambda x, n, value=0: np.concatenate(  # noqa: E731
+        [np.asarray(x), np.broadcast_to(np.asarray(value, np.asarray(x).dtype), (1, n - x.shape[1], *x.shape[2:]))], 1)
+    pr = batch.prior
+    if pr is not None:
+        eye = np.eye(2, dtype=np.float32)
+        pr = Prior(rows(pr.kpts_A, NA), rows(pr.kpts_B, NB), rows(pr.pred_AB, NA), rows(pr.valid_A, NA),
+                   rows(pr.pred_BA, NB), rows(pr.valid_B, NB), pr.size_A, pr.size_B,
+                   None if pr.metric_AB is None else rows(pr.metric_AB, NA, eye),
+                   None if pr.metric_BA is None else rows(pr.metric_BA, NB, eye))
+    return PairBatch(rows(batch.kpts0, NA), rows(batch.kpts1, NB), rows(batch.desc0, NA), rows(batch.desc1, NB),
+                     rows(batch.scores0, NA), rows(batch.scores1, NB), rows(batch.mask0, NA), rows(batch.mask1, NB),
+                     batch.size0, batch.size1, pr)
 
 
 def _check_batch_values(batch: PairBatch) -> None:
@@ -254,7 +327,7 @@ def _check_inside(name: str, kpts: np.ndarray, size: tuple[int, int]) -> None:
 
 def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.ndarray],
           prior: Prior | None = None, *, image_size=None, scores: Sequence[np.ndarray] | None = None,
-          return_log_assignment: bool = False) -> MatchResult:
+          threshold: float | None = None, return_log_assignment: bool = False) -> MatchResult:
     """Match the keypoints of two images.
 
     Args:
@@ -270,6 +343,8 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
       scores: (scores_A [N_A], scores_B [N_B]) detection scores. Required by models with
         ``config.keypoint_scores == "detector"``; unused by "ignored" models (the default),
         whose encoder sees 1 for every keypoint in training and here alike.
+      threshold: keep mutual best matches whose probability exceeds it (default: the model's
+        ``match_threshold``); a call argument, so sweeping it does not recompile.
       return_log_assignment: also return the [N_A + 1, N_B + 1] log assignment.
 
     Returns:
@@ -281,6 +356,7 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
       keypoints far outside the image, or a prior of the wrong shape.
     """
     batch, (nA, nB) = pad_pair(params, kpts, desc, prior, image_size=image_size, scores=scores)
+    threshold = _threshold(params, threshold)
     if batch is None:
         log_P = None
         if return_log_assignment:  # everything in the dustbins
@@ -288,15 +364,30 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
             log_P[:nA, nB] = 0.0
             log_P[nA, :nB] = 0.0
         return MatchResult(np.full(nA, -1, np.int32), np.full(nB, -1, np.int32),
-                           np.zeros(nA, np.float32), np.zeros(nB, np.float32), log_P)
-    m0, m1, s0, s1, log_P, finite = _match_padded(params, batch, return_log_assignment)
+                           np.zeros(nA, np.float32), np.zeros(nB, np.float32), log_P,
+                           np.zeros((0, 2), np.int32), np.zeros(0, np.float32))
+    m0, m1, s0, s1, log_P, finite = _match_padded(params, batch, threshold, return_log_assignment)
     _raise_if_not_finite(finite, batch, "match")
-    m0, m1, s0, s1 = (np.asarray(x)[0] for x in (m0, m1, s0, s1))
-    if log_P is not None:
-        lp = np.asarray(log_P)[0]
+    return _crop_result(*(np.asarray(x)[0] for x in (m0, m1, s0, s1)),
+                        None if log_P is None else np.asarray(log_P)[0], nA, nB)
+
+
+def _crop_result(m0, m1, s0, s1, lp, nA: int, nB: int) -> MatchResult:
+    """One padded pair's outputs (NumPy) cropped to its N_A / N_B keypoints."""
+    log_P = None
+    if lp is not None:
         log_P = np.concatenate([np.concatenate([lp[:nA, :nB], lp[:nA, -1:]], 1),
                                 np.concatenate([lp[-1:, :nB], lp[-1:, -1:]], 1)], 0)
-    return MatchResult(m0[:nA], m1[:nB], s0[:nA], s1[:nB], log_P)
+    m0, s0 = m0[:nA], s0[:nA]
+    i = np.flatnonzero(m0 >= 0)
+    return MatchResult(m0, m1[:nB], s0, s1[:nB], log_P, np.stack([i, m0[i]], 1).astype(np.int32), s0[i])
+
+
+def _threshold(params: MatcherParams, threshold) -> np.ndarray:
+    t = params.config.match_threshold if threshold is None else threshold
+    if not (isinstance(t, (int, float, np.floating, np.integer)) and not isinstance(t, bool) and 0.0 <= t < 1.0):
+        raise ValueError(f"threshold: expected a number in [0, 1) (a matching probability), got {t!r}")
+    return np.float32(t)
 
 
 def pad_pair(params: MatcherParams, kpts, desc, prior: Prior | None = None, *, image_size=None,

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -59,6 +60,10 @@ def attention_logits(q: Array, k: Array, mode: Mode, d2: Array | None = None,
     Returns:
       logits: [B, H, N, M] float32 (before key masking and softmax).
     """
+    chex.assert_rank([q, k], 4)
+    chex.assert_equal_shape([q[..., :1, :], k[..., :1, :]])  # batch, heads, head dim
+    if d2 is not None:
+        chex.assert_shape(d2, (q.shape[0], q.shape[2], k.shape[2]))
     dh = q.shape[-1]
     logits = bmm(q, k, compute_dtype, transpose_b=True)  # "bhnd,bhmd->bhnm"
     logits = logits / jnp.sqrt(jnp.asarray(dh, logits.dtype))
@@ -90,6 +95,8 @@ def attend(q: Array, k: Array, v: Array, key_mask: Array, mode: Mode = "none",
     Returns:
       messages: [B, H, N, dh] float32 = sum_j alpha_ij v_j;  alpha: [B, H, N, M] float32.
     """
+    chex.assert_shape(key_mask, (k.shape[0], k.shape[2]))
+    chex.assert_equal_shape([k, v])
     logits = attention_logits(q, k, mode, d2, prior_valid, sigma, compute_dtype)
     any_key = jnp.any(key_mask, -1)[:, None, None, None]
     # -inf for padding; a query without any valid key softmaxes zeros (then zeroed), so that

@@ -16,9 +16,24 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from jaxglue.metrics import mutual_nearest_neighbour
-
 __all__ = ["mutual_nearest_neighbour", "flann_ratio_match", "guided_match", "descriptor_distances"]
+
+
+def mutual_nearest_neighbour(desc0: np.ndarray, desc1: np.ndarray, mask0=None, mask1=None) -> np.ndarray:
+    """Mutual nearest neighbours in L2 descriptor distance: matches0 [N] (-1 = none)."""
+    d0, d1 = np.asarray(desc0, np.float32), np.asarray(desc1, np.float32)
+    n, m = len(d0), len(d1)
+    if n == 0 or m == 0:
+        return np.full(n, -1, np.int64)
+    dist = np.sum(d0**2, 1)[:, None] + np.sum(d1**2, 1)[None] - 2 * d0 @ d1.T
+    if mask0 is not None:
+        dist[~np.asarray(mask0, bool)] = np.inf
+    if mask1 is not None:
+        dist[:, ~np.asarray(mask1, bool)] = np.inf
+    j = np.argmin(dist, 1)
+    i = np.argmin(dist, 0)
+    ok = (i[j] == np.arange(n)) & np.isfinite(dist[np.arange(n), j])
+    return np.where(ok, j, -1)
 
 
 def descriptor_distances(desc0: np.ndarray, desc1: np.ndarray) -> np.ndarray:

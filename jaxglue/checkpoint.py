@@ -53,6 +53,19 @@ def resolve(path: str | os.PathLike) -> Path:
     return folder
 
 
+def model_folder(path: str | os.PathLike) -> Path:
+    """The model folder that `path` names: itself when it holds a saved model (:data:`META`),
+    a shipped model's folder for its name, or a training run's ``best/`` model (else
+    ``latest/``) for a run folder. Anything else comes back as given (``load`` then says
+    what is missing)."""
+    p = resolve(path)
+    if not (p / META).is_file():
+        for sub in ("best", "latest"):
+            if (p / sub / META).is_file():
+                return p / sub
+    return p
+
+
 def write_atomic(path: str | os.PathLike, text: str) -> None:
     """Write a small text file so that a crash leaves the old or the new content, never a
     truncated file (temporary sibling, fsync, rename)."""
@@ -275,9 +288,10 @@ def read_metadata(path: str | os.PathLike) -> dict:
 
 
 def load(path: str | os.PathLike) -> MatcherParams:
-    """Load weights and config saved by :func:`save` (or by ``train.py``), or a shipped model
-    by name: ``load("pretrained")`` (see :data:`PRETRAINED`)."""
-    path = resolve(path).absolute()
+    """Load weights and config saved by :func:`save`, a training run's best model (its folder,
+    as ``train.py`` writes it; see :func:`model_folder`), or a shipped model by name:
+    ``load("pretrained")`` (see :data:`PRETRAINED`)."""
+    path = model_folder(path).absolute()
     meta = read_metadata(path)
     try:
         config = MatcherConfig.from_dict(meta["model"])

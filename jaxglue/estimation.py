@@ -20,7 +20,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from jaxglue.data.homography import corner_error
+from jaxglue.geometry import corner_error
 
 MIN_POSE_MATCHES = 5
 MIN_HOMOGRAPHY_MATCHES = 4

@@ -34,11 +34,14 @@ from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
-from jaxglue import baselines, estimation, geometry
+from jaxglue import baselines, checkpoint, estimation, geometry, viz
 from jaxglue.api import bucket_size, match
 from jaxglue.data import DataError
 from jaxglue.data.motion import pose_with_error
+from jaxglue.data.homography import perturb_homography
 from jaxglue.data.pairs import EvalPair
+from jaxglue.data.splits import DATASETS, ConcatDataset, DataConfig, Subset, build_splits
+from jaxglue.features import DESCRIPTOR_DIM
 from jaxglue.metrics import MatchCounts, match_counts
 from jaxglue.model import MatcherParams
 from jaxglue.prior import Prior, prior_from_homography, prior_from_keypoint_depth
@@ -136,14 +139,14 @@ class Method(NamedTuple):
 def model_method(name: str, params: MatcherParams, use_prior: bool = True) -> Method:
     """A checkpoint as a method; use_prior=False runs a prior model with ``prior=None`` (no
     motion estimate: the SLAM case of a lost or missing IMU)."""
-    # threshold 0 once; any threshold t is then "score > t" (extract_matches is mutual-then-threshold)
-    p0 = MatcherParams(params.variables, dataclasses.replace(params.config, match_threshold=0.0))
     with_prior = use_prior and params.config.uses_prior
 
     def run(pair: EvalPair, pp: Prior | None):
         prior = pp if with_prior else None
-        r = match(p0, (pair.feats0.kpts, pair.feats1.kpts), (pair.feats0.desc, pair.feats1.desc), prior,
-                  image_size=(pair.size0, pair.size1), scores=(pair.feats0.scores, pair.feats1.scores))
+        # threshold 0 once; any threshold t is then "score > t" (extract_matches is mutual-then-threshold)
+        r = match(params, (pair.feats0.kpts, pair.feats1.kpts), (pair.feats0.desc, pair.feats1.desc), prior,
+                  image_size=(pair.size0, pair.size1), scores=(pair.feats0.scores, pair.feats1.scores),
+                  threshold=0.0)
         return r.matches0, r.matching_scores0
 
     return Method(name, run, with_prior, params)
@@ -181,8 +184,6 @@ def pair_prior(pair: EvalPair, level: NoiseLevel, rng: np.random.Generator) -> P
 
 def _homography_with_error(pair: EvalPair, level: NoiseLevel, rng) -> np.ndarray:
     # a rotation error of r degrees moves image points by ~f tan(r); with f ~ the image width
-    from jaxglue.data.homography import perturb_homography
-
     px = pair.size0[1] * math.tan(math.radians(level.rot_deg))
     return perturb_homography(pair.H_gt, pair.size0, rng, px)
 
@@ -335,8 +336,6 @@ def back_to_back_ms(m: Method, pairs: list, repeats: int = 3) -> float | None:
 
 
 def _draw(pair: EvalPair, m: Method, m0, pp: Prior, folder: Path, log) -> None:
-    from jaxglue import viz
-
     folder.mkdir(parents=True, exist_ok=True)
     try:
         img0, img1 = pair.images()
@@ -501,8 +500,6 @@ def markdown_table(res: dict, cfg: EvalConfig) -> str:
 
 def write_outputs(res: dict, cfg: EvalConfig, out_dir: Path, meta: dict) -> dict[str, Path]:
     """results.json (+ per-pair records in pairs.jsonl), results.md and the plots."""
-    from jaxglue import viz
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     records = res.pop("records", [])
@@ -543,23 +540,16 @@ def _jsonable(x):
 def resolve_checkpoint(path: str | Path) -> tuple[str, MatcherParams, dict]:
     """(row name, params, metadata) of a model folder (jaxglue.json inside) or of a training
     run folder (its best/ model, else latest/). EvaluationError with what was expected."""
-    from jaxglue import checkpoint
-
     try:
-        p = checkpoint.resolve(path)  # a folder, or a shipped model name ("pretrained")
+        p = checkpoint.model_folder(path)  # a folder, a run folder, or a shipped model name ("pretrained")
     except ValueError as e:
         raise EvaluationError(f"--ckpt: {e}") from e
     if not p.exists():
         raise EvaluationError(f"--ckpt: {p} does not exist (nor is it a shipped model: "
                               f"{', '.join(checkpoint.PRETRAINED)})")
     if not (p / checkpoint.META).is_file():
-        for sub in ("best", "latest"):
-            if (p / sub / checkpoint.META).is_file():
-                p = p / sub
-                break
-        else:
-            raise EvaluationError(f"--ckpt: {p} is neither a jaxglue model folder (with {checkpoint.META}) nor a "
-                                  f"training run folder (with best/ or latest/)")
+        raise EvaluationError(f"--ckpt: {p} is neither a jaxglue model folder (with {checkpoint.META}) nor a "
+                              f"training run folder (with best/ or latest/)")
     try:
         meta = checkpoint.read_metadata(p)
         params = checkpoint.load(p)
@@ -574,8 +564,6 @@ def resolve_checkpoint(path: str | Path) -> tuple[str, MatcherParams, dict]:
 def data_config_for(metas: list[dict], overrides: dict):
     """The DataConfig to evaluate on: the first checkpoint's training data settings (same
     synthetic world, features and cache), with the given overrides (None = keep)."""
-    from jaxglue.training import DATASETS, DataConfig
-
     base: dict = {}
     for m in metas:
         d = m.get("extra", {}).get("configs", {}).get("data")
@@ -601,12 +589,10 @@ def data_config_for(metas: list[dict], overrides: dict):
 def evaluation_pairs(dcfg, split: str, limit: int | None, log=print):
     """The pairs of `split` ("train" | "val" | "test" | "all") with at most `limit` of them
     (evenly spaced, deterministic)."""
-    from jaxglue.training import ConcatDataset, Subset, TrainingError, build_splits
-
     which = ("train", "val", "test") if split == "all" else (split,)
     try:
         splits = build_splits(dcfg, log, which=which, require_train=False)
-    except (TrainingError, DataError) as e:
+    except DataError as e:
         raise EvaluationError(str(e)) from e
     parts = [splits[s] for s in which]
     ds = parts[0] if len(parts) == 1 else ConcatDataset([p for part in parts for p in part.parts])
@@ -651,8 +637,6 @@ def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, lim
     compute_dtypes: run every checkpoint in each of these matrix-product dtypes (one row each);
     None = each in the dtype it was saved with.
     """
-    from jaxglue.features import DESCRIPTOR_DIM
-
     if limit is not None and (not isinstance(limit, int) or limit < 1):
         raise EvaluationError(f"--limit: expected at least 1 pair, got {limit!r}")
     if split not in ("test", "val", "train", "all"):

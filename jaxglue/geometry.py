@@ -31,6 +31,7 @@ from typing import Literal
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxglue import checks
 
@@ -452,3 +453,53 @@ def fundamental_matrix(K_A: Array, K_B: Array, T_AB: Array) -> Array:
     K_A, K_B, T_AB = jnp.asarray(K_A), jnp.asarray(K_B), jnp.asarray(T_AB)
     E = hat(T_AB[..., :3, 3]) @ T_AB[..., :3, :3]
     return jnp.swapaxes(jnp.linalg.inv(K_B), -1, -2) @ E @ jnp.linalg.inv(K_A)
+
+
+# ----------------------------------------------------------------------------- evaluation geometry (NumPy)
+
+def corner_error(H_est: np.ndarray, H_gt: np.ndarray, size0: tuple[int, int]) -> float:
+    """Mean distance (px) of image 0's four corners mapped by H_est and H_gt (NumPy, float64);
+    size0 = (H, W)."""
+    h, w = size0
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], np.float64)
+
+    def warp(H):
+        q = corners @ np.asarray(H, np.float64).T
+        return q[:, :2] / q[:, 2:]
+
+    return float(np.mean(np.linalg.norm(warp(H_est) - warp(H_gt), axis=1)))
+
+
+def overlap_fraction(depth_a, depth_b, K_a, K_b, T_ab, step=8, max_rel=0.05) -> float:
+    """Fraction of A's valid grid pixels visible in B (in front, inside, consistent depth).
+
+    NumPy (float64): the number of valid pixels changes per frame, and eager JAX would compile
+    every op anew for each count (seconds per pair)."""
+    H, W = depth_a.shape
+    vv, uu = np.mgrid[step // 2:H:step, step // 2:W:step]
+    z = depth_a[vv.ravel(), uu.ravel()].astype(np.float64)
+    ok = z > 0
+    if not ok.any():
+        return 0.0
+    K_a, K_b, T_ab = (np.asarray(x, np.float64) for x in (K_a, K_b, T_ab))
+    u, v, z = uu.ravel()[ok], vv.ravel()[ok], z[ok]
+    X = np.stack([(u - K_a[0, 2]) / K_a[0, 0] * z, (v - K_a[1, 2]) / K_a[1, 1] * z, z], 1)
+    Xb = X @ T_ab[:3, :3].T + T_ab[:3, 3]
+    zb = Xb[:, 2]
+    front = zb > 1e-6
+    zs = np.where(front, zb, 1.0)
+    ub = K_b[0, 0] * Xb[:, 0] / zs + K_b[0, 2]
+    vb = K_b[1, 1] * Xb[:, 1] / zs + K_b[1, 2]
+    Hb, Wb = depth_b.shape
+    ui, vi = np.round(ub).astype(np.int64), np.round(vb).astype(np.int64)
+    inside = front & (ui >= 0) & (ui < Wb) & (vi >= 0) & (vi < Hb)
+    db = np.zeros_like(zb)
+    db[inside] = depth_b[vi[inside], ui[inside]]
+    vis = inside & (db > 0) & (np.abs(zb - db) <= max_rel * db)
+    return float(vis.sum() / ok.sum())
+
+
+def overlap_score(depth_a, depth_b, K_a, K_b, T_ab, step=8, max_rel=0.05) -> float:
+    """min(overlap A->B, overlap B->A)."""
+    return min(overlap_fraction(depth_a, depth_b, K_a, K_b, T_ab, step, max_rel),
+               overlap_fraction(depth_b, depth_a, K_b, K_a, np.linalg.inv(T_ab), step, max_rel))

@@ -16,6 +16,7 @@ Projection loss: positives are mutual minima of the GT reprojection distance wit
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -35,6 +36,14 @@ def negative_loss(log_P: Array, neg0: Array, neg1: Array) -> Array:
     return -_safe_mean(total, jnp.sum(neg0, -1) + jnp.sum(neg1, -1))
 
 
+def _check_loss_shapes(log_P, gt_matches0, gt_matches1, mask0, mask1, dist=None) -> None:
+    B, N1, M1 = log_P.shape
+    chex.assert_shape([gt_matches0, mask0], (B, N1 - 1))
+    chex.assert_shape([gt_matches1, mask1], (B, M1 - 1))
+    if dist is not None:
+        chex.assert_shape(dist, (B, N1 - 1, M1 - 1))
+
+
 def matching_loss(log_P: Array, gt_matches0: Array, gt_matches1: Array,
                   mask0: Array, mask1: Array) -> Array:
     """SuperGlue's loss (2 positive + negative).
@@ -47,6 +56,7 @@ def matching_loss(log_P: Array, gt_matches0: Array, gt_matches1: Array,
     Returns:
       loss: [B].
     """
+    _check_loss_shapes(log_P, gt_matches0, gt_matches1, mask0, mask1)
     pos0 = (gt_matches0 >= 0) & mask0
     j = jnp.clip(gt_matches0, 0, log_P.shape[2] - 2)
     lp = jnp.take_along_axis(log_P[:, :-1, :-1], j[..., None], 2)[..., 0]  # [B, N]
@@ -85,6 +95,7 @@ def projection_loss(log_P: Array, dist: Array, gt_matches0: Array, gt_matches1: 
     Returns:
       loss: [B].
     """
+    _check_loss_shapes(log_P, gt_matches0, gt_matches1, mask0, mask1, dist)
     pos = projection_positives(dist, mask0, mask1, margin)  # [B, N, M]
     d = jnp.where(pos, dist, 0.0)
     w = jnp.where(pos, jnp.exp(th - d), 0.0)

@@ -50,20 +50,3 @@ def match_counts(pred_matches0: np.ndarray, gt_matches0: np.ndarray, mask0: np.n
     fp = int(np.sum(has_pred & (pred != gt)))
     fn = int(np.sum(has_gt & (pred != gt)))
     return MatchCounts(tp, fp, fn)
-
-
-def mutual_nearest_neighbour(desc0: np.ndarray, desc1: np.ndarray, mask0=None, mask1=None) -> np.ndarray:
-    """Mutual nearest neighbours in L2 descriptor distance: matches0 [N] (-1 = none)."""
-    d0, d1 = np.asarray(desc0, np.float32), np.asarray(desc1, np.float32)
-    n, m = len(d0), len(d1)
-    if n == 0 or m == 0:
-        return np.full(n, -1, np.int64)
-    dist = np.sum(d0**2, 1)[:, None] + np.sum(d1**2, 1)[None] - 2 * d0 @ d1.T
-    if mask0 is not None:
-        dist[~np.asarray(mask0, bool)] = np.inf
-    if mask1 is not None:
-        dist[:, ~np.asarray(mask1, bool)] = np.inf
-    j = np.argmin(dist, 1)
-    i = np.argmin(dist, 0)
-    ok = (i[j] == np.arange(n)) & np.isfinite(dist[np.arange(n), j])
-    return np.where(ok, j, -1)

@@ -31,6 +31,7 @@ from __future__ import annotations
 from functools import partial
 from typing import NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -143,6 +144,12 @@ def cross_sqdist(kpts_pred: Array, valid: Array, kpts_other: Array, size_other,
     Returns:
       d2: [..., N, M] in normalised units.
     """
+    kpts_pred, kpts_other, valid = jnp.asarray(kpts_pred), jnp.asarray(kpts_other), jnp.asarray(valid)
+    chex.assert_axis_dimension(kpts_pred, -1, 2)
+    chex.assert_axis_dimension(kpts_other, -1, 2)
+    chex.assert_shape(valid, kpts_pred.shape[:-1])
+    if metric is not None:
+        chex.assert_shape(metric, (*kpts_pred.shape, 2))
     x_pred = normalize_keypoints(kpts_pred, size_other)
     x_other = normalize_keypoints(kpts_other, size_other)
     if metric is None:
@@ -151,7 +158,7 @@ def cross_sqdist(kpts_pred: Array, valid: Array, kpts_other: Array, size_other,
         d = x_other[..., None, :, :] - x_pred[..., :, None, :]           # [..., N, M, 2]
         md = jnp.einsum("...nij,...nmj->...nmi", jnp.asarray(metric, d.dtype), d)
         d2 = jnp.sum(md * md, -1)
-    return jnp.where(jnp.asarray(valid, bool)[..., :, None], d2, 0.0)
+    return jnp.where(valid.astype(bool)[..., :, None], d2, 0.0)
 
 
 def self_sqdist(kpts: Array, size) -> Array:

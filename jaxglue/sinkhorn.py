@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from functools import partial
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -175,6 +176,11 @@ def _scaling(scores: Array, alpha: Array, iters: int, mask0: Array, mask1: Array
 
 
 def _masks(scores, mask0, mask1):
+    chex.assert_rank(scores, {2, 3, 4})
+    if mask0 is not None:
+        chex.assert_shape(mask0, scores.shape[:-1])
+    if mask1 is not None:
+        chex.assert_shape(mask1, (*scores.shape[:-2], scores.shape[-1]))
     *batch, M, N = scores.shape
     mask0 = jnp.ones((*batch, M), bool) if mask0 is None else jnp.asarray(mask0, bool)
     mask1 = jnp.ones((*batch, N), bool) if mask1 is None else jnp.asarray(mask1, bool)

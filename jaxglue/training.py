@@ -17,6 +17,7 @@ moment leaves the previous complete checkpoint.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -32,95 +33,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, PartitionSpec as P
 
-from jaxglue import checkpoint, losses
+from jaxglue import checkpoint, losses, viz
+from jaxglue.baselines import mutual_nearest_neighbour
+from jaxglue.convert import with_prior
 from jaxglue.data import DataError
+from jaxglue.data.splits import DataConfig, build_splits
 from jaxglue.data.pairs import TrainingBatch, iterate_batches
 from jaxglue.metrics import MatchCounts, match_counts
 from jaxglue.model import MatcherConfig, MatcherParams, extract_matches, forward, init_variables, sigmas
-
-DATASETS = ("synthetic", "eth3d", "tum", "interiornet", "hpatches", "homography")
-
-
-@dataclasses.dataclass(frozen=True)
-class DataConfig:
-    """Which pairs to train on. ``dataset`` may join several names with commas."""
-
-    dataset: str = "synthetic"
-    data_root: str | None = None      # comma-separated, one per dataset (synthetic: unused)
-    cache_dir: str = "cache"          # generated data, features, pair lists
-    keypoints: int = 512
-    extractor: str = "sift"
-    synthetic_sequences: int = 6
-    synthetic_duration_s: float = 8.0
-    synthetic_texture_dir: str | None = None  # photographs mixed into the synthetic textures
-    max_pairs: int | None = None      # per sequence; None = the paper's per-dataset value
-    max_eval_pairs: int | None = None  # per sequence in val / test (None = as max_pairs)
-    homography_noise_px: float = 10.0
-    # training prior = GT pose + U(0, deg) rotation / U(0, cm) translation error, a new draw
-    # per epoch (validation: one fixed draw); 0 and 0 = the pairs' own priors
-    prior_noise_deg: float = 2.0
-    prior_noise_cm: float = 4.0
-    # one-sequence datasets (or those named here) are split by frames: "name=START:END" items
-    # give the test frames, comma-separated (default: the last 20 %); see pairs.frame_splits
-    test_frames: str | None = None
-    guard_frames: int = 30            # frames dropped between test and the other splits
-    refine_gt: bool = False           # re-estimate GT poses per pair (groundtruth.refine_relative_pose)
-    seed: int = 0
-
-    def __post_init__(self):
-        names = [x.strip() for x in str(self.dataset).split(",")]
-        bad = [x for x in names if x not in DATASETS]
-        if not isinstance(self.dataset, str) or bad:
-            raise ValueError(f"DataConfig.dataset (--dataset): unknown dataset {bad[0] if bad else self.dataset!r}; "
-                             f"expected one of {', '.join(DATASETS)}, or several joined by commas")
-        if self.extractor not in ("sift", "orb"):
-            raise ValueError(f"DataConfig.extractor (--extractor): expected 'sift' or 'orb', got {self.extractor!r}")
-        for field, flag, lo in (("keypoints", "--keypoints", 1), ("synthetic_sequences", "--synthetic-sequences", 1),
-                                ("max_pairs", "--max-pairs", 1), ("max_eval_pairs", "--max-eval-pairs", 1),
-                                ("seed", "--seed", 0)):
-            v = getattr(self, field)
-            if v is None and field.startswith("max_"):
-                continue
-            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-                raise ValueError(f"DataConfig.{field} ({flag}): expected an int >= {lo}, got {v!r}")
-        for field, flag in (("synthetic_duration_s", "--synthetic-duration"), ("homography_noise_px", "homography_noise_px"),
-                            ("prior_noise_deg", "--prior-noise-deg"), ("prior_noise_cm", "--prior-noise-cm")):
-            v = getattr(self, field)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (field == "synthetic_duration_s" and v == 0):
-                raise ValueError(f"DataConfig.{field} ({flag}): expected a finite number "
-                                 f"{'> 0' if field == 'synthetic_duration_s' else '>= 0'}, got {v!r}")
-        if self.prior_noise_deg < 0 or self.prior_noise_cm < 0:
-            raise ValueError("DataConfig.prior_noise_deg / prior_noise_cm: expected >= 0")
-        if self.guard_frames < 0:
-            raise ValueError(f"DataConfig.guard_frames: expected >= 0, got {self.guard_frames}")
-        parse_test_frames(self.test_frames)
-
-    @property
-    def prior_noise(self) -> tuple[float, float] | None:
-        """(max rotation deg, max translation m) of the training prior error, or None."""
-        if self.prior_noise_deg == 0 and self.prior_noise_cm == 0:
-            return None
-        return self.prior_noise_deg, self.prior_noise_cm / 100.0
-
-
-def parse_test_frames(text: str | None) -> dict[str, tuple[int, int]]:
-    """ "tum=450:540,eth3d=300:373" -> {"tum": (450, 540), ...} (half-open frame ranges)."""
-    out: dict[str, tuple[int, int]] = {}
-    for item in (x.strip() for x in (text or "").split(",")):
-        if not item:
-            continue
-        try:
-            name, rng = item.split("=")
-            a, b = (int(v) for v in rng.split(":"))
-        except ValueError:
-            raise ValueError(f"--test-frames: expected NAME=START:END items (e.g. 'tum=450:540'), got {item!r}") from None
-        if name not in DATASETS or not 0 <= a < b:
-            raise ValueError(f"--test-frames: {item!r}: expected a dataset name of {DATASETS} and 0 <= START < END")
-        out[name] = (a, b)
-    return out
-
+from jaxglue.parallel import any_process, barrier, device_mesh, gather, process_slice, shard, to_host
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
@@ -294,210 +217,6 @@ def make_eval_step(model_cfg: MatcherConfig, tcfg: TrainConfig) -> Callable:
     return jax.jit(chunked)
 
 
-def device_mesh(devices=None) -> Mesh:
-    """1-D data-parallel mesh over `devices` (default: every device of every process)."""
-    return Mesh(np.array(jax.devices() if devices is None else devices), ("data",))
-
-
-def shard(tree, mesh: Mesh, batch_axis: bool):
-    """Put a pytree of host arrays on the mesh: split the leading (batch) axis over the
-    devices, or replicate. With several processes each passes its own slice of the batch
-    (:func:`process_slice`) and identical replicated values; JAX assembles the global array."""
-    spec = NamedSharding(mesh, P("data") if batch_axis else P())
-    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(spec, np.asarray(x)), tree)
-
-
-def process_slice(tree, index: int | None = None, count: int | None = None):
-    """This process's share of a global batch (leading axis split evenly into `count` parts)."""
-    index = jax.process_index() if index is None else index
-    count = jax.process_count() if count is None else count
-    if count == 1:
-        return tree
-
-    def cut(x):
-        per = len(x) // count
-        return x[index * per:(index + 1) * per]
-
-    return jax.tree.map(cut, tree)
-
-
-def to_host(tree):
-    """NumPy copies of replicated device arrays (also of arrays spanning several processes)."""
-    def one(x):
-        if isinstance(x, jax.Array) and not x.is_fully_addressable:
-            return np.asarray(x.addressable_data(0))
-        return np.asarray(x)
-
-    return jax.tree.map(one, tree)
-
-
-def gather(x) -> np.ndarray:
-    """The global value of a batch-sharded array on every process."""
-    if not isinstance(x, jax.Array) or x.is_fully_addressable:
-        return np.asarray(x)
-    from jax.experimental import multihost_utils
-
-    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-
-
-def _barrier(name: str) -> None:
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(name)
-
-
-def _any_process(flag: bool) -> bool:
-    """True on every process when `flag` is True on any (stop decisions must agree)."""
-    if jax.process_count() == 1:
-        return flag
-    from jax.experimental import multihost_utils
-
-    return bool(np.any(multihost_utils.process_allgather(np.array([flag]))))
-
-
-# ----------------------------------------------------------------------------- datasets
-
-def _default_pairs(name: str, seq) -> dict:
-    # the paper's per-dataset rules; sequences without IMU use the perturbed-GT protocol
-    gap, pairs = {"eth3d": (8, 200), "tum": (10, 300), "interiornet": (10, 300)}.get(name, (10, 300))
-    motion = "imu" if (seq.imu is not None and seq.gravity_world is not None) else "perturbed"
-    return dict(max_gap=gap, max_pairs=pairs, motion=motion)
-
-
-class ConcatDataset:
-    """Several datasets behind one example(k, n) index."""
-
-    def __init__(self, parts: list):
-        # frames that could not be read while selecting pairs: (name, reason)
-        self.failures = [f for p in parts for f in getattr(p, "failures", [])]
-        self.parts = [p for p in parts if len(p)]
-        self.offsets = np.cumsum([0] + [len(p) for p in self.parts])
-
-    def __len__(self) -> int:
-        return int(self.offsets[-1])
-
-    def _locate(self, k: int):
-        i = int(np.searchsorted(self.offsets, k, side="right") - 1)
-        return self.parts[i], k - int(self.offsets[i])
-
-    def example(self, k: int, n: int, draw: int | None = None):
-        part, kk = self._locate(k)
-        return part.example(kk, n, draw=draw)
-
-    def eval_pair(self, k: int):
-        part, kk = self._locate(k)
-        return part.eval_pair(kk)
-
-    def subset(self, count: int, seed: int = 0) -> "Subset":
-        idx = np.random.default_rng(seed).permutation(len(self))[:count]
-        return Subset(self, np.sort(idx))
-
-
-class Subset:
-    def __init__(self, base, idx):
-        self.base, self.idx = base, idx
-
-    def __len__(self) -> int:
-        return len(self.idx)
-
-    def example(self, k: int, n: int, draw: int | None = None):
-        return self.base.example(int(self.idx[k]), n, draw=draw)
-
-    def eval_pair(self, k: int):
-        return self.base.eval_pair(int(self.idx[k]))
-
-
-def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train", "val", "test"),
-                 require_train: bool = True) -> dict[str, ConcatDataset]:
-    """train / val / test datasets (split by sequence) for the names in ``dcfg.dataset``.
-
-    Only the splits in `which` are mined (the others come back empty); an empty training
-    split is a TrainingError when `require_train`.
-    """
-    from jaxglue.data import (HomographyDataset, estimate_gravity, random_pairs_from_folder, read_eth3d,
-                              read_hpatches, read_interiornet, read_tum)
-    from jaxglue.data import synthetic as syn
-    from jaxglue.data.pairs import PairConfig, PairDataset, frame_splits, split_sequences
-    from jaxglue.features import FeatureConfig
-
-    names = [n.strip() for n in dcfg.dataset.split(",") if n.strip()]
-    for n in names:
-        if n not in DATASETS:
-            raise TrainingError(f"--dataset: unknown dataset {n!r}; choose from {', '.join(DATASETS)}")
-    roots = [r.strip() for r in dcfg.data_root.split(",")] if dcfg.data_root else []
-    needs_root = [n for n in names if n != "synthetic"]
-    if len(roots) != len(needs_root):
-        raise TrainingError(f"--data-root: give one folder per non-synthetic dataset ({', '.join(needs_root) or 'none'}), "
-                            f"comma-separated; got {len(roots)}")
-    root_of = dict(zip(needs_root, roots))
-    cache = Path(dcfg.cache_dir)
-    feat = FeatureConfig(extractor=dcfg.extractor, max_keypoints=dcfg.keypoints, fill_random=True)
-    splits: dict[str, list] = {"train": [], "val": [], "test": []}
-    for name in names:
-        if name in ("hpatches", "homography"):
-            root = Path(root_of[name])
-            pairs = read_hpatches(root) if name == "hpatches" else random_pairs_from_folder(root, seed=dcfg.seed)
-            seq_names = sorted({p.name.split("/")[0] for p in pairs})
-            sp = split_sequences(seq_names)
-            for split, members in sp.items():
-                sel = [p for p in pairs if p.name.split("/")[0] in members]
-                if sel and split in which:
-                    splits[split].append(HomographyDataset(sel, name, feat, cache, dcfg.homography_noise_px, dcfg.seed))
-            continue
-        if name == "synthetic":
-            scfg = syn.SyntheticConfig(sequences=dcfg.synthetic_sequences, duration_s=dcfg.synthetic_duration_s,
-                                       texture_dir=dcfg.synthetic_texture_dir, seed=dcfg.seed)
-            out = cache / "synthetic" / f"seed{dcfg.seed}"
-            t0 = time.perf_counter()
-            paths = syn.generate(out, scfg, progress=lambda i, m: log(
-                f"synthetic: rendered sequence {i + 1}/{scfg.sequences} ({m['frames']} frames, {m['render_s']:.0f} s)"))
-            if time.perf_counter() - t0 > 1:
-                log(f"synthetic: {scfg.sequences} sequences ready in {time.perf_counter() - t0:.0f} s under {out}")
-            seqs = [s for p in paths for s in read_eth3d(p)]
-        else:
-            reader = {"eth3d": read_eth3d, "tum": read_tum, "interiornet": read_interiornet}[name]
-            try:
-                seqs = reader(Path(root_of[name]))
-            except DataError as e:
-                raise TrainingError(f"--data-root for {name}: {e}") from e
-            for s in seqs:
-                if s.imu is not None and s.gravity_world is None and s.gt_t is not None:
-                    s.gravity_world = estimate_gravity(s)
-        test_frames = parse_test_frames(dcfg.test_frames)
-        by_frames = len(seqs) < 3 or name in test_frames
-        sp = split_sequences([s.name for s in seqs]) if not by_frames else None
-        for s in seqs:
-            base = _default_pairs(name, s)
-            if dcfg.max_pairs is not None:
-                base["max_pairs"] = dcfg.max_pairs
-            if by_frames:
-                ranges = frame_splits(len(s), test_frames.get(name), guard=dcfg.guard_frames, val_guard=base["max_gap"])
-            for split in which:
-                kw = dict(base)
-                if split != "train" and dcfg.max_eval_pairs is not None:
-                    kw["max_pairs"] = min(kw["max_pairs"], dcfg.max_eval_pairs)
-                if by_frames:
-                    if not ranges[split]:
-                        continue
-                    kw["frames"] = ranges[split]
-                elif s.name not in sp[split]:
-                    continue
-                t0 = time.perf_counter()
-                noise = dcfg.prior_noise if split != "test" else None
-                ds = PairDataset([s], name, feat, PairConfig(seed=dcfg.seed, refine_gt=dcfg.refine_gt, **kw), cache,
-                                 prior_noise=noise)
-                if time.perf_counter() - t0 > 2 or by_frames:
-                    where = f" (frames {', '.join(f'{a}-{b - 1}' for a, b in kw['frames'])})" if by_frames else ""
-                    log(f"{name}/{s.name}: {len(ds)} {split} pairs{where} ({time.perf_counter() - t0:.0f} s)")
-                splits[split].append(ds)
-    out = {k: ConcatDataset(v) for k, v in splits.items()}
-    if require_train and len(out["train"]) == 0:
-        raise TrainingError(f"no training pairs passed the filters for {dcfg.dataset} "
-                            f"(overlap >= 0.3, >= 50 GT matches, initial pose within 0.1 m / 8 deg)")
-    return out
-
-
 # ----------------------------------------------------------------------------- checkpoints
 
 def save_state(workdir: Path, state: TrainState, meta: dict) -> None:
@@ -618,21 +337,18 @@ def evaluate_split(eval_step, variables, ds, tcfg: TrainConfig, n: int, mesh: Me
 
 def mutual_nn_split(ds, n: int) -> dict:
     """Mutual-nearest-neighbour descriptor matching on the same keypoints (the baseline)."""
-    from jaxglue.metrics import mutual_nearest_neighbour
 
     counts = MatchCounts(0, 0, 0)
     for k in range(len(ds)):
-        fields, _, gt0, _, _ = ds.example(k, n)
-        m0 = mutual_nearest_neighbour(fields[2], fields[3], fields[6], fields[7])
-        counts = counts + match_counts(m0, gt0, fields[6])
+        ex = ds.example(k, n)
+        m0 = mutual_nearest_neighbour(ex.pair.desc0, ex.pair.desc1, ex.pair.mask0, ex.pair.mask1)
+        counts = counts + match_counts(m0, ex.gt_matches0, ex.pair.mask0)
     return {"precision": counts.precision, "recall": counts.recall, "f1": counts.f1, "pairs": len(ds)}
 
 
 def _initial_params(path: str, requested: MatcherConfig, log) -> tuple[MatcherParams, MatcherConfig]:
     """Weights to start from (--init). The checkpoint's architecture wins over the model flags;
     a no-prior model (e.g. imported SuperGlue) is switched to the requested prior mode."""
-    from jaxglue.convert import with_prior
-
     try:
         params = checkpoint.load(path)
     except ValueError as e:
@@ -649,6 +365,42 @@ def _initial_params(path: str, requested: MatcherConfig, log) -> tuple[MatcherPa
     return params, params.config
 
 
+@contextlib.contextmanager
+def _graceful_stop(log, workdir: Path):
+    """While inside: the first Ctrl-C / SIGTERM sets ``stop["flag"]`` (the loop finishes its
+    step, saves and exits cleanly); a second one leaves at once (every checkpoint on disk is
+    complete). Handlers are installed only in the main thread and restored on exit."""
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):
+        name = signal.Signals(signum).name
+        if stop["flag"]:
+            log(f"{name} again: aborting without saving; the last saved state is in {workdir / 'state'}")
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(128 + signum)
+        stop["flag"] = True
+        log(f"{name}: saving the current state, then stopping (Ctrl-C again to abort)")
+
+    handled = (signal.SIGINT, signal.SIGTERM)
+    old_handlers = {sig: signal.signal(sig, on_signal) for sig in handled} if _main_thread() else {}
+    try:
+        yield stop
+    finally:
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+
+
+def _test_split(eval_step, variables, ds, tcfg: TrainConfig, n: int, mesh: Mesh, log) -> dict:
+    """The best model and mutual NN on the test split (logged)."""
+    test = {"model": evaluate_split(eval_step, shard(variables, mesh, False), ds, tcfg, n, mesh),
+            "mutual_nn": mutual_nn_split(ds, n)}
+    m, b = test["model"], test["mutual_nn"]
+    log(f"test split ({m['pairs']} pairs): model P {m['precision']:.3f} R {m['recall']:.3f} F1 {m['f1']:.3f} | "
+        f"mutual NN P {b['precision']:.3f} R {b['recall']:.3f} F1 {b['f1']:.3f}")
+    return test
+
+
 def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Path, resume: bool = False,
           init_from: str | None = None, progress: bool = True, log=print) -> dict:
     """Train; returns a summary (best validation loss, steps, times). Raises TrainingError."""
@@ -661,7 +413,7 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
     if not main:
         log, progress = (lambda *_: None), False
     _check_workdir(workdir, cfgs, resume)
-    _barrier("jaxglue-workdir-checked")  # before process 0 writes config.json
+    barrier("jaxglue-workdir-checked")  # before process 0 writes config.json
     if mcfg.descriptor_dim != {"sift": 128, "orb": 256}[dcfg.extractor]:
         raise TrainingError(f"model descriptor_dim {mcfg.descriptor_dim} does not match the {dcfg.extractor} "
                             f"descriptors ({ {'sift': 128, 'orb': 256}[dcfg.extractor] })")
@@ -670,10 +422,13 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
         raise TrainingError(f"--batch-size {tcfg.batch_size} must be a multiple of the {mesh.size} devices")
     # process 0 renders / mines first; the others then read its caches (or build their own)
     if not main:
-        _barrier("jaxglue-data")
-    splits = build_splits(dcfg, log)
+        barrier("jaxglue-data")
+    try:
+        splits = build_splits(dcfg, log)
+    except DataError as e:  # a run that cannot start: say why, as every other start failure
+        raise TrainingError(str(e)) from e
     if main:
-        _barrier("jaxglue-data")
+        barrier("jaxglue-data")
     val = splits["val"] if len(splits["val"]) else splits["train"]
     val = val.subset(min(tcfg.val_pairs, len(val)), tcfg.seed) if len(val) > tcfg.val_pairs else val
     log(f"pairs: {len(splits['train'])} train, {len(splits['val'])} val (using {len(val)}), "
@@ -704,20 +459,6 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
     train_step = make_train_step(mcfg, tcfg, tx, mesh)
     eval_step = make_eval_step(mcfg, tcfg)
 
-    stop = {"flag": False}
-
-    def on_signal(signum, frame):  # first Ctrl-C / SIGTERM: finish the step, save, exit cleanly
-        name = signal.Signals(signum).name
-        if stop["flag"]:  # second one: leave now; every checkpoint on disk is complete
-            log(f"{name} again: aborting without saving; the last saved state is in {workdir / 'state'}")
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(128 + signum)
-        stop["flag"] = True
-        log(f"{name}: saving the current state, then stopping (Ctrl-C again to abort)")
-
-    handled = (signal.SIGINT, signal.SIGTERM)
-    old_handlers = {sig: signal.signal(sig, on_signal) for sig in handled} if _main_thread() else {}
     t_start = time.perf_counter() - meta["elapsed_s"]
     steps_per_epoch = len(splits["train"]) // tcfg.batch_size
     if steps_per_epoch == 0:
@@ -737,7 +478,7 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
             save_state(workdir, to_host(state), meta)
         last_save.update(t=time.perf_counter(), step=step)
 
-    try:
+    with _graceful_stop(log, workdir) as stop:
         from tqdm import tqdm
 
         while meta["epoch"] < tcfg.epochs:
@@ -754,9 +495,9 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
                 # and resuming a finished run trains none
                 out_of_time = tcfg.max_minutes is not None and time.perf_counter() - t_start > 60 * tcfg.max_minutes
                 out_of_steps = tcfg.max_steps is not None and step >= tcfg.max_steps
-                if _any_process(stop["flag"] or out_of_time or out_of_steps):
-                    stop["flag"] = _any_process(stop["flag"])
-                    out_of_time = _any_process(out_of_time)
+                if any_process(stop["flag"] or out_of_time or out_of_steps):
+                    stop["flag"] = any_process(stop["flag"])
+                    out_of_time = any_process(out_of_time)
                     reason = "interrupt" if stop["flag"] else ("time budget" if out_of_time else "max steps")
                     break
                 t0 = time.perf_counter()
@@ -770,7 +511,7 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
                 meta["batch_in_epoch"] = k + 1
                 bar.set_postfix(loss=f"{loss:.3f}", pairs_s=f"{tcfg.batch_size / (time.perf_counter() - t0):.1f}")
                 bar.update(1)
-                if meta["batch_in_epoch"] < steps_per_epoch and _any_process(save_due()):
+                if meta["batch_in_epoch"] < steps_per_epoch and any_process(save_due()):
                     save_periodic()
             else:  # the epoch's batches ran out; with a stop pending, say why at its end
                 if stop["flag"] or (tcfg.max_steps is not None and step >= tcfg.max_steps):
@@ -815,21 +556,14 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
             if meta["bad_epochs"] >= tcfg.patience:
                 reason = f"early stop ({tcfg.patience} epochs without validation improvement)"
                 break
-    finally:
-        for sig_, h in old_handlers.items():
-            signal.signal(sig_, h)
     if main:
-        plot_curves(workdir)
+        viz.plot_curves(read_log(workdir / "log.jsonl") if (workdir / "log.jsonl").is_file() else [],
+                        workdir / "curves.png")
     test = None
     if len(splits["test"]) and best_variables is not None:
-        test = {"model": evaluate_split(eval_step, shard(best_variables, mesh, False), splits["test"], tcfg,
-                                        dcfg.keypoints, mesh),
-                "mutual_nn": mutual_nn_split(splits["test"], dcfg.keypoints)}
+        test = _test_split(eval_step, best_variables, splits["test"], tcfg, dcfg.keypoints, mesh, log)
         if main:
             checkpoint.write_atomic(workdir / "test.json", json.dumps(test, indent=2))
-        m, b = test["model"], test["mutual_nn"]
-        log(f"test split ({m['pairs']} pairs): model P {m['precision']:.3f} R {m['recall']:.3f} F1 {m['f1']:.3f} | "
-            f"mutual NN P {b['precision']:.3f} R {b['recall']:.3f} F1 {b['f1']:.3f}")
     summary = {"stopped": reason, "test": test, "steps": int(to_host(state.step)), "epochs": meta["epoch"], "best_val_loss": meta["best_val"],
                "elapsed_s": round(time.perf_counter() - t_start, 1), "workdir": str(workdir)}
     log(f"done ({reason}): {summary['steps']} steps, best val loss {meta['best_val']}; best model in {workdir / 'best'}")
@@ -866,43 +600,3 @@ def _main_thread() -> bool:
     import threading
 
     return threading.current_thread() is threading.main_thread()
-
-
-def plot_curves(workdir: Path) -> Path | None:
-    """curves.png from log.jsonl (train/val loss, validation F1, sigma)."""
-    log_file = Path(workdir) / "log.jsonl"
-    if not log_file.is_file():
-        return None
-    rows = read_log(log_file)
-    if not rows:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    steps = [r["step"] for r in rows]
-    fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
-    ax[0].plot(steps, [r["train_loss"] if r["train_loss"] is not None else np.nan for r in rows], "o-", label="train")
-    ax[0].plot(steps, [r["val_loss"] for r in rows], "o-", label="val")
-    ax[0].set(xlabel="step", ylabel="loss", title="loss")
-    ax[0].legend()
-    ax[1].plot(steps, [r["val_f1"] for r in rows], "o-", label="F1")
-    ax[1].plot(steps, [r["val_precision"] for r in rows], ".--", label="P")
-    ax[1].plot(steps, [r["val_recall"] for r in rows], ".--", label="R")
-    ax[1].set(xlabel="step", title="validation matching (conf. 0.2)", ylim=(0, 1))
-    ax[1].legend()
-    if rows[0].get("sigma") is not None:
-        s = np.array([r["sigma"] for r in rows])  # [epochs, L, 2]
-        for l in range(s.shape[1]):
-            ax[2].plot(steps, s[:, l, 0], label=f"layer {l + 1} self")
-            ax[2].plot(steps, s[:, l, 1], "--", label=f"layer {l + 1} cross")
-        ax[2].set(xlabel="step", title="sigma (normalised units)", yscale="log")
-        ax[2].legend(fontsize=7)
-    else:
-        ax[2].axis("off")
-    fig.tight_layout()
-    out = Path(workdir) / "curves.png"
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out

@@ -200,3 +200,36 @@ def plot_per_gap(res: dict, support_px: float, path: Path) -> Path:
     ax.legend(fontsize=7, loc="lower left")
     ax.set_title("per frame gap")
     return _save(fig, path)
+
+
+def plot_curves(rows: list[dict], out: Path) -> Path | None:
+    """The training curves (train/val loss, validation F1, sigma) of a run's log rows
+    (``training.read_log``) as a picture at `out`; None without rows."""
+    if not rows:
+        return None
+    plt = _plt()
+
+    steps = [r["step"] for r in rows]
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+    ax[0].plot(steps, [r["train_loss"] if r["train_loss"] is not None else np.nan for r in rows], "o-", label="train")
+    ax[0].plot(steps, [r["val_loss"] for r in rows], "o-", label="val")
+    ax[0].set(xlabel="step", ylabel="loss", title="loss")
+    ax[0].legend()
+    ax[1].plot(steps, [r["val_f1"] for r in rows], "o-", label="F1")
+    ax[1].plot(steps, [r["val_precision"] for r in rows], ".--", label="P")
+    ax[1].plot(steps, [r["val_recall"] for r in rows], ".--", label="R")
+    ax[1].set(xlabel="step", title="validation matching (conf. 0.2)", ylim=(0, 1))
+    ax[1].legend()
+    if rows[0].get("sigma") is not None:
+        s = np.array([r["sigma"] for r in rows])  # [epochs, L, 2]
+        for l in range(s.shape[1]):
+            ax[2].plot(steps, s[:, l, 0], label=f"layer {l + 1} self")
+            ax[2].plot(steps, s[:, l, 1], "--", label=f"layer {l + 1} cross")
+        ax[2].set(xlabel="step", title="sigma (normalised units)", yscale="log")
+        ax[2].legend(fontsize=7)
+    else:
+        ax[2].axis("off")
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out

@@ -9,7 +9,8 @@ import pytest
 from jaxglue import geometry as g
 from jaxglue.data import DataError, HomographyDataset, read_hpatches, read_interiornet, random_pairs_from_folder
 from jaxglue.data import synthetic as S
-from jaxglue.data.homography import corner_error, perturb_homography, random_homography
+from jaxglue.data.homography import perturb_homography, random_homography
+from jaxglue.geometry import corner_error
 from jaxglue.data.interiornet import GL_TO_CV, K_INTERIORNET
 from jaxglue.features import FeatureConfig
 

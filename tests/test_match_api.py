@@ -121,7 +121,7 @@ def test_result_independent_of_padding(params, rng):
         np.ones((1, NA)), np.ones((1, NB)), (np.arange(NA) < 40)[None], (np.arange(NB) < 35)[None],
         np.array([SIZE], float), np.array([SIZE], float), prp)
     batch = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if x.dtype.kind == "f" else jnp.asarray(x), batch)
-    out = jaxglue.match_batch(params, batch, with_log_assignment=True)
+    out = jaxglue.match_batch(params, batch, return_log_assignment=True)
     lp = np.asarray(out.log_assignment)[0]
     np.testing.assert_allclose(lp[:40, :35], r.log_assignment[:-1, :-1], atol=1e-4)
     np.testing.assert_allclose(lp[:40, -1], r.log_assignment[:-1, -1], atol=1e-4)
@@ -142,6 +142,31 @@ def test_one_compilation_per_bucket(rng):
     jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE)
     assert api._match_padded._cache_size() == before + 2
     assert api.bucket_size(1) == 32 and api.bucket_size(512) == 512 and api.bucket_size(5000) == 5120
+
+
+def test_threshold_is_a_call_argument_and_lightglue_layout(rng):
+    p = jaxglue.init(dataclasses.replace(SMALL, sinkhorn_iterations=23), 2)  # a config no other test compiles
+    kA, kB, dA, dB, pr = make_pair(rng)
+    before = api._match_padded._cache_size()
+    r0 = jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, threshold=0.0)
+    mutual = r0.matches0 >= 0
+    assert mutual.sum() >= 5
+    for t in (0.0, 0.01, float(np.median(r0.matching_scores0[mutual])), 0.999):
+        r = jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, threshold=t)
+        # the same mutual matches, kept where the probability exceeds t
+        np.testing.assert_array_equal(r.matches0, np.where(mutual & (r0.matching_scores0 > t), r0.matches0, -1))
+        i = np.flatnonzero(r.matches0 >= 0)
+        np.testing.assert_array_equal(r.matches, np.stack([i, r.matches0[i]], 1))
+        np.testing.assert_array_equal(r.scores, r.matching_scores0[i])
+        assert r.matches.dtype == np.int32 and r.matches.shape == (len(i), 2)
+    assert api._match_padded._cache_size() == before + 1  # no recompilation per threshold
+    # the config's threshold is the default
+    default = jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE)
+    np.testing.assert_array_equal(default.matches0, jaxglue.match(
+        p, (kA, kB), (dA, dB), pr, image_size=SIZE, threshold=p.config.match_threshold).matches0)
+    for bad in (1.0, -0.1, "0.2", True):
+        with pytest.raises(ValueError, match="threshold: expected a number in"):
+            jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, threshold=bad)
 
 
 def test_batched_equals_single(params, rng):
@@ -166,11 +191,25 @@ def test_batched_equals_single(params, rng):
                             stack(lambda p: np.arange(N) < len(p[0])), stack(lambda p: np.arange(M) < len(p[1])),
                             np.array([SIZE] * B, float), np.array([SIZE] * B, float), prior)
     batch = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if x.dtype.kind == "f" else jnp.asarray(x), batch)
-    out = jaxglue.match_batch(params, batch, with_log_assignment=True)
+    out = jaxglue.match_batch(params, batch, return_log_assignment=True)
     for b, (s, p) in enumerate(zip(singles, pairs)):
         n, m = len(p[0]), len(p[1])
         np.testing.assert_array_equal(np.asarray(out.matches0)[b, :n], s.matches0)
         np.testing.assert_allclose(np.asarray(out.log_assignment)[b, :n, :m], s.log_assignment[:-1, :-1], atol=1e-4)
+    # the list form: match's arguments per pair, match's NumPy results (one with no keypoints)
+    listed = [dict(kpts=(a, b), desc=(c, d), prior=pr, image_size=SIZE) for a, b, c, d, pr in pairs]
+    listed.append(dict(kpts=(pairs[0][0][:0], pairs[0][1]), desc=(pairs[0][2][:0], pairs[0][3]), image_size=SIZE))
+    got = jaxglue.match_batch(params, listed, return_log_assignment=True)
+    assert len(got) == B + 1 and got[-1].matches0.shape == (0,) and np.all(got[-1].matches1 == -1)
+    for r, s in zip(got, singles):
+        assert isinstance(r.matches0, np.ndarray)
+        np.testing.assert_array_equal(r.matches0, s.matches0)
+        np.testing.assert_array_equal(r.matches, s.matches)
+        np.testing.assert_allclose(r.log_assignment, s.log_assignment, atol=1e-4)
+    with pytest.raises(ValueError, match=r"batch\[1\]: desc\[0\]"):
+        jaxglue.match_batch(params, [listed[0], dict(listed[1], desc=(pairs[1][2][:-1], pairs[1][3]))])
+    with pytest.raises(ValueError, match=r"batch\[0\]: expected a dict with kpts"):
+        jaxglue.match_batch(params, [dict(listed[0], kpts0=1)])
 
 
 def test_empty_keypoint_sets(params, rng):

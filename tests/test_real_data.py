@@ -16,7 +16,7 @@ from jaxglue.data.motion import gt_relative_pose, pose_with_error
 from jaxglue.data.pairs import frame_splits
 from jaxglue.estimation import rotation_error_deg
 from jaxglue.features import FeatureConfig, extract
-from jaxglue.metrics import mutual_nearest_neighbour
+from jaxglue.baselines import mutual_nearest_neighbour
 
 K = np.array([[520.0, 0, 319.5], [0, 520.0, 239.5], [0, 0, 1]])
 
@@ -74,8 +74,13 @@ def test_keypoint_depth_prior_equals_the_depth_map_prior(rng):
     zA = depth_A[kA[:, 1].astype(int), kA[:, 0].astype(int)]
     zB = depth_B[kB[:, 1].astype(int), kB[:, 0].astype(int)]
     pr = jaxglue.prior.prior_from_keypoint_depth(kA, zA, kB, zB, K, K, T, (48, 64), (48, 64))
-    for a, b in zip(pr, ref):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    for name in jaxglue.Prior._fields:  # every field (both have no line metric) and the distances
+        a, b = getattr(pr, name), getattr(ref, name)
+        assert (a is None) == (b is None), name
+        if a is not None:
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7, err_msg=name)
+    np.testing.assert_allclose(pr.d2_AB, ref.d2_AB, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(pr.d2_BA, ref.d2_BA, rtol=1e-5, atol=1e-7)
     assert not np.asarray(pr.valid_A).all() and np.asarray(pr.valid_A).any()
     only_A = jaxglue.prior.prior_from_keypoint_depth(kA, zA, kB, None, K, K, T, (48, 64), (48, 64))
     assert not np.asarray(only_A.valid_B).any()

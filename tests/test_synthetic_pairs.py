@@ -13,8 +13,9 @@ from jaxglue import geometry as g
 from jaxglue import groundtruth as GT
 from jaxglue.data import motion, read_eth3d
 from jaxglue.data import synthetic as S
-from jaxglue.data.pairs import (PairConfig, PairDataset, frame_splits, overlap_score, projection_dist, save_gt,
+from jaxglue.data.pairs import (PairConfig, PairDataset, frame_splits, projection_dist, save_gt,
                                 load_gt, split_sequences)
+from jaxglue.geometry import overlap_score
 from jaxglue.losses import projection_positives
 
 # ideal images (no camera effects): the photometric-consistency test below needs them

@@ -123,7 +123,7 @@ TWO_DEVICES = textwrap.dedent("""
         state, loss = step(state, b)
         out.append((float(loss), [np.asarray(x) for x in jax.tree.leaves(state.variables)]))
     (l1, w1), (l2, w2) = out
-    assert abs(l1 - l2) < 1e-5, (l1, l2)
+    assert abs(l1 - l2) <= 2 * np.spacing(np.float32(l1)), (l1, l2)  # float32 rounding: 2 ulps
     err = max(float(np.abs(a - b).max()) for a, b in zip(w1, w2))
     assert err < 1e-7, err
     from jaxglue.training import TrainingError, train
@@ -219,7 +219,7 @@ def test_two_processes_match_one_process(cache, tmp_path):
     for p, o in zip(procs, outs):
         assert p.returncode == 0 and "OK" in o, o[-3000:]
     got = np.load(tmp_path / "step.npz")
-    assert abs(float(got["loss"]) - float(loss)) < 1e-5
+    assert abs(float(got["loss"]) - float(loss)) <= 2 * np.spacing(np.float32(loss))  # 2 float32 ulps
     err = max(float(np.abs(got[f"arr_{k}"] - r).max()) for k, r in enumerate(ref))
     assert err < 1e-6, err
     # the 2-process train() run wrote one consistent run folder (process 0 only) ...

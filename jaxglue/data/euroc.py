@@ -10,6 +10,12 @@ pose evaluation, not depth-based GT matches. Layout (``data_specs/README.md``)::
     mav0/state_groundtruth_estimate0/data.csv   p, q (w x y z), v, b_w, b_a of the body (IMU)
 
 The camera pose is T_WC = T_WB(IMU GT) @ T_BS(cam0).
+
+A library-only reader: ``train.py`` / ``evaluate.py`` do not take EuRoC (no depth, so no
+depth-based GT matches to train or score on); use it for the IMU and the epipolar prior::
+
+    seq = read_euroc_sequence(Path("MH_01_easy"))
+    prior = jaxglue.prior_from_epipolar(kpts_A, kpts_B, seq.K, seq.K, T_AB, seq.image_size, seq.image_size)
 """
 
 from __future__ import annotations

@@ -94,15 +94,6 @@ def perturb_homography(H: np.ndarray, size0: tuple[int, int], rng: np.random.Gen
     return Hn / Hn[2, 2]
 
 
-def corner_error(H_est: np.ndarray, H_gt: np.ndarray, size0: tuple[int, int]) -> float:
-    """Mean distance (px) of image 0's four corners mapped by H_est and H_gt."""
-    h, w = size0
-    corners = np.array([[[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]]], np.float64)
-    a = cv2.perspectiveTransform(corners, H_est)[0]
-    b = cv2.perspectiveTransform(corners, H_gt)[0]
-    return float(np.mean(np.linalg.norm(a - b, axis=1)))
-
-
 def warp_image(image: np.ndarray, H: np.ndarray) -> np.ndarray:
     """image warped by H into a canvas of the same size (x_1 ~ H x_0)."""
     h, w = image.shape[:2]

@@ -27,15 +27,16 @@ import threading
 from pathlib import Path
 from typing import Callable, Iterator, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxglue import geometry, groundtruth
+from jaxglue.baselines import mutual_nearest_neighbour
 from jaxglue.estimation import rotation_error_deg
 from jaxglue.data import motion
 from jaxglue.data.common import DataError, Sequence
 from jaxglue.features import FeatureConfig, Features, extract
-from jaxglue.metrics import mutual_nearest_neighbour
 from jaxglue.model import PairBatch
 from jaxglue.padding import pad_rows
 from jaxglue.prior import Prior, pad_prior, prior_from_keypoint_depth, stack_priors
@@ -121,43 +122,6 @@ class EvalPair(NamedTuple):
     H_gt: np.ndarray | None = None
     H_prior: np.ndarray | None = None
     T_gt_raw: np.ndarray | None = None   # the dataset's own GT pose when T_gt was refined
-
-
-# ----------------------------------------------------------------------------- overlap
-
-def overlap_fraction(depth_a, depth_b, K_a, K_b, T_ab, step=8, max_rel=0.05) -> float:
-    """Fraction of A's valid grid pixels visible in B (in front, inside, consistent depth).
-
-    NumPy (float64): the number of valid pixels changes per frame, and eager JAX would compile
-    every op anew for each count (seconds per pair)."""
-    H, W = depth_a.shape
-    vv, uu = np.mgrid[step // 2:H:step, step // 2:W:step]
-    z = depth_a[vv.ravel(), uu.ravel()].astype(np.float64)
-    ok = z > 0
-    if not ok.any():
-        return 0.0
-    K_a, K_b, T_ab = (np.asarray(x, np.float64) for x in (K_a, K_b, T_ab))
-    u, v, z = uu.ravel()[ok], vv.ravel()[ok], z[ok]
-    X = np.stack([(u - K_a[0, 2]) / K_a[0, 0] * z, (v - K_a[1, 2]) / K_a[1, 1] * z, z], 1)
-    Xb = X @ T_ab[:3, :3].T + T_ab[:3, 3]
-    zb = Xb[:, 2]
-    front = zb > 1e-6
-    zs = np.where(front, zb, 1.0)
-    ub = K_b[0, 0] * Xb[:, 0] / zs + K_b[0, 2]
-    vb = K_b[1, 1] * Xb[:, 1] / zs + K_b[1, 2]
-    Hb, Wb = depth_b.shape
-    ui, vi = np.round(ub).astype(np.int64), np.round(vb).astype(np.int64)
-    inside = front & (ui >= 0) & (ui < Wb) & (vi >= 0) & (vi < Hb)
-    db = np.zeros_like(zb)
-    db[inside] = depth_b[vi[inside], ui[inside]]
-    vis = inside & (db > 0) & (np.abs(zb - db) <= max_rel * db)
-    return float(vis.sum() / ok.sum())
-
-
-def overlap_score(depth_a, depth_b, K_a, K_b, T_ab, step=8, max_rel=0.05) -> float:
-    """min(overlap A->B, overlap B->A)."""
-    return min(overlap_fraction(depth_a, depth_b, K_a, K_b, T_ab, step, max_rel),
-               overlap_fraction(depth_b, depth_a, K_b, K_a, np.linalg.inv(T_ab), step, max_rel))
 
 
 # ----------------------------------------------------------------------------- caches
@@ -254,7 +218,7 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
         if e_t > cfg.max_pose_error_m or e_R > cfg.max_pose_error_deg:
             continue
         try:
-            ov = overlap_score(depth(i), depth(j), seq.K, seq.K, T_gt, cfg.overlap_step, cfg.max_rel_depth_error)
+            ov = geometry.overlap_score(depth(i), depth(j), seq.K, seq.K, T_gt, cfg.overlap_step, cfg.max_rel_depth_error)
             if ov < cfg.min_overlap:
                 continue
             (fa, za), (fb, _) = feats.get(seq, i), feats.get(seq, j)
@@ -342,6 +306,17 @@ class TrainingBatch(NamedTuple):
     dist: np.ndarray         # [B, N, M] float32, mutual-minimum GT distances (inf elsewhere)
 
 
+class Example(NamedTuple):
+    """One pair padded to n keypoints, as :func:`collate` stacks it (what ``example(k, n)``
+    of a pair source returns)."""
+
+    pair: PairBatch          # unbatched fields (kpts0 [n, 2], ..., size1 [2]); its prior is None
+    prior: Prior             # padded to n (rows beyond the real keypoints are invalid)
+    gt_matches0: np.ndarray  # [n] int32, j / -1 unmatched / IGNORE
+    gt_matches1: np.ndarray  # [n]
+    dist: np.ndarray         # [n, n] float32, mutual-minimum GT distances (inf elsewhere)
+
+
 class PairDataset:
     """Selected pairs of several sequences with their cached features and GT.
 
@@ -377,7 +352,7 @@ class PairDataset:
         return motion.pose_with_error(r.T_gt, rng.uniform(0, max_deg), rng.uniform(0, max_m), rng)
 
     def example(self, k: int, n: int, draw: int | None = None):
-        """Pair k padded to n keypoints: (arrays for PairBatch fields, GT arrays)."""
+        """Pair k padded to n keypoints (an :class:`Example`)."""
         r = self.records[k]
         seq = self.seqs[r.seq]
         (fa, za), (fb, zb) = self.features.get(seq, r.i), self.features.get(seq, r.j)
@@ -409,11 +384,13 @@ class PairDataset:
         return iterate_batches(self.example, len(self), batch_size, n, shuffle, seed, drop_last, prefetch)
 
 
-def collate(examples: list) -> TrainingBatch:
-    fields = [np.stack([e[0][f] for e in examples]) for f in range(10)]
-    prior = stack_priors([e[1] for e in examples])
-    return TrainingBatch(PairBatch(*fields, prior), np.stack([e[2] for e in examples]).astype(np.int32),
-                         np.stack([e[3] for e in examples]).astype(np.int32), np.stack([e[4] for e in examples]))
+def collate(examples: list[Example]) -> TrainingBatch:
+    """Examples of one padded size -> a TrainingBatch (a leading [B] on every array)."""
+    pair = jax.tree.map(lambda *xs: np.stack(xs), *[e.pair for e in examples])
+    return TrainingBatch(pair._replace(prior=stack_priors([e.prior for e in examples])),
+                         np.stack([e.gt_matches0 for e in examples]).astype(np.int32),
+                         np.stack([e.gt_matches1 for e in examples]).astype(np.int32),
+                         np.stack([e.dist for e in examples]))
 
 
 def iterate_batches(example, count: int, batch_size: int, n: int, shuffle: bool = True, seed: int = 0,
@@ -462,8 +439,8 @@ def iterate_batches(example, count: int, batch_size: int, n: int, shuffle: bool 
         yield item
 
 
-def pad_example(fa: Features, fb: Features, pr: Prior, gt: PairGT, size_a, size_b, n: int):
-    """Arrays of one pair padded to n keypoints (the layout `collate` stacks)."""
+def pad_example(fa: Features, fb: Features, pr: Prior, gt: PairGT, size_a, size_b, n: int) -> Example:
+    """One pair padded to n keypoints (the layout `collate` stacks)."""
     na, nb = len(fa.kpts), len(fb.kpts)
     if na > n or nb > n:
         raise DataError(f"pair has {max(na, nb)} keypoints, more than the batch size {n}")
@@ -472,11 +449,11 @@ def pad_example(fa: Features, fb: Features, pr: Prior, gt: PairGT, size_a, size_
         return pad_rows(x, n, value)
 
     prior = pad_prior(pr, n, n)
-    fields = (pad(fa.kpts), pad(fb.kpts), pad(fa.desc), pad(fb.desc), pad(fa.scores), pad(fb.scores),
-              np.arange(n) < na, np.arange(n) < nb, np.array(size_a, np.float32), np.array(size_b, np.float32))
+    pair = PairBatch(pad(fa.kpts), pad(fb.kpts), pad(fa.desc), pad(fb.desc), pad(fa.scores), pad(fb.scores),
+                     np.arange(n) < na, np.arange(n) < nb, np.array(size_a, np.float32), np.array(size_b, np.float32))
     dist = np.full((n, n), np.inf, np.float32)
     dist[:na, :nb] = projection_dist(gt, na, nb)
-    return fields, prior, pad(gt.matches0, groundtruth.IGNORE), pad(gt.matches1, groundtruth.IGNORE), dist
+    return Example(pair, prior, pad(gt.matches0, groundtruth.IGNORE), pad(gt.matches1, groundtruth.IGNORE), dist)
 
 
 def split_sequences(names: list[str], val: float = 0.15, test: float = 0.15) -> dict[str, list[str]]:
