@@ -177,7 +177,9 @@ def _match_list(params: MatcherParams, pairs, return_log_assignment: bool, thres
     if padded:
         NA = max(b.kpts0.shape[1] for _, b, _ in padded)
         NB = max(b.kpts1.shape[1] for _, b, _ in padded)
-        batch = jax.tree.map(lambda *x: np.concatenate(x), *[_repad(b, NA, NB) for _, b, _ in padded])
+        # a line-metric (epipolar) prior next to point priors: the others get identity metrics
+        metric = any(b.prior is not None and b.prior.metric_AB is not None for _, b, _ in padded)
+        batch = jax.tree.map(lambda *x: np.concatenate(x), *[_repad(b, NA, NB, metric) for _, b, _ in padded])
         m0, m1, s0, s1, log_P, finite = _match_padded(params, batch, _threshold(params, threshold),
                                                       return_log_assignment)
         _raise_if_not_finite(finite, batch, "match_batch")
@@ -188,13 +190,18 @@ def _match_list(params: MatcherParams, pairs, return_log_assignment: bool, thres
     return results
 
 
-def _repad(batch: PairBatch, NA: int, NB: int) -> PairBatch:
-    """A [1, ...] padded pair padded further to NA / NB keypoints (padding stays padding)."""
+def _repad(batch: PairBatch, NA: int, NB: int, metric: bool = False) -> PairBatch:
+    """A [1, ...] padded pair padded further to NA / NB keypoints (padding stays padding);
+    `metric`: give a point prior identity line metrics (the same distances), so that it stacks
+    with epipolar priors."""
     rows = lambda x, n, value=0: np.concatenate(  # noqa: E731
         [np.asarray(x), np.broadcast_to(np.asarray(value, np.asarray(x).dtype), (1, n - x.shape[1], *x.shape[2:]))], 1)
     pr = batch.prior
     if pr is not None:
         eye = np.eye(2, dtype=np.float32)
+        if metric and pr.metric_AB is None:
+            pr = pr._replace(metric_AB=np.broadcast_to(eye, (*pr.pred_AB.shape, 2)),
+                             metric_BA=np.broadcast_to(eye, (*pr.pred_BA.shape, 2)))
         pr = Prior(rows(pr.kpts_A, NA), rows(pr.kpts_B, NB), rows(pr.pred_AB, NA), rows(pr.valid_A, NA),
                    rows(pr.pred_BA, NB), rows(pr.valid_B, NB), pr.size_A, pr.size_B,
                    None if pr.metric_AB is None else rows(pr.metric_AB, NA, eye),

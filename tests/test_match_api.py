@@ -206,6 +206,15 @@ def test_batched_equals_single(params, rng):
         np.testing.assert_array_equal(r.matches0, s.matches0)
         np.testing.assert_array_equal(r.matches, s.matches)
         np.testing.assert_allclose(r.log_assignment, s.log_assignment, atol=1e-4)
+    # an epipolar prior (line metrics) in the same call as point priors
+    a, b_, c, d, _ = pairs[0]
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    T = np.eye(4)
+    T[0, 3] = 0.1  # a sideways baseline: horizontal epipolar lines
+    epi = jaxglue.prior_from_epipolar(a, b_, K, K, T, SIZE, SIZE)
+    mixed = jaxglue.match_batch(params, [dict(kpts=(a, b_), desc=(c, d), prior=epi, image_size=SIZE), listed[1]])
+    np.testing.assert_array_equal(mixed[0].matches0, jaxglue.match(params, (a, b_), (c, d), epi, image_size=SIZE).matches0)
+    np.testing.assert_array_equal(mixed[1].matches0, singles[1].matches0)
     with pytest.raises(ValueError, match=r"batch\[1\]: desc\[0\]"):
         jaxglue.match_batch(params, [listed[0], dict(listed[1], desc=(pairs[1][2][:-1], pairs[1][3]))])
     with pytest.raises(ValueError, match=r"batch\[0\]: expected a dict with kpts"):
