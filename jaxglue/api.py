@@ -33,7 +33,9 @@ class MatchResult(NamedTuple):
     """Matches of one pair (NumPy), or of a batch (leading [B], padded) from ``match_batch``.
 
     matches0: [N_A] int, index into B's keypoints or -1.   matches1: [N_B] likewise.
-    matching_scores0: [N_A] float in [0, 1] (0 when unmatched).   matching_scores1: [N_B].
+    matching_scores0: [N_A] float in [0, 1], SuperGlue's: the probability of the keypoint's mutual
+      best match before the threshold (a mutual pair below it keeps its score, its match is -1),
+      0 without a mutual best.   matching_scores1: [N_B].
     log_assignment: [N_A + 1, N_B + 1] (last row/column = dustbins), only when requested.
     matches: [K, 2] int (i in A, j in B) and scores: [K] (LightGlue's layout), one pair only
     (None from ``match_batch``).

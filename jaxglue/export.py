@@ -119,8 +119,9 @@ def output_specs(n: int, log_assignment: bool) -> list[TensorSpec]:
     specs = [
         TensorSpec("matches0", (n,), "int32", "index into image B's keypoints, -1 = unmatched"),
         TensorSpec("matches1", (n,), "int32", "index into image A's keypoints, -1 = unmatched"),
-        TensorSpec("matching_scores0", (n,), "float32", "matching probability of matches0, 0 when unmatched"),
-        TensorSpec("matching_scores1", (n,), "float32", "matching probability of matches1, 0 when unmatched"),
+        TensorSpec("matching_scores0", (n,), "float32", "probability of the mutual best match before the threshold, "
+                                                         "0 without one (SuperGlue's)"),
+        TensorSpec("matching_scores1", (n,), "float32", "the same for image B's keypoints"),
         TensorSpec("finite", (), "bool", "False: the log assignment was not finite (broken inputs)"),
     ]
     if log_assignment:

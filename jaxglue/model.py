@@ -347,7 +347,9 @@ def extract_matches(log_P: Array, mask0: Array, mask1: Array, threshold: float):
 
     Returns:
       matches0 [B, N] int32 (-1 = unmatched), matches1 [B, M], matching_scores0 [B, N],
-      matching_scores1 [B, M] (exp(log P) of the match, 0 when unmatched).
+      matching_scores1 [B, M]: SuperGlue's scores, exp(log P) of each keypoint's mutual best
+      match *before* the threshold (so a mutual pair below it keeps its probability while
+      its match is -1), 0 for keypoints without a mutual best (and for padding).
     """
     P = log_P[:, :-1, :-1]
     max0, idx0 = jnp.max(P, 2), jnp.argmax(P, 2)
@@ -355,14 +357,16 @@ def extract_matches(log_P: Array, mask0: Array, mask1: Array, threshold: float):
     N, M = P.shape[1], P.shape[2]
     mutual0 = jnp.take_along_axis(idx1, idx0, 1) == jnp.arange(N)[None]
     mutual1 = jnp.take_along_axis(idx0, idx1, 1) == jnp.arange(M)[None]
-    ms0 = jnp.where(mutual0 & mask0, jnp.exp(max0), 0.0)
+    # a maximum at NEG is a padded column, not a match
+    mutual0 = mutual0 & mask0 & (max0 > NEG / 2)
+    ms0 = jnp.where(mutual0, jnp.exp(max0), 0.0)
     ms1 = jnp.where(mutual1 & mask1, jnp.take_along_axis(ms0, idx1, 1), 0.0)
-    valid0 = mutual0 & mask0 & (ms0 > threshold) & (max0 > NEG / 2)
+    valid0 = mutual0 & (ms0 > threshold)
     # gathered as int32: ONNX Runtime has no Where/Gather kernels for bool (keeps it exportable)
     valid1 = mutual1 & mask1 & (jnp.take_along_axis(valid0.astype(jnp.int32), idx1, 1) > 0)
     matches0 = jnp.where(valid0, idx0, -1).astype(jnp.int32)
     matches1 = jnp.where(valid1, idx1, -1).astype(jnp.int32)
-    return matches0, matches1, jnp.where(valid0, ms0, 0.0), jnp.where(valid1, ms1, 0.0)
+    return matches0, matches1, ms0, ms1
 
 
 def init_variables(config: MatcherConfig, key: Array) -> Any:

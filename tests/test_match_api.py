@@ -68,7 +68,9 @@ def test_match_returns_typed_numpy_result(params, rng):
             assert r.matches1[j] == i
             assert np.isclose(r.matching_scores0[i], np.exp(r.log_assignment[i, j]), rtol=1e-5)
     assert np.all((r.matching_scores0 >= 0) & (r.matching_scores0 <= 1))
-    assert np.all(r.matching_scores0[r.matches0 < 0] == 0)
+    # SuperGlue's scores: unmatched keypoints score at most the threshold (a mutual best below it) or 0
+    assert np.all(r.matching_scores0[r.matches0 < 0] <= params.config.match_threshold)
+    assert np.all(r.matching_scores0[r.matches0 >= 0] > params.config.match_threshold)
 
 
 def test_permuting_keypoints_permutes_matches(params, rng):

@@ -217,7 +217,9 @@ def test_fuzz_match_gives_a_consistent_result_or_a_named_error(params, case):
             assert r.matches1[j] == i
     assert np.sum(r.matches0 >= 0) == np.sum(r.matches1 >= 0)
     assert np.all((r.matching_scores0 >= 0) & (r.matching_scores0 <= 1))
-    assert np.all(r.matching_scores0[r.matches0 < 0] == 0)
+    # SuperGlue's scores: unmatched keypoints score at most the threshold (a mutual best below it) or 0
+    assert np.all(r.matching_scores0[r.matches0 < 0] <= params.config.match_threshold)
+    assert np.all(r.matching_scores0[r.matches0 >= 0] > params.config.match_threshold)
 
 
 bad_values = st.sampled_from([np.nan, np.inf, -np.inf])
