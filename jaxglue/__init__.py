@@ -18,13 +18,15 @@ Around it: :mod:`jaxglue.training` (``train.py``), :mod:`jaxglue.evaluation` (``
 with :mod:`jaxglue.estimation` (RANSAC pose / homography and their errors, AUC),
 :mod:`jaxglue.baselines` (mutual NN, FLANN ratio test, guided search) and :mod:`jaxglue.viz`.
 
-Entry points: ``jaxglue.init(config, key)``, ``jaxglue.load(path)``,
+Entry points: ``jaxglue.init(config, key)``, ``jaxglue.load(path)`` (a model or run folder, or
+"pretrained"), ``jaxglue.save(params, path)``, ``jaxglue.from_superglue(state_dict)``,
 ``jaxglue.match(params, kpts, desc, prior, image_size=...)``.
 """
 
 from jaxglue import attention, checks, geometry, imu, losses, precision, prior, sinkhorn
 from jaxglue.api import BUCKETS, MatchResult, init, match, match_batch
 from jaxglue.checkpoint import load, save
+from jaxglue.convert import from_superglue
 from jaxglue.imu import Preintegrated, preintegrate, preintegrate_with_covariance
 from jaxglue.model import Matcher, MatcherConfig, MatcherParams, PairBatch
 from jaxglue.prior import (Prior, prior_from_depth, prior_from_epipolar, prior_from_homography,
@@ -33,7 +35,7 @@ from jaxglue.version import __version__
 
 __all__ = [
     "attention", "checks", "geometry", "imu", "losses", "precision", "prior", "sinkhorn",
-    "BUCKETS", "MatchResult", "init", "match", "match_batch", "load", "save",
+    "BUCKETS", "MatchResult", "init", "match", "match_batch", "load", "save", "from_superglue",
     "Matcher", "MatcherConfig", "MatcherParams", "PairBatch",
     "Preintegrated", "preintegrate", "preintegrate_with_covariance",
     "Prior", "prior_from_depth", "prior_from_epipolar", "prior_from_homography", "prior_from_keypoint_depth",

@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Sequence
 
 import flax
 import flax.linen as nn
@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxglue.attention import MODES, attend, merge_heads, split_heads
+from jaxglue.batch import PairBatch
 from jaxglue.precision import COMPUTE_DTYPES, dense_dot_general
 from jaxglue.prior import Prior, cross_sqdist, self_sqdist
 from jaxglue.sinkhorn import NEG, log_optimal_transport, optimal_transport_scaling
@@ -147,31 +148,6 @@ _FIELD_TYPES = {"descriptor_dim": int, "model_dim": int, "layers": int, "heads":
                 "mlp_norm": str, "sinkhorn_iterations": int, "sinkhorn_mode": str, "match_threshold": float,
                 "sinkhorn_unroll": int, "sigma_init": float, "direct_sigma": float, "bin_score_init": float,
                 "compute_dtype": str}
-
-
-class PairBatch(NamedTuple):
-    """B pairs, padded to N (image 0) and M (image 1) keypoints, as the model consumes them.
-
-    kpts0: [B, N, 2] pixels; kpts1: [B, M, 2].  desc0: [B, N, C]; desc1: [B, M, C].
-    scores0: [B, N], scores1: [B, M] detection scores (1.0 when unknown).
-    mask0: [B, N], mask1: [B, M] bool, True for real keypoints.
-    size0, size1: [B, 2] image sizes (H, W) in pixels.
-    prior: a batched :class:`~jaxglue.prior.Prior` (pred_AB [B, N, 2], ...) built for these
-      keypoints and sizes, or None (no motion estimate). The model derives the squared
-      distances from it, and the self prior from the keypoints.
-    """
-
-    kpts0: Array
-    kpts1: Array
-    desc0: Array
-    desc1: Array
-    scores0: Array
-    scores1: Array
-    mask0: Array
-    mask1: Array
-    size0: Array
-    size1: Array
-    prior: Prior | None = None
 
 
 @flax.struct.dataclass

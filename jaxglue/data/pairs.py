@@ -33,11 +33,11 @@ import numpy as np
 
 from jaxglue import geometry, groundtruth
 from jaxglue.baselines import mutual_nearest_neighbour
+from jaxglue.batch import PairBatch
 from jaxglue.estimation import rotation_error_deg
 from jaxglue.data import motion
 from jaxglue.data.common import DataError, Sequence
 from jaxglue.features import FeatureConfig, Features, extract
-from jaxglue.model import PairBatch
 from jaxglue.padding import pad_rows
 from jaxglue.prior import Prior, pad_prior, prior_from_keypoint_depth, stack_priors
 
