@@ -190,6 +190,8 @@ def _prior_for(kind, kA, kB, size, rng):
     if kind == "none":
         return None
     if kind == "homography":
+        if len(kA) == 0 or len(kB) == 0:  # the builders refuse empty keypoint sets (a named error)
+            return None
         Hm = np.eye(3) + rng.normal(size=(3, 3)) * np.array([[0.1, 0.1, 5], [0.1, 0.1, 5], [1e-4, 1e-4, 0.1]])
         if abs(np.linalg.det(Hm)) < 1e-6:
             Hm = np.eye(3)
