@@ -194,23 +194,13 @@ def _match_list(params: MatcherParams, pairs, return_log_assignment: bool, thres
 
 def _repad(batch: PairBatch, NA: int, NB: int, metric: bool = False) -> PairBatch:
     """A [1, ...] padded pair padded further to NA / NB keypoints (padding stays padding);
-    `metric`: give a point prior identity line metrics (the same distances), so that it stacks
-    with epipolar priors."""
-    rows = lambda x, n, value=0: np.concatenate(  # noqa: E731
-        [np.asarray(x), np.broadcast_to(np.asarray(value, np.asarray(x).dtype), (1, n - x.shape[1], *x.shape[2:]))], 1)
-    pr = batch.prior
-    if pr is not None:
-        eye = np.eye(2, dtype=np.float32)
-        if metric and pr.metric_AB is None:
-            pr = pr._replace(metric_AB=np.broadcast_to(eye, (*pr.pred_AB.shape, 2)),
-                             metric_BA=np.broadcast_to(eye, (*pr.pred_BA.shape, 2)))
-        pr = Prior(rows(pr.kpts_A, NA), rows(pr.kpts_B, NB), rows(pr.pred_AB, NA), rows(pr.valid_A, NA),
-                   rows(pr.pred_BA, NB), rows(pr.valid_B, NB), pr.size_A, pr.size_B,
-                   None if pr.metric_AB is None else rows(pr.metric_AB, NA, eye),
-                   None if pr.metric_BA is None else rows(pr.metric_BA, NB, eye))
-    return PairBatch(rows(batch.kpts0, NA), rows(batch.kpts1, NB), rows(batch.desc0, NA), rows(batch.desc1, NB),
-                     rows(batch.scores0, NA), rows(batch.scores1, NB), rows(batch.mask0, NA), rows(batch.mask1, NB),
-                     batch.size0, batch.size1, pr)
+    `metric`: see :func:`~jaxglue.prior.pad_prior`."""
+    one = jax.tree.map(lambda x: np.asarray(x)[0], batch)
+    sides = dict(kpts0=NA, kpts1=NB, desc0=NA, desc1=NB, scores0=NA, scores1=NB, mask0=NA, mask1=NB)
+    pr = None if one.prior is None else pad_prior(one.prior, NA, NB, with_metric=metric)
+    padded = PairBatch(**{k: pad_rows(getattr(one, k), n) for k, n in sides.items()},
+                       size0=one.size0, size1=one.size1, prior=pr)
+    return jax.tree.map(lambda x: x[None], padded)
 
 
 def _check_batch_values(batch: PairBatch) -> None:

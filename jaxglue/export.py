@@ -144,8 +144,8 @@ def matcher_function(params: MatcherParams, log_assignment: bool = False, unroll
         prior = None
         if uses_prior:
             pred_AB, pred_BA, valid_A, valid_B = args[10:14]
-            prior = jax.tree.map(lambda x: x[None], Prior(kpts0, kpts1, pred_AB, valid_A & mask0, pred_BA,
-                                                          valid_B & mask1, size0, size1))
+            prior = jax.tree.map(lambda x: x[None], Prior(kpts0, kpts1, pred_AB, valid_A, pred_BA, valid_B,
+                                                          size0, size1))
         batch = PairBatch(kpts0[None], kpts1[None], desc0[None], desc1[None], scores0[None], scores1[None],
                           mask0[None], mask1[None], size0[None], size1[None], prior)
         log_P = forward(params, batch)

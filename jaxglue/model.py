@@ -266,11 +266,10 @@ class Matcher(nn.Module):
             # predictions (padded rows are invalid there; padded keys are masked in attend)
             kw_self = dict(d2_0=self_sqdist(batch.kpts0, batch.size0), d2_1=self_sqdist(batch.kpts1, batch.size1))
         if pr is not None:
-            kw_cross = dict(
-                d2_0=cross_sqdist(pr.pred_AB, pr.valid_A, batch.kpts1, batch.size1, pr.metric_AB),
-                valid_0=pr.valid_A & batch.mask0,
-                d2_1=cross_sqdist(pr.pred_BA, pr.valid_B, batch.kpts0, batch.size0, pr.metric_BA),
-                valid_1=pr.valid_B & batch.mask1)
+            # padding rows never carry a prediction, whatever the caller padded them with
+            vA, vB = pr.valid_A & batch.mask0, pr.valid_B & batch.mask1
+            kw_cross = dict(d2_0=cross_sqdist(pr.pred_AB, vA, batch.kpts1, batch.size1, pr.metric_AB), valid_0=vA,
+                            d2_1=cross_sqdist(pr.pred_BA, vB, batch.kpts0, batch.size0, pr.metric_BA), valid_1=vB)
         if cfg.attention == "probabilistic":
             # sigma = exp(log_sigma) > 0 always; [L, 2] = (self, cross) per layer
             log_sigma = self.param("log_sigma", nn.initializers.constant(jnp.log(cfg.sigma_init)),

@@ -238,6 +238,13 @@ def _concrete(*xs) -> bool:
     return all(x is None or checks.is_concrete(x) for x in xs)
 
 
+def _as_arrays(dtype, *xs) -> tuple:
+    """`xs` as NumPy arrays of `dtype` on the host (padded and passed to a compiled core), or
+    as JAX arrays when any is traced (the builder inside the caller's jit); None stays None."""
+    as_arr = np.asarray if _concrete(*xs) else jnp.asarray
+    return tuple(None if x is None else as_arr(x, dtype) for x in xs)
+
+
 def _run_bucketed(core, rows_A: tuple, rows_B: tuple, shared: tuple, **static):
     """``core(*rows_A, *rows_B, *shared, **static)`` -> (pred_AB, valid_A, pred_BA, valid_B,
     metric_AB, metric_BA), with the per-keypoint inputs padded to their bucket (one
@@ -323,14 +330,8 @@ def prior_from_warps(kpts_A: Array, kpts_B: Array, kpts_AB: Array, valid_A: Arra
     checks.check_shape("valid_B", valid_B, ("N_B",), dims)
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
-    if _concrete(kpts_AB, kpts_BA, valid_A, valid_B):
-        def clean(pred, valid):
-            pred = np.asarray(pred, np.float32)
-            valid = np.asarray(valid, bool) & np.all(np.isfinite(pred), -1)
-            return np.where(valid[:, None], pred, np.float32(0)), valid
-    else:
-        clean = _clean
-    out = (*clean(kpts_AB, valid_A), *clean(kpts_BA, valid_B), None, None)
+    kpts_AB, kpts_BA = (jnp.asarray(x, kpts_A.dtype) for x in (kpts_AB, kpts_BA))
+    out = (*_clean(kpts_AB, valid_A), *_clean(kpts_BA, valid_B), None, None)
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 
@@ -376,10 +377,7 @@ def prior_from_depth(kpts_A: Array, kpts_B: Array, depth_A: Array, depth_B: Arra
                              f"depth must be registered to the image at its resolution (K applies to both)")
     if depth_mode not in ("bilinear", "nearest"):
         raise ValueError(f"depth_mode: expected 'bilinear' or 'nearest', got {depth_mode!r}")
-    as_arr = np.asarray if _concrete(depth_A, depth_B, K_A, K_B, T_AB) else jnp.asarray
-    depth_A = as_arr(depth_A, dtype)
-    depth_B = None if depth_B is None else as_arr(depth_B, dtype)
-    K_A, K_B, T_AB = (as_arr(v, dtype) for v in (K_A, K_B, T_AB))
+    depth_A, depth_B, K_A, K_B, T_AB = _as_arrays(dtype, depth_A, depth_B, K_A, K_B, T_AB)
     out = _run_bucketed(_depth_core, (kpts_A,), (kpts_B,), (depth_A, depth_B, K_A, K_B, T_AB),
                         depth_mode=depth_mode)
     return _make(kpts_A, kpts_B, out, size_A, size_B)
@@ -404,11 +402,10 @@ def prior_from_keypoint_depth(kpts_A: Array, z_A: Array, kpts_B: Array, z_B: Arr
     kpts_A = _check_kpts("kpts_A", kpts_A, dims, "N_A")
     kpts_B = _check_kpts("kpts_B", kpts_B, dims, "N_B")
     dtype = kpts_A.dtype
-    as_arr = np.asarray if _concrete(z_A, z_B, K_A, K_B, T_AB) else jnp.asarray
-    z_A = as_arr(z_A, dtype)
+    z_A, z_B, K_A, K_B, T_AB = _as_arrays(dtype, z_A, np.zeros(kpts_B.shape[0]) if z_B is None else z_B,
+                                          K_A, K_B, T_AB)
     checks.check_shape("z_A", z_A, ("N_A",), dims)
     checks.check_finite("z_A", z_A)
-    z_B = as_arr(np.zeros(kpts_B.shape[0]) if z_B is None else z_B, dtype)
     checks.check_shape("z_B", z_B, ("N_B",), dims)
     checks.check_finite("z_B", z_B)
     if checks.is_concrete(z_A) and (np.any(np.asarray(z_A) < 0) or np.any(np.asarray(z_B) < 0)):
@@ -418,7 +415,6 @@ def prior_from_keypoint_depth(kpts_A: Array, z_A: Array, kpts_B: Array, z_B: Arr
     checks.check_pose("T_AB", T_AB)
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
-    K_A, K_B, T_AB = (as_arr(v, dtype) for v in (K_A, K_B, T_AB))
     out = _run_bucketed(_keypoint_depth_core, (kpts_A, z_A), (kpts_B, z_B), (K_A, K_B, T_AB))
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
@@ -438,7 +434,7 @@ def prior_from_homography(kpts_A: Array, kpts_B: Array, H_AB: Array, size_A, siz
         raise ValueError("H_AB: homography is singular (det ~ 0)")
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
-    H = (np.asarray if checks.is_concrete(H_AB) else jnp.asarray)(H_AB, kpts_A.dtype)
+    H, = _as_arrays(kpts_A.dtype, H_AB)
     out = _run_bucketed(_homography_core, (kpts_A,), (kpts_B,), (H,))
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
@@ -460,8 +456,7 @@ def prior_from_epipolar(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
     dtype = kpts_A.dtype
-    as_arr = np.asarray if _concrete(K_A, K_B, T_AB, size_A, size_B) else jnp.asarray
-    shared = tuple(as_arr(v, dtype) for v in (K_A, K_B, T_AB, size_A, size_B))
+    shared = _as_arrays(dtype, K_A, K_B, T_AB, size_A, size_B)
     out = _run_bucketed(_epipolar_core, (kpts_A,), (kpts_B,), shared, min_baseline=float(min_baseline))
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
@@ -475,8 +470,14 @@ def no_motion_prior(kpts_A, kpts_B, size_A, size_B) -> Prior:
                  np.asarray(size_A, np.float32), np.asarray(size_B, np.float32))
 
 
-def pad_prior(prior: Prior, NA: int, NB: int) -> Prior:
-    """One pair's prior (NumPy) padded to NA / NB keypoints: padded rows are uninformative."""
+def pad_prior(prior: Prior, NA: int, NB: int, with_metric: bool = False) -> Prior:
+    """One pair's prior (NumPy) padded to NA / NB keypoints: padded rows are uninformative.
+    `with_metric`: a point prior gets identity metrics (the same distances), so that it stacks
+    with epipolar priors."""
+    if with_metric and prior.metric_AB is None:
+        eye = np.eye(2, dtype=np.float32)
+        prior = prior._replace(metric_AB=np.broadcast_to(eye, (*np.shape(prior.pred_AB), 2)),
+                               metric_BA=np.broadcast_to(eye, (*np.shape(prior.pred_BA), 2)))
     f32 = lambda x, n: pad_rows(np.asarray(x, np.float32), n)  # noqa: E731
     metric = lambda m, n: None if m is None else pad_rows(np.asarray(m, np.float32), n, np.eye(2))  # noqa: E731
     return Prior(f32(prior.kpts_A, NA), f32(prior.kpts_B, NB), f32(prior.pred_AB, NA),
