@@ -51,8 +51,9 @@ class GroundTruth(NamedTuple):
 
 
 def _pairwise(a, b):
-    d = a[:, None, :] - b[None, :, :]
-    return jnp.sqrt(jnp.sum(d * d, -1))
+    # per coordinate: a sum over a trailing axis of 2 is a scalar loop on XLA:CPU (prior.sqdist)
+    dx, dy = a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1]
+    return jnp.sqrt(dx * dx + dy * dy)
 
 
 def _labels(dist, near0, near1, has0, has1, pos_th):

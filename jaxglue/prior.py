@@ -124,10 +124,13 @@ def normalize_keypoints(kpts: Array, size) -> Array:
 def sqdist(x: Array, y: Array) -> Array:
     """Pairwise squared Euclidean distances.  x: [..., N, 2], y: [..., M, 2] -> [..., N, M].
 
-    Computed from differences (not |x|^2 + |y|^2 - 2xy), so it is exact at 0 and never negative.
+    Computed from differences (not |x|^2 + |y|^2 - 2xy), so it is exact at 0 and never negative;
+    one coordinate at a time, because XLA:CPU runs a sum over a trailing axis of 2 as a scalar
+    loop (the [N, M, 2] form took 74 ms at N = M = 2048 here, this one 1.9 ms).
     """
-    d = x[..., :, None, :] - y[..., None, :, :]
-    return jnp.sum(d * d, -1)
+    dx = x[..., :, None, 0] - y[..., None, :, 0]
+    dy = x[..., :, None, 1] - y[..., None, :, 1]
+    return dx * dx + dy * dy
 
 
 def cross_sqdist(kpts_pred: Array, valid: Array, kpts_other: Array, size_other,
@@ -155,9 +158,13 @@ def cross_sqdist(kpts_pred: Array, valid: Array, kpts_other: Array, size_other,
     if metric is None:
         d2 = sqdist(x_pred, x_other)
     else:
-        d = x_other[..., None, :, :] - x_pred[..., :, None, :]           # [..., N, M, 2]
-        md = jnp.einsum("...nij,...nmj->...nmi", jnp.asarray(metric, d.dtype), d)
-        d2 = jnp.sum(md * md, -1)
+        # per coordinate, as in sqdist: |M d|^2 with d = x_j - p_i, rows i of M [..., N, 2, 2]
+        Mt = jnp.asarray(metric, x_pred.dtype)[..., :, None, :, :]      # [..., N, 1, 2, 2]
+        dx = x_other[..., None, :, 0] - x_pred[..., :, None, 0]          # [..., N, M]
+        dy = x_other[..., None, :, 1] - x_pred[..., :, None, 1]
+        e0 = Mt[..., 0, 0] * dx + Mt[..., 0, 1] * dy
+        e1 = Mt[..., 1, 0] * dx + Mt[..., 1, 1] * dy
+        d2 = e0 * e0 + e1 * e1
     return jnp.where(valid.astype(bool)[..., :, None], d2, 0.0)
 
 
