@@ -24,9 +24,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--ckpt", action="append", default=[],
                     help="training run folder (its best/ model) or model folder; repeat to compare several")
-    ap.add_argument("--compute-dtype", nargs="+", choices=("float32", "bfloat16"), default=None,
-                    help="run every checkpoint with these matrix-product dtypes, one row each "
-                         "(default: as saved; bfloat16 is the fast CPU path, see README 'Speed')")
+    ap.add_argument("--compute-dtype", nargs="+", choices=("auto", "float32", "bfloat16"), default=None,
+                    help="run every checkpoint with these matrix-product dtypes, one row each (default: "
+                         "auto = bfloat16 where the CPU has AMX/AVX512-BF16 units, else float32; see README 'Speed')")
     d = ap.add_argument_group("data (default: the first checkpoint's training data)")
     d.add_argument("--dataset", default=None,
                    help="synthetic | eth3d | tum | interiornet | hpatches | homography, or several joined by commas")

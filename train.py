@@ -15,6 +15,7 @@ from pathlib import Path
 # the defaults below are the config dataclasses' own (one source of truth)
 from jaxglue.data.splits import DataConfig
 from jaxglue.model import MatcherConfig
+from jaxglue.precision import CONFIG_DTYPES
 from jaxglue.training import TrainConfig, TrainingError, train
 
 
@@ -55,9 +56,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="the encoder's score input: ignored (always 1; any detector works) or the detector's "
                         "scores (then jaxglue.match requires scores=)")
     m.add_argument("--sinkhorn-iterations", type=int, default=MatcherConfig.sinkhorn_iterations)
-    m.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default=MatcherConfig.compute_dtype,
-                   help="matrix-product dtype: bfloat16 = mixed precision (float32 weights, bf16 "
-                        "products on the CPU's AMX/AVX512-BF16 units), ~2x faster here; see README 'Speed'")
+    m.add_argument("--compute-dtype", choices=CONFIG_DTYPES, default=MatcherConfig.compute_dtype,
+                   help="matrix-product dtype: bfloat16 = mixed precision (float32 weights, bf16 products "
+                        "on the CPU's AMX/AVX512-BF16 units, ~2x faster there); auto = bfloat16 where the "
+                        "CPU has those units, else float32; see README 'Speed'")
     m.add_argument("--sigma-init", type=float, default=MatcherConfig.sigma_init,
                    help="initial prior width sigma (normalised units; 10 px in 640 px is d2 = 2.4e-4)")
     t = ap.add_argument_group("training")

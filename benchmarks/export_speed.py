@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import time
 
@@ -26,21 +25,13 @@ from jaxglue import export as ex
 
 
 def cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+    return jaxglue.precision.cpu_info().name
 
 
 def cpu_bf16() -> str:
-    try:
-        flags = open("/proc/cpuinfo").read()
-    except OSError:
-        return "unknown"
-    return ",".join(f for f in ("amx_bf16", "avx512_bf16", "avx512f") if f" {f}" in flags) or "none"
+    """The CPU's bf16-relevant flags, comma-separated ("none" without any)."""
+    flags = jaxglue.precision.cpu_info().flags
+    return ",".join(f for f in ("amx_bf16", "avx512_bf16", "avx512f") if f in flags) or "none"
 
 
 def random_pair(n: int, C: int, seed: int = 0):
@@ -63,7 +54,7 @@ def feeds_for(params, n, kpts, desc, prior, size) -> dict:
              size0=np.array(size, np.float32), size1=np.array(size, np.float32),
              threshold=np.array(params.config.match_threshold, np.float32))
     if params.config.uses_prior:
-        f.update(d2_AB=np.asarray(prior.d2_AB), d2_BA=np.asarray(prior.d2_BA),
+        f.update(pred_AB=np.asarray(prior.pred_AB, np.float32), pred_BA=np.asarray(prior.pred_BA, np.float32),
                  valid_A=np.asarray(prior.valid_A), valid_B=np.asarray(prior.valid_B))
     return f
 

@@ -1,7 +1,7 @@
 """What one SLAM frame costs end to end: features + prior + match, with each part's share.
 
     python benchmarks/frame_latency.py [--data ../shared/data/tum_fr1_rpy] [--keypoints 512]
-                                       [--gap 3] [--repeats 15] [--compute-dtype float32]
+                                       [--gap 3] [--repeats 15] [--compute-dtype auto]
 
 A front end keeps the previous frame A's keypoints; for each new frame B it runs:
 
@@ -49,7 +49,8 @@ def main() -> None:
     p.add_argument("--keypoints", type=int, default=512)
     p.add_argument("--gap", type=int, default=3, help="frames between A and B")
     p.add_argument("--repeats", type=int, default=15)
-    p.add_argument("--compute-dtype", default="float32", choices=jaxglue.precision.COMPUTE_DTYPES)
+    p.add_argument("--compute-dtype", default="auto", choices=jaxglue.precision.CONFIG_DTYPES,
+                   help="auto = what jaxglue.load gives a user: bf16 where the CPU has bf16 units")
     p.add_argument("--out", help="write the results as JSON")
     a = p.parse_args()
     if not (a.data / "associated.txt").is_file() and not (a.data / "rgb.txt").is_file():
@@ -110,7 +111,7 @@ def main() -> None:
     print(f"CPU: {cpu_name()} ({cpu_bf16()}), {os.cpu_count()} cores; jax {jax.__version__}; "
           f"{a.data.name} frames {iA} -> {iB}, {size[1]}x{size[0]}, {len(fA.kpts)} / {len(fB.kpts)} keypoints, "
           f"{a.ckpt} (L={params.config.layers}, {params.config.sinkhorn_iterations} Sinkhorn iterations, "
-          f"{a.compute_dtype}), {n_matches} matches; median of {a.repeats}, interleaved")
+          f"{jaxglue.precision.describe_compute_dtype(a.compute_dtype)}), {n_matches} matches; median of {a.repeats}, interleaved")
     total = ms["features"] + ms["prior"] + ms["match"]
     for k in parts:
         share = f"{100 * ms[k] / total:5.1f} % of features + prior + match" if k in ("features", "prior", "match") else ""
@@ -120,7 +121,8 @@ def main() -> None:
         with open(a.out, "w") as f:
             json.dump({"cpu": cpu_name(), "cpu_flags": cpu_bf16(), "ms": ms, "first_call_s": first,
                        "keypoints": [len(fA.kpts), len(fB.kpts)], "matches": n_matches,
-                       "compute_dtype": a.compute_dtype}, f, indent=2)
+                       "compute_dtype": a.compute_dtype,
+                       "compute_dtype_used": jaxglue.precision.resolve_compute_dtype(a.compute_dtype)}, f, indent=2)
 
 
 if __name__ == "__main__":

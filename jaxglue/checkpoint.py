@@ -26,6 +26,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from jaxglue.model import MatcherConfig, MatcherParams, init_variables
+from jaxglue.precision import CONFIG_DTYPES
 from jaxglue.version import __version__
 
 FORMAT = 1
@@ -287,10 +288,18 @@ def read_metadata(path: str | os.PathLike) -> dict:
     return meta
 
 
-def load(path: str | os.PathLike) -> MatcherParams:
+def load(path: str | os.PathLike, compute_dtype: str | None = "auto") -> MatcherParams:
     """Load weights and config saved by :func:`save`, a training run's best model (its folder,
     as ``train.py`` writes it; see :func:`model_folder`), or a shipped model by name:
-    ``load("pretrained")`` (see :data:`PRETRAINED`)."""
+    ``load("pretrained")`` (see :data:`PRETRAINED`).
+
+    compute_dtype: the matrix-product dtype the loaded model runs with: "auto" (bf16 where the
+    CPU has bf16 units, else float32; :func:`jaxglue.precision.resolve_compute_dtype`),
+    "float32", "bfloat16", or None for the saved config's (what it was trained with). The
+    weights are float32 in every case.
+    """
+    if compute_dtype is not None and compute_dtype not in CONFIG_DTYPES:
+        raise ValueError(f"compute_dtype: expected one of {CONFIG_DTYPES} or None, got {compute_dtype!r}")
     path = model_folder(path).absolute()
     meta = read_metadata(path)
     try:
@@ -308,4 +317,5 @@ def load(path: str | os.PathLike) -> MatcherParams:
         ckptr.close()
     if "checksums" in meta:  # checkpoints written before jaxglue recorded checksums have none
         verify_checksums(variables, meta["checksums"], path / "variables")
-    return MatcherParams(variables, config)
+    params = MatcherParams(variables, config)
+    return params if compute_dtype is None else params.with_compute_dtype(compute_dtype)

@@ -44,6 +44,7 @@ from jaxglue.data.splits import DATASETS, ConcatDataset, DataConfig, Subset, bui
 from jaxglue.features import DESCRIPTOR_DIM
 from jaxglue.metrics import MatchCounts, match_counts
 from jaxglue.model import MatcherParams
+from jaxglue.precision import describe_compute_dtype, resolve_compute_dtype
 from jaxglue.prior import Prior, prior_from_homography, prior_from_keypoint_depth
 from jaxglue.version import __version__
 
@@ -613,8 +614,9 @@ def evaluation_pairs(dcfg, split: str, limit: int | None, log=print):
 
 def with_compute_dtypes(loaded: list[tuple[str, MatcherParams, dict]], ckpts: list[str],
                         compute_dtypes: Sequence[str] | None):
-    """Each checkpoint once per requested compute dtype (None = as saved); rows get a
-    " [bfloat16]"-style suffix when the dtype is not the saved one. Returns (loaded, ckpts)."""
+    """Each checkpoint once per requested compute dtype (None = as loaded: "auto"); rows get a
+    " [bfloat16]"-style suffix when the dtype is not the one the model was trained with.
+    Returns (loaded, ckpts)."""
     if not compute_dtypes:
         return loaded, ckpts
     out, paths = [], []
@@ -624,7 +626,8 @@ def with_compute_dtypes(loaded: list[tuple[str, MatcherParams, dict]], ckpts: li
                 p = params.with_compute_dtype(dt)
             except ValueError as e:
                 raise EvaluationError(f"--compute-dtype: {e}") from e
-            out.append((name if dt == params.config.compute_dtype else f"{name} [{dt}]", p, meta))
+            trained = meta.get("model", {}).get("compute_dtype", "float32")
+            out.append((name if dt == trained else f"{name} [{dt}]", p, meta))
             paths.append(c)
     return out, paths
 
@@ -654,6 +657,8 @@ def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, lim
     log(f"evaluating {len(ds)} {split} pairs of {dcfg.dataset}"
         + (f" ({len(ds.failures)} unreadable)" if getattr(ds, "failures", None) else "")
         + f" with {len(names)} checkpoint(s) and {len(cfg.guided_radii) + 2} baselines")
+    for line in dict.fromkeys(f"{n}: {describe_compute_dtype(p.config.compute_dtype)}" for n, (_, p, _) in zip(names, loaded)):
+        log(line)
     methods = [model_method(n, p) for n, (_, p, _) in zip(names, loaded)]
     if cfg.without_prior:
         methods += [model_method(f"{n} prior=None", p, use_prior=False)
@@ -663,6 +668,7 @@ def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, lim
     meta = {"jaxglue_version": __version__, "dataset": dcfg.dataset, "split": split,
             "data": dataclasses.asdict(dcfg),
             "checkpoints": {n: {"path": str(Path(c).absolute()), "model": dataclasses.asdict(p.config),
+                                "compute_dtype_used": resolve_compute_dtype(p.config.compute_dtype),
                                 "step": m.get("extra", {}).get("step")}
                             for n, c, (_, p, m) in zip(names, ckpts, loaded)}}
     paths = write_outputs(res, cfg, out_dir, meta)

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 from jaxglue.attention import MODES, attend, merge_heads, split_heads
 from jaxglue.batch import PairBatch
-from jaxglue.precision import COMPUTE_DTYPES, dense_dot_general
+from jaxglue.precision import CONFIG_DTYPES, dense_dot_general, resolve_compute_dtype
 from jaxglue.prior import Prior, cross_sqdist, self_sqdist
 from jaxglue.sinkhorn import NEG, log_optimal_transport, optimal_transport_scaling
 
@@ -71,8 +71,10 @@ class MatcherConfig:
     # (AMX / AVX512-BF16: ~2-3x the float32 GEMM rate here) with float32 accumulation; the
     # residual stream, LayerNorm, softmax, prior, score matrix and Sinkhorn stay float32.
     # Not bit-compatible with float32 (99.6 % of matches identical, single probabilities of
-    # ambiguous keypoints move by up to ~0.5; F1 within 0.001): an opt-in, see README "Speed".
-    compute_dtype: str = "float32"
+    # ambiguous keypoints move by up to ~0.5; F1 unchanged to 3 digits on the real test splits).
+    # "auto" = bfloat16 where the CPU has bf16 units, else float32, resolved when the model is
+    # traced (precision.resolve_compute_dtype; $JAXGLUE_COMPUTE_DTYPE overrides), see README "Speed".
+    compute_dtype: str = "auto"
 
     def __post_init__(self):
         def need(cond, field, what):
@@ -90,7 +92,7 @@ class MatcherConfig:
         need(self.sinkhorn_iterations >= 1, "sinkhorn_iterations", "at least 1")
         need(self.sinkhorn_mode in ("scaling", "log"), "sinkhorn_mode", "'scaling' or 'log'")
         need(self.sinkhorn_unroll >= 1, "sinkhorn_unroll", "at least 1")
-        need(self.compute_dtype in COMPUTE_DTYPES, "compute_dtype", f"one of {COMPUTE_DTYPES}")
+        need(self.compute_dtype in CONFIG_DTYPES, "compute_dtype", f"one of {CONFIG_DTYPES}")
         need(0.0 <= self.match_threshold < 1.0, "match_threshold", "a value in [0, 1)")
         need(self.sigma_init > 0, "sigma_init", "a positive number")
         need(self.direct_sigma > 0, "direct_sigma", "a positive number")
@@ -158,7 +160,8 @@ class MatcherParams:
     config: MatcherConfig = flax.struct.field(pytree_node=False)
 
     def with_compute_dtype(self, compute_dtype: str) -> "MatcherParams":
-        """The same weights run with another matrix-product dtype ("float32" | "bfloat16").
+        """The same weights run with another matrix-product dtype ("float32" | "bfloat16" |
+        "auto", see :func:`jaxglue.precision.resolve_compute_dtype`).
 
         Weights are float32 in every case, so a model trained in one dtype runs in the other.
         """
@@ -243,7 +246,8 @@ class Matcher(nn.Module):
 
     @nn.compact
     def __call__(self, batch: PairBatch) -> Array:
-        cfg = self.config
+        # "auto" becomes this machine's product dtype here, at trace time
+        cfg = dataclasses.replace(self.config, compute_dtype=resolve_compute_dtype(self.config.compute_dtype))
         f0, f1 = batch.desc0, batch.desc1
         if cfg.descriptor_dim != cfg.model_dim:
             proj = dense(cfg.model_dim, "input_proj", cfg.compute_dtype)

@@ -5,7 +5,8 @@
 product accumulates to a float32 result; the gradient is computed the same way (cotangent
 rounded to bf16, both transposed products with bf16 inputs and float32 accumulation). That is
 the usual mixed-precision recipe: float32 weights, optimizer state, norms, softmax and sums;
-bf16 products.
+bf16 products. "auto" (the default of :class:`jaxglue.MatcherConfig` and :func:`jaxglue.load`)
+picks bf16 only where the CPU has bf16 units (:func:`resolve_compute_dtype`).
 
 Why a custom VJP: autodiff of a mixed-dtype product gives float32-cotangent x bf16-operand
 products, which XLA:CPU runs as float32 GEMMs; and products that contract the leading axis
@@ -16,6 +17,10 @@ row-major first (:func:`_swap_last`). Measured on this project's 2-core CPU (AMX
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import os
+import platform
 from functools import partial
 
 import jax
@@ -24,6 +29,97 @@ from jax import lax
 
 Array = jax.Array
 COMPUTE_DTYPES = ("float32", "bfloat16")
+# what a MatcherConfig may hold: a product dtype, or "auto" (resolved per machine, see
+# resolve_compute_dtype)
+AUTO = "auto"
+CONFIG_DTYPES = (*COMPUTE_DTYPES, AUTO)
+# environment override of what "auto" resolves to (the test suite pins it to float32)
+ENV_VAR = "JAXGLUE_COMPUTE_DTYPE"
+# /proc/cpuinfo flags of native bf16 products: AMX tiles, or AVX512-BF16 dot products
+BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+@dataclasses.dataclass(frozen=True)
+class CpuInfo:
+    """The host CPU as /proc/cpuinfo names it, and the flags that matter for bf16 products."""
+
+    name: str
+    flags: frozenset[str]
+
+    @property
+    def native_bf16(self) -> bool:
+        """True when the CPU multiplies bf16 natively (AMX or AVX512-BF16); without those units
+        XLA:CPU converts bf16 operands and bf16 products are no faster than float32 (measured:
+        README "Speed")."""
+        return any(f in self.flags for f in BF16_FLAGS)
+
+    def describe(self) -> str:
+        """e.g. "Intel(R) Xeon(R) ... (amx_bf16, avx512_bf16, avx512f)"."""
+        shown = [f for f in (*BF16_FLAGS, "avx512f", "avx2") if f in self.flags]
+        return f"{self.name} ({', '.join(shown) or 'no AVX2/AVX-512/bf16 flags'})"
+
+
+def parse_cpuinfo(text: str) -> CpuInfo:
+    """CpuInfo from the text of /proc/cpuinfo (first processor's model name, union of flags)."""
+    name, flags = "", set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "model name" and not name:
+            name = value.strip()
+        elif key in ("flags", "Features"):  # x86, ARM
+            flags.update(value.split())
+    return CpuInfo(name or platform.processor() or "unknown CPU", frozenset(flags))
+
+
+@functools.cache
+def cpu_info() -> CpuInfo:
+    """This machine's CPU, read once from /proc/cpuinfo (Linux). Elsewhere the flags are
+    unknown (empty), so "auto" resolves to float32, the safe choice."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return parse_cpuinfo(f.read())
+    except OSError:
+        return CpuInfo(platform.processor() or platform.machine() or "unknown CPU", frozenset())
+
+
+def resolve_compute_dtype(compute_dtype: str, cpu: CpuInfo | None = None, backend: str | None = None,
+                          env: dict | None = None) -> str:
+    """The product dtype that `compute_dtype` ("float32" | "bfloat16" | "auto") means here.
+
+    "auto" is "bfloat16" on a CPU backend whose CPU has native bf16 products (AMX /
+    AVX512-BF16, :attr:`CpuInfo.native_bf16`), else "float32" (also on GPUs/TPUs, where the
+    bf16 path has not been measured). On the real test splits bf16 products leave F1
+    unchanged to three digits (README "Speed"). ``$JAXGLUE_COMPUTE_DTYPE`` (float32 | bfloat16)
+    overrides what "auto" picks. `cpu`, `backend` and `env` default to this process's
+    (:func:`cpu_info`, ``jax.default_backend()``, ``os.environ``).
+    """
+    if compute_dtype in COMPUTE_DTYPES:
+        return compute_dtype
+    if compute_dtype != AUTO:
+        raise ValueError(f"compute_dtype: expected one of {CONFIG_DTYPES}, got {compute_dtype!r}")
+    forced = (os.environ if env is None else env).get(ENV_VAR)
+    if forced:
+        if forced not in COMPUTE_DTYPES:
+            raise ValueError(f"${ENV_VAR}: expected one of {COMPUTE_DTYPES}, got {forced!r}")
+        return forced
+    backend = jax.default_backend() if backend is None else backend
+    cpu = cpu_info() if cpu is None else cpu
+    return "bfloat16" if backend == "cpu" and cpu.native_bf16 else "float32"
+
+
+def describe_compute_dtype(compute_dtype: str) -> str:
+    """One line for logs: what `compute_dtype` resolves to here and why."""
+    got = resolve_compute_dtype(compute_dtype)
+    if compute_dtype != AUTO:
+        return f"matrix products in {got}"
+    if os.environ.get(ENV_VAR):
+        why = f"${ENV_VAR}={os.environ[ENV_VAR]}"
+    elif jax.default_backend() != "cpu":
+        why = f"backend {jax.default_backend()}"
+    else:
+        why = f"CPU {cpu_info().describe()}: {'native' if cpu_info().native_bf16 else 'no native'} bf16"
+    return f"matrix products in {got} (compute_dtype='auto': {why})"
 
 
 def _check(compute_dtype: str) -> None:

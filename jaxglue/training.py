@@ -44,6 +44,7 @@ from jaxglue.data.pairs import TrainingBatch, iterate_batches
 from jaxglue.metrics import MatchCounts, match_counts
 from jaxglue.model import MatcherConfig, MatcherParams, extract_matches, forward, init_variables, sigmas
 from jaxglue.parallel import any_process, barrier, device_mesh, gather, process_slice, shard, to_host
+from jaxglue.precision import describe_compute_dtype
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
@@ -434,6 +435,7 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
     log(f"pairs: {len(splits['train'])} train, {len(splits['val'])} val (using {len(val)}), "
         f"{len(splits['test'])} test; {mesh.size} device(s)"
         + (f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""))
+    log(describe_compute_dtype(mcfg.compute_dtype))
 
     tx = make_optimizer(tcfg)
     if init_params is not None:

@@ -11,6 +11,11 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
+# "auto" (the default compute dtype) picks bf16 products on CPUs with bf16 units; the suite
+# compares against float32 references, so it pins "auto" to float32 (subprocesses inherit it).
+# tests/test_precision.py checks the resolution itself with an explicit environment.
+os.environ["JAXGLUE_COMPUTE_DTYPE"] = "float32"
+
 
 def shared_data_dir() -> Path:
     """Folder of real sample data: $JAXGLUE_SHARED_DATA, else ../shared/data beside the repo."""

@@ -155,7 +155,8 @@ def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
             "--model-dim", "32", "--layers", "1", "--sinkhorn-iterations", "10", "--workdir", str(run),
             "--compute-dtype", "bfloat16", "--no-progress")
     assert r.returncode == 0, r.stderr[-2000:]
-    assert jaxglue.load(run / "best").config.compute_dtype == "bfloat16"
+    assert jaxglue.load(run / "best", compute_dtype=None).config.compute_dtype == "bfloat16"  # as trained
+    assert jaxglue.load(run / "best").config.compute_dtype == "auto"  # what inference runs with
     # the bf16-trained weights also run in float32: one row per requested dtype
     r = cli("evaluate.py", "--ckpt", str(run), "--out", str(out), "--viz", "1", "--no-progress",
             "--prior-noise", "dataset,1/2", "--compute-dtype", "bfloat16", "float32")

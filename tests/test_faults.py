@@ -148,7 +148,7 @@ def test_truncated_metadata_and_legacy_fields(tmp_path):
     for k in ("keypoint_scores", "sinkhorn_mode", "compute_dtype"):
         del meta["model"][k]
     (ck / "jaxglue.json").write_text(json.dumps(meta))
-    cfg = jaxglue.load(ck).config
+    cfg = jaxglue.load(ck, compute_dtype=None).config  # as saved
     assert (cfg.keypoint_scores, cfg.sinkhorn_mode, cfg.compute_dtype) == ("detector", "log", "float32")
 
 

@@ -82,11 +82,78 @@ def test_config_and_params_switch_dtype():
     with pytest.raises(ValueError, match="MatcherConfig.compute_dtype"):
         MatcherConfig(compute_dtype="float16")
     p = jaxglue.init(MatcherConfig(descriptor_dim=32, model_dim=32, layers=1), 0)
+    assert p.config.compute_dtype == "auto"  # the default: resolved per machine
     q = p.with_compute_dtype("bfloat16")
     assert q.config.compute_dtype == "bfloat16" and q.variables is p.variables
-    assert dataclasses.replace(q.config, compute_dtype="float32") == p.config
+    assert dataclasses.replace(q.config, compute_dtype="auto") == p.config
     with pytest.raises(ValueError, match="compute_dtype"):
         p.with_compute_dtype("int8")
+
+
+CPUINFO_AMX = """processor\t: 0
+model name\t: Intel(R) Xeon(R) Platinum 8480+
+flags\t\t: fpu sse2 avx2 avx512f avx512_bf16 amx_bf16 amx_tile
+processor\t: 1
+model name\t: Intel(R) Xeon(R) Platinum 8480+
+flags\t\t: fpu sse2 avx2 avx512f avx512_bf16 amx_bf16 amx_tile
+"""
+CPUINFO_AVX512F = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Processor @ 2.00GHz\nflags\t\t: fpu avx2 avx512f\n"
+
+
+def test_cpuinfo_flags_decide_native_bf16():
+    amx, plain = precision.parse_cpuinfo(CPUINFO_AMX), precision.parse_cpuinfo(CPUINFO_AVX512F)
+    assert amx.name == "Intel(R) Xeon(R) Platinum 8480+" and amx.native_bf16
+    assert "amx_bf16" in amx.describe() and "avx512_bf16" in amx.describe()
+    assert plain.name == "Intel(R) Xeon(R) Processor @ 2.00GHz" and not plain.native_bf16
+    assert precision.parse_cpuinfo("flags : avx512_bf16\n").native_bf16  # AVX512-BF16 without AMX
+    assert not precision.parse_cpuinfo("").native_bf16  # unknown CPU: not native
+    here = precision.cpu_info()  # this machine, read from /proc/cpuinfo where there is one
+    assert here.name and here.native_bf16 == any(f in here.flags for f in precision.BF16_FLAGS)
+
+
+def test_auto_resolves_to_bf16_only_on_cpus_with_bf16_units():
+    amx, plain = precision.parse_cpuinfo(CPUINFO_AMX), precision.parse_cpuinfo(CPUINFO_AVX512F)
+    resolve = precision.resolve_compute_dtype
+    assert resolve("auto", amx, "cpu", env={}) == "bfloat16"
+    assert resolve("auto", plain, "cpu", env={}) == "float32"
+    assert resolve("auto", amx, "gpu", env={}) == "float32"  # bf16 path measured on CPUs only
+    # the environment override wins over detection, explicit dtypes over everything
+    assert resolve("auto", amx, "cpu", env={"JAXGLUE_COMPUTE_DTYPE": "float32"}) == "float32"
+    assert resolve("auto", plain, "cpu", env={"JAXGLUE_COMPUTE_DTYPE": "bfloat16"}) == "bfloat16"
+    assert resolve("float32", amx, "cpu", env={"JAXGLUE_COMPUTE_DTYPE": "bfloat16"}) == "float32"
+    assert resolve("bfloat16", plain, "cpu", env={}) == "bfloat16"
+    with pytest.raises(ValueError, match="JAXGLUE_COMPUTE_DTYPE"):
+        resolve("auto", plain, "cpu", env={"JAXGLUE_COMPUTE_DTYPE": "fp16"})
+    with pytest.raises(ValueError, match="compute_dtype"):
+        resolve("float16", plain, "cpu", env={})
+    # the suite itself runs "auto" as float32 (tests/conftest.py)
+    assert resolve("auto") == "float32" and "JAXGLUE_COMPUTE_DTYPE=float32" in precision.describe_compute_dtype("auto")
+
+
+@pytest.mark.parametrize("forced", ["float32", "bfloat16"])
+def test_an_auto_model_runs_what_auto_resolves_to(rng, monkeypatch, forced):
+    """The model resolves "auto" when it is traced: its output is exactly the resolved dtype's."""
+    from jaxglue.api import pad_pair
+    from jaxglue.model import forward
+
+    monkeypatch.setenv("JAXGLUE_COMPUTE_DTYPE", forced)
+    p = jaxglue.init(MatcherConfig(descriptor_dim=64, model_dim=64, layers=1, sinkhorn_iterations=20), 0)
+    kpts, desc, prior, size = structured_pair(rng, n=40)
+    batch, _ = pad_pair(p, kpts, desc, prior, image_size=size)
+    auto = forward(p, batch)
+    np.testing.assert_array_equal(auto, forward(p.with_compute_dtype(forced), batch))
+    other = {"float32": "bfloat16", "bfloat16": "float32"}[forced]
+    assert np.abs(np.asarray(auto) - np.asarray(forward(p.with_compute_dtype(other), batch))).max() > 0
+
+
+def test_load_runs_auto_unless_asked(tmp_path):
+    p = jaxglue.init(MatcherConfig(descriptor_dim=32, model_dim=32, layers=1, compute_dtype="bfloat16"), 0)
+    ck = jaxglue.save(p, tmp_path / "m")
+    assert jaxglue.load(ck).config.compute_dtype == "auto"
+    assert jaxglue.load(ck, compute_dtype=None).config.compute_dtype == "bfloat16"  # as trained
+    assert jaxglue.load(ck, compute_dtype="float32").config.compute_dtype == "float32"
+    with pytest.raises(ValueError, match="compute_dtype"):
+        jaxglue.load(ck, compute_dtype="fp16")
 
 
 def structured_pair(rng, n=96, C=64):
@@ -103,7 +170,7 @@ def structured_pair(rng, n=96, C=64):
 
 def test_bf16_model_agrees_with_float32_model(rng):
     """Same weights, bf16 products: close, not equal (float32 stays the bit-exact default)."""
-    cfg = MatcherConfig(descriptor_dim=64, model_dim=64, layers=2, sinkhorn_iterations=50)
+    cfg = MatcherConfig(descriptor_dim=64, model_dim=64, layers=2, sinkhorn_iterations=50, compute_dtype="float32")
     p32 = jaxglue.init(cfg, 0)
     p16 = p32.with_compute_dtype("bfloat16")
     kpts, desc, prior, size = structured_pair(rng)
