@@ -43,7 +43,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     d.add_argument("--refine-gt", action=argparse.BooleanOptionalAction, default=None,
                    help="refine each pair's GT pose (default: as the checkpoint was trained)")
     m = ap.add_argument_group("metrics")
-    m.add_argument("--threshold", type=float, default=0.2, help="model match confidence for P/R/F1 and geometry")
+    m.add_argument("--threshold", type=float, default=None,
+                   help="model match confidence for P/R/F1 and geometry (default: each model's match_threshold, "
+                        "what jaxglue.match uses: 0.65 for the shipped model)")
     m.add_argument("--guided-radius", type=float, nargs="+", default=[7.0, 15.0],
                    help="search radii (px) of the guided-matching baseline")
     m.add_argument("--prior-noise", default="dataset,0.5/1,1/2,2/4",

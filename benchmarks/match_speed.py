@@ -22,6 +22,12 @@ Sections (``--only`` picks some); sweep, breakdown, batch and train run once per
   bucket pair expected, none on repeats).
 * ``memory``: peak memory of a match at N = 2048 (XLA's buffer plan and the process's peak RSS,
   measured in a fresh subprocess).
+* ``sparse``: a top-k cross step (each query attends only to the k keys nearest its predicted
+  position) against the dense step, at each ``--keypoints`` >= 1024 and k = 32 / 64 / 128: the
+  top-k selection (``lax.top_k`` on the prior distances), the sparse step (gathered keys and
+  values), the dense step (``jaxglue.attention.attend``), and the share of the prior's own
+  weight softmax_j(-d2_ij / sigma) that falls outside the top k (the shipped model's cross
+  sigma; keypoints uniform in 640 x 480, predictions 3 px off), i.e. what the sparse step drops.
 
 Every time is a median over ``--repeats`` calls after 2 warm-up calls; inputs are random (the
 cost does not depend on the values). Compare numbers only within one run on one machine.
@@ -44,7 +50,7 @@ import numpy as np
 import jaxglue
 
 SIZE = (480, 640)
-SECTIONS = ("sweep", "breakdown", "batch", "train", "compile", "memory")
+SECTIONS = ("sweep", "breakdown", "batch", "train", "compile", "memory", "sparse")
 
 
 def reference_config(**kw) -> jaxglue.MatcherConfig:
@@ -320,6 +326,58 @@ def memory(args) -> dict:
     return out
 
 
+def sparse_step(q, k, v, idx, bias):
+    """Top-k attention: q [N, d]; k, v [M, d]; idx [N, K] key indices; bias [N, K] the
+    prior's log-weights -d2/sigma of those keys. -> messages [N, d]."""
+    import jax
+    import jax.numpy as jnp
+
+    kg, vg = k[idx], v[idx]                                   # [N, K, d]
+    logits = jnp.einsum("nd,nkd->nk", q, kg) / jnp.sqrt(q.shape[-1]) + bias
+    return jnp.einsum("nk,nkd->nd", jax.nn.softmax(logits, -1), vg)
+
+
+def sparse(args) -> list[dict]:
+    import jax
+    import jax.numpy as jnp
+
+    from jaxglue.attention import attend
+    from jaxglue.model import sigmas
+    from jaxglue.prior import cross_sqdist
+
+    sigma = float(sigmas(jaxglue.load("pretrained"))[0, 1])  # first cross step of the shipped model
+    D, rows = 256, []
+    for n in [n for n in args.keypoints if n >= 1024] or [1024, 2048]:
+        rng = np.random.default_rng(0)
+        kB = rng.uniform((0, 0), (640, 480), (n, 2)).astype(np.float32)
+        pred = (kB[rng.permutation(n)] + rng.normal(0, 3, (n, 2))).astype(np.float32)
+        size = jnp.array([SIZE], jnp.float32)
+        d2 = cross_sqdist(pred[None], jnp.ones((1, n), bool), kB[None], size)       # [1, N, M]
+        q, k, v = (jnp.asarray(rng.normal(size=(1, 1, n, D)), jnp.float32) for _ in range(3))
+        valid, mask = jnp.ones((1, n), bool), jnp.ones((1, n), bool)
+        dense = jax.jit(lambda q, k, v, d2: attend(q, k, v, mask, "probabilistic", d2, valid, sigma)[0])
+        _, t_dense = median_time(lambda: dense(q, k, v, d2).block_until_ready(), args.repeats)
+        prior_w = np.asarray(jax.nn.softmax(-d2[0] / sigma, -1))
+        for K in (32, 64, 128):
+            select = jax.jit(lambda d2, K=K: jax.lax.top_k(-d2[0], K))
+            _, t_select = median_time(lambda: jax.block_until_ready(select(d2)), args.repeats)
+            neg, idx = select(d2)
+            step = jax.jit(sparse_step)
+            _, t_step = median_time(lambda: step(q[0, 0], k[0, 0], v[0, 0], idx, neg / sigma).block_until_ready(),
+                                    args.repeats)
+            dropped = 1.0 - np.take_along_axis(prior_w, np.asarray(idx), 1).sum(1)
+            row = {"keypoints": n, "k": K, "dense_step_ms": t_dense, "topk_select_ms": t_select,
+                   "sparse_step_ms": t_step, "sparse_total_ms": t_select + t_step,
+                   "prior_weight_outside_topk_median": float(np.median(dropped)),
+                   "prior_weight_outside_topk_p90": float(np.quantile(dropped, 0.9)), "sigma": sigma}
+            rows.append(row)
+            print(f"  N={n:5d} k={K:4d}: dense step {t_dense:7.1f} ms | top-k select {t_select:6.1f} + sparse "
+                  f"step {t_step:6.1f} = {t_select + t_step:6.1f} ms | prior weight outside top-k: median "
+                  f"{row['prior_weight_outside_topk_median']:.1e}, p90 {row['prior_weight_outside_topk_p90']:.1e}",
+                  flush=True)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -337,12 +395,12 @@ def main() -> None:
     args = ap.parse_args()
     import jax
 
-    meta = {"machine": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
+    meta = {"machine": platform.platform(), "processor": jaxglue.precision.cpu_info().describe(), "cpus": os.cpu_count(),
             "jax": jax.__version__, "jaxglue": jaxglue.__version__, "repeats": args.repeats,
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "time": time.strftime("%Y-%m-%d %H:%M:%S")}
     results: dict = {"meta": meta}
     fns = {"sweep": sweep, "breakdown": breakdown, "batch": batch_throughput, "train": train_step,
-           "compile": compile_counts, "memory": memory}
+           "compile": compile_counts, "memory": memory, "sparse": sparse}
     for name in SECTIONS:
         if name in args.only:
             print(f"[{name}]", flush=True)

@@ -88,7 +88,9 @@ def parse_noise_levels(text: str) -> list[NoiseLevel]:
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    threshold: float = 0.2                 # model confidence for P/R/F1 and geometry
+    # model confidence for P/R/F1 and geometry; None = each model's own match_threshold (what
+    # jaxglue.match uses by default), e.g. 0.65 for the shipped model, 0.2 for SuperGlue's
+    threshold: float | None = None
     flann_ratio: float = 0.7
     guided_radii: tuple[float, ...] = (7.0, 15.0)
     guided_ratio: float = 0.9
@@ -112,8 +114,9 @@ class EvalConfig:
         def pos(x):
             return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
 
-        need(isinstance(self.threshold, (int, float)) and 0 <= self.threshold < 1, "threshold", "--threshold",
-             "a match confidence in [0, 1) (matching_scores are probabilities)")
+        need(self.threshold is None or isinstance(self.threshold, (int, float)) and not isinstance(self.threshold, bool)
+             and 0 <= self.threshold < 1, "threshold", "--threshold",
+             "a match confidence in [0, 1) (matching_scores are probabilities), or None for each model's own")
         need(0 < self.flann_ratio <= 1, "flann_ratio", "flann_ratio", "a ratio in (0, 1]")
         need(0 < self.guided_ratio <= 1, "guided_ratio", "guided_ratio", "a ratio in (0, 1]")
         need(all(pos(r) for r in self.guided_radii), "guided_radii", "--guided-radius", "radii > 0 (pixels)")
@@ -151,6 +154,14 @@ def model_method(name: str, params: MatcherParams, use_prior: bool = True) -> Me
         return r.matches0, r.matching_scores0
 
     return Method(name, run, with_prior, params)
+
+
+def method_threshold(m: Method, cfg: EvalConfig) -> float | None:
+    """The confidence a model method's matches are counted at: ``cfg.threshold``, else the
+    model's own ``match_threshold``; None for methods without confidences (baselines)."""
+    if m.params is None:
+        return None
+    return cfg.threshold if cfg.threshold is not None else m.params.config.match_threshold
 
 
 def baseline_methods(cfg: EvalConfig) -> list[Method]:
@@ -286,7 +297,7 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
                 m0 = np.asarray(m0, np.int64)
                 if s0 is not None:
                     s0 = np.asarray(s0, np.float32)
-                    m_at = np.where(s0 > cfg.threshold, m0, -1)
+                    m_at = np.where(s0 > method_threshold(m, cfg), m0, -1)
                 else:
                     m_at = m0
                 c = match_counts(m_at, pair.gt_matches0)
@@ -318,6 +329,7 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
     res = summarise(records, [m.name for m in methods], [m.name for m in methods if m.uses_prior], cfg)
     for m in methods:
         res["methods"][m.name]["ms_median"] = back_to_back_ms(m, timing)
+        res["methods"][m.name]["threshold"] = method_threshold(m, cfg)
     return res
 
 
@@ -466,6 +478,10 @@ def markdown_table(res: dict, cfg: EvalConfig) -> str:
     out = ["\n".join(lines)]
     kp = res.get("keypoints")
     notes = [f"{res['pairs']} pairs ({len(res['failed_pairs'])} failed to load)"]
+    at = {n: r.get("threshold") for n, r in res["methods"].items() if r.get("threshold") is not None}
+    if at:
+        notes.append("models counted at confidence > " + ", ".join(f"{t:g} ({n})" for n, t in at.items())
+                     + (" (--threshold)" if cfg.threshold is not None else " (each model's match_threshold)"))
     if kp:
         notes.append(f"keypoints per image {kp['mean0']:.0f}/{kp['mean1']:.0f} ({100 * kp['random_fraction']:.0f} % "
                      f"random fill), {kp['gt_matches_mean']:.0f} GT matches per pair")
@@ -513,7 +529,7 @@ def write_outputs(res: dict, cfg: EvalConfig, out_dir: Path, meta: dict) -> dict
     paths["markdown"].write_text(markdown_table(res, cfg))
     res["records"] = records
     if res["f1_curve"] or res["methods"]:
-        paths["f1_curve"] = viz.plot_f1_curve(res, cfg.threshold, out_dir / "f1_threshold.png")
+        paths["f1_curve"] = viz.plot_f1_curve(res, out_dir / "f1_threshold.png")
     if len(res["levels"]) > 1 and res["prior_noise"]:
         paths["prior_noise"] = viz.plot_prior_noise(res, out_dir / "prior_noise.png")
     if res["per_gap"]:

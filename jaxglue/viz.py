@@ -149,17 +149,20 @@ def _save(fig, path: Path) -> Path:
     return Path(path)
 
 
-def plot_f1_curve(res: dict, threshold: float, path: Path) -> Path:
-    """F1 over the confidence threshold for the models; baselines as horizontal lines."""
+def plot_f1_curve(res: dict, path: Path) -> Path:
+    """F1 over the confidence threshold for the models (a dot at the threshold each was counted
+    at, ``res["methods"][name]["threshold"]``); baselines as horizontal lines."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 4))
     ts = res["thresholds"]
     for name, c in res["f1_curve"].items():
-        ax.plot(ts, c["f1"], "o-", ms=3, label=name)
+        line, = ax.plot(ts, c["f1"], "o-", ms=3, label=name)
+        t = res["methods"].get(name, {}).get("threshold")
+        if t is not None:
+            ax.plot([t], [res["methods"][name]["f1"]], "o", ms=8, mfc="none", color=line.get_color())
     for name, r in res["methods"].items():
         if name not in res["f1_curve"]:
             ax.axhline(r["f1"], ls="--", lw=1, label=f"{name} (no confidence)", color=f"C{len(ax.lines) % 10}")
-    ax.axvline(threshold, color="grey", lw=0.8)
     ax.set(xlabel="match confidence threshold", ylabel="F1", ylim=(0, 1), title="F1 over threshold")
     ax.legend(fontsize=7)
     return _save(fig, path)

@@ -124,6 +124,19 @@ def test_flann_and_mnn_recover_a_permutation(rng):
     assert np.mean(m == inv) > 0.95 and np.all((m == inv) | (m == -1))
 
 
+def test_models_are_counted_at_their_own_threshold_unless_asked():
+    from jaxglue.evaluation import Method, method_threshold
+
+    p = jaxglue.init(jaxglue.MatcherConfig(descriptor_dim=8, model_dim=8, layers=1, match_threshold=0.65), 0)
+    model = Method("m", lambda *a: None, True, p)
+    base = Method("b", lambda *a: None, False)
+    assert method_threshold(model, EvalConfig()) == 0.65      # what jaxglue.match uses by default
+    assert method_threshold(model, EvalConfig(threshold=0.3)) == 0.3
+    assert method_threshold(base, EvalConfig()) is None       # no confidences
+    with pytest.raises(ValueError, match="--threshold"):
+        EvalConfig(threshold=1.0)
+
+
 def test_noise_levels_parse():
     assert parse_noise_levels("dataset, 0.5/1") == [NoiseLevel("dataset"), NoiseLevel("0.5deg/1cm", 0.5, 1.0)]
     for bad in ("1deg", "a/b", "-1/2", ""):
@@ -167,6 +180,12 @@ def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
     assert set(res["methods"]) == {"run", "run [float32]", "run prior=None", "run [float32] prior=None", "mutual NN",
                                    "FLANN ratio 0.7", "guided r=7px", "guided r=15px"}
     assert res["checkpoints"]["run [float32]"]["model"]["compute_dtype"] == "float32"
+    assert res["checkpoints"]["run"]["compute_dtype_used"] == "bfloat16"
+    # counted at the model's own match_threshold, the curve's point there is the main row
+    run_row = res["methods"]["run"]
+    assert run_row["threshold"] == 0.2 and res["methods"]["mutual NN"]["threshold"] is None
+    assert res["f1_curve"]["run"]["f1"][res["thresholds"].index(0.2)] == pytest.approx(run_row["f1"])
+    assert "models counted at confidence > 0.2 (run)" in (out / "results.md").read_text()
     assert abs(res["methods"]["run"]["f1"] - res["methods"]["run [float32]"]["f1"]) < 0.1
     for row in res["methods"].values():
         assert 0 <= row["precision"] <= 1 and 0 <= row["recall"] <= 1 and len(row["pose_auc"]) == 3
