@@ -220,6 +220,33 @@ def _check_batch_values(batch: PairBatch) -> None:
             raise ValueError(f"batch.{name}: image sizes (H, W) must be >= 1 pixel, got {np.asarray(x).tolist()}")
     if batch.prior is not None:
         _check_prior_values(batch.prior, "batch.prior.")
+        _check_batch_prior_fits(batch)
+
+
+def _check_batch_prior_fits(batch: PairBatch) -> None:
+    """Each pair's prior was built for that pair's keypoints (real rows) and image sizes: the
+    model reads the predictions against the batch's keypoints, so a prior of other keypoints
+    would be silently wrong (concrete arrays only)."""
+    pr = batch.prior
+    arrays = (pr.kpts_A, pr.kpts_B, pr.size_A, pr.size_B, batch.kpts0, batch.kpts1, batch.mask0, batch.mask1)
+    if not all(checks.is_concrete(x) for x in arrays):
+        return
+    for side, k, mine, given, mask in (("A", 0, pr.kpts_A, batch.kpts0, batch.mask0),
+                                       ("B", 1, pr.kpts_B, batch.kpts1, batch.mask1)):
+        mine, given, mask = np.asarray(mine, np.float32), np.asarray(given, np.float32), np.asarray(mask, bool)
+        if mine.shape != given.shape:
+            raise ValueError(f"batch.prior.kpts_{side}: shape {mine.shape} does not match batch.kpts{k} {given.shape}")
+        bad = (np.abs(mine - given).max(-1) > PRIOR_KPTS_ATOL) & mask
+        if bad.any():
+            b, i = map(int, np.argwhere(bad)[0])
+            raise ValueError(f"batch.prior: pair {b} was built for other keypoints than batch.kpts{k} (keypoint {i} is "
+                             f"({mine[b, i, 0]:.2f}, {mine[b, i, 1]:.2f}) in prior.kpts_{side} but "
+                             f"({given[b, i, 0]:.2f}, {given[b, i, 1]:.2f}) in the batch)")
+    for side, k, mine, given in (("A", 0, pr.size_A, batch.size0), ("B", 1, pr.size_B, batch.size1)):
+        mine, given = np.asarray(mine, np.float64), np.asarray(given, np.float64)
+        if mine.shape != given.shape or not np.allclose(mine, given):
+            raise ValueError(f"batch.prior.size_{side}: built for image sizes {mine.tolist()} but batch.size{k} "
+                             f"is {given.tolist()}")
 
 
 def _check_real(name: str, x) -> None:

@@ -194,6 +194,10 @@ def test_batched_equals_single(params, rng):
                             np.array([SIZE] * B, float), np.array([SIZE] * B, float), prior)
     batch = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if x.dtype.kind == "f" else jnp.asarray(x), batch)
     out = jaxglue.match_batch(params, batch, return_log_assignment=True)
+    # a batch whose priors belong to other pairs' keypoints is refused, naming the pair
+    swapped = stack_priors([pad_prior(pairs[(i + 1) % B][4], N, M) for i in range(B)])
+    with pytest.raises(ValueError, match="batch.prior: pair 0 was built for other keypoints than batch.kpts0"):
+        jaxglue.match_batch(params, batch._replace(prior=swapped))
     for b, (s, p) in enumerate(zip(singles, pairs)):
         n, m = len(p[0]), len(p[1])
         np.testing.assert_array_equal(np.asarray(out.matches0)[b, :n], s.matches0)
