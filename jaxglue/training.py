@@ -292,7 +292,8 @@ def _check_workdir(workdir: Path, cfgs: dict, resume: bool) -> None:
         raise TrainingError(f"--workdir: {workdir} already holds a run; pass --resume to continue it, "
                             f"or choose another --workdir (nothing was overwritten)")
     skip = {"epochs", "patience", "max_minutes", "max_steps",  # may change on resume
-            "save_every_minutes", "save_every_steps"}
+            "save_every_minutes", "save_every_steps",
+            "compute_dtype"}  # how products run (logged), not what is trained: a run goes on in either
     for part in ("model", "data", "train"):
         saved = old.get(part, {})
         if part == "model":  # fields added since the run was written take their defaults

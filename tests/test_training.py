@@ -83,6 +83,13 @@ def test_bad_input(tmp_path, cache):
         run(tmp_path, cache, "exists", 1)
     with pytest.raises(TrainingError, match=r"trained with other train settings \(lr\)"):
         run(tmp_path, cache, "exists", 2, resume=True, lr=1e-3)
+    # the product dtype is how a run computes, not what it trains: a resume may change it
+    from jaxglue.training import _check_workdir
+
+    saved = json.loads((tmp_path / "exists" / "config.json").read_text())
+    _check_workdir(tmp_path / "exists", {**saved, "model": {**saved["model"], "compute_dtype": "bfloat16"}}, True)
+    with pytest.raises(TrainingError, match=r"trained with other model settings \(layers\)"):
+        _check_workdir(tmp_path / "exists", {**saved, "model": {**saved["model"], "layers": 5}}, True)
     with pytest.raises(TrainingError, match="holds no run"):
         run(tmp_path, cache, "nothing", 1, resume=True)
 
