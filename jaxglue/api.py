@@ -223,6 +223,14 @@ def _check_batch_values(batch: PairBatch) -> None:
         _check_batch_prior_fits(batch)
 
 
+def _moved_keypoints(mine: np.ndarray, given) -> np.ndarray:
+    """[..., N] bool: keypoints of a prior (`mine` [..., N, 2]) more than PRIOR_KPTS_ATOL px
+    from the ones given to match."""
+    if mine.shape[-2] == 0:
+        return np.zeros(mine.shape[:-1], bool)
+    return np.abs(mine - np.asarray(given, np.float32)).max(-1) > PRIOR_KPTS_ATOL
+
+
 def _check_batch_prior_fits(batch: PairBatch) -> None:
     """Each pair's prior was built for that pair's keypoints (real rows) and image sizes: the
     model reads the predictions against the batch's keypoints, so a prior of other keypoints
@@ -236,7 +244,7 @@ def _check_batch_prior_fits(batch: PairBatch) -> None:
         mine, given, mask = np.asarray(mine, np.float32), np.asarray(given, np.float32), np.asarray(mask, bool)
         if mine.shape != given.shape:
             raise ValueError(f"batch.prior.kpts_{side}: shape {mine.shape} does not match batch.kpts{k} {given.shape}")
-        bad = (np.abs(mine - given).max(-1) > PRIOR_KPTS_ATOL) & mask
+        bad = _moved_keypoints(mine, given) & mask
         if bad.any():
             b, i = map(int, np.argwhere(bad)[0])
             raise ValueError(f"batch.prior: pair {b} was built for other keypoints than batch.kpts{k} (keypoint {i} is "
@@ -301,9 +309,9 @@ def _check_prior_fits(prior: Prior, kA: np.ndarray, kB: np.ndarray, size_A, size
     """The prior was built for these keypoints and image sizes (its distances derive from them)."""
     for side, mine, given in (("A", prior.kpts_A, kA), ("B", prior.kpts_B, kB)):
         mine = np.asarray(mine, np.float32)
-        diff = np.abs(mine - given).max(-1) if len(given) else np.zeros(0)
-        if np.any(diff > PRIOR_KPTS_ATOL):
-            i = int(np.argmax(diff > PRIOR_KPTS_ATOL))  # the first that differs
+        moved = _moved_keypoints(mine, given)
+        if moved.any():
+            i = int(np.argmax(moved))  # the first that differs
             raise ValueError(f"prior: built for other keypoints than kpts[{'AB'.index(side)}] (keypoint {i} is "
                              f"({mine[i, 0]:.2f}, {mine[i, 1]:.2f}) in prior.kpts_{side} but "
                              f"({given[i, 0]:.2f}, {given[i, 1]:.2f}) here); "

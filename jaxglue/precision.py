@@ -94,32 +94,33 @@ def resolve_compute_dtype(compute_dtype: str, cpu: CpuInfo | None = None, backen
     overrides what "auto" picks. `cpu`, `backend` and `env` default to this process's
     (:func:`cpu_info`, ``jax.default_backend()``, ``os.environ``).
     """
+    return _resolve(compute_dtype, cpu, backend, env)[0]
+
+
+def describe_compute_dtype(compute_dtype: str) -> str:
+    """One line for logs: what `compute_dtype` resolves to here and why."""
+    got, why = _resolve(compute_dtype)
+    return f"matrix products in {got}" + (f" (compute_dtype='auto': {why})" if compute_dtype == AUTO else "")
+
+
+def _resolve(compute_dtype: str, cpu: CpuInfo | None = None, backend: str | None = None,
+             env: dict | None = None) -> tuple[str, str]:
+    """(dtype, the reason) for :func:`resolve_compute_dtype` and :func:`describe_compute_dtype`."""
     if compute_dtype in COMPUTE_DTYPES:
-        return compute_dtype
+        return compute_dtype, "asked for"
     if compute_dtype != AUTO:
         raise ValueError(f"compute_dtype: expected one of {CONFIG_DTYPES}, got {compute_dtype!r}")
     forced = (os.environ if env is None else env).get(ENV_VAR)
     if forced:
         if forced not in COMPUTE_DTYPES:
             raise ValueError(f"${ENV_VAR}: expected one of {COMPUTE_DTYPES}, got {forced!r}")
-        return forced
+        return forced, f"${ENV_VAR}={forced}"
     backend = jax.default_backend() if backend is None else backend
+    if backend != "cpu":
+        return "float32", f"backend {backend}"
     cpu = cpu_info() if cpu is None else cpu
-    return "bfloat16" if backend == "cpu" and cpu.native_bf16 else "float32"
-
-
-def describe_compute_dtype(compute_dtype: str) -> str:
-    """One line for logs: what `compute_dtype` resolves to here and why."""
-    got = resolve_compute_dtype(compute_dtype)
-    if compute_dtype != AUTO:
-        return f"matrix products in {got}"
-    if os.environ.get(ENV_VAR):
-        why = f"${ENV_VAR}={os.environ[ENV_VAR]}"
-    elif jax.default_backend() != "cpu":
-        why = f"backend {jax.default_backend()}"
-    else:
-        why = f"CPU {cpu_info().describe()}: {'native' if cpu_info().native_bf16 else 'no native'} bf16"
-    return f"matrix products in {got} (compute_dtype='auto': {why})"
+    return ("bfloat16" if cpu.native_bf16 else "float32"), \
+        f"CPU {cpu.describe()}: {'native' if cpu.native_bf16 else 'no native'} bf16"
 
 
 def _check(compute_dtype: str) -> None:
