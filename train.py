@@ -40,6 +40,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="training prior = GT pose + U(0, this) degrees of rotation error (new draw every epoch)")
     d.add_argument("--prior-noise-cm", type=float, default=DataConfig.prior_noise_cm,
                    help="... + U(0, this) cm of translation error; 0 and 0 = the pairs' own (IMU / perturbed) priors")
+    d.add_argument("--prior-dropout", type=float, default=DataConfig.prior_dropout,
+                   help="share of training/validation pairs given without any prior (= prior=None), a new draw "
+                        "every epoch, so the model also matches when the IMU drops out (e.g. 0.25)")
     d.add_argument("--test-frames", default=None,
                    help="test frames of one-sequence datasets, NAME=START:END items (e.g. 'tum=450:540'); "
                         "default: the last 20 %% of the frames")
@@ -126,7 +129,7 @@ def main(argv=None) -> int:
                           max_eval_pairs=args.max_eval_pairs,
                           synthetic_sequences=args.synthetic_sequences, synthetic_duration_s=args.synthetic_duration,
                           synthetic_texture_dir=args.texture_dir, prior_noise_deg=args.prior_noise_deg,
-                          prior_noise_cm=args.prior_noise_cm, test_frames=args.test_frames,
+                          prior_noise_cm=args.prior_noise_cm, prior_dropout=args.prior_dropout, test_frames=args.test_frames,
                           guard_frames=args.guard_frames, refine_gt=args.refine_gt, seed=args.seed)
         budget = args.max_minutes if args.max_minutes is not None else (10.0 if args.dataset == "synthetic" else None)
         tcfg = TrainConfig(loss=args.loss, lr=args.lr, batch_size=args.batch_size, epochs=args.epochs,

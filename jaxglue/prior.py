@@ -97,6 +97,13 @@ class Prior(NamedTuple):
         return Prior(self.kpts_B, self.kpts_A, self.pred_BA, self.valid_B, self.pred_AB, self.valid_A,
                      self.size_B, self.size_A, self.metric_BA, self.metric_AB)
 
+    def without_predictions(self) -> "Prior":
+        """The same pair with no informative row: the model then runs its cross steps as plain
+        attention, exactly as with ``prior=None`` (training uses it to teach prior-less
+        matching; the self prior, which needs only the keypoints, stays)."""
+        return self._replace(pred_AB=jnp.zeros_like(self.pred_AB), valid_A=jnp.zeros_like(self.valid_A, bool),
+                             pred_BA=jnp.zeros_like(self.pred_BA), valid_B=jnp.zeros_like(self.valid_B, bool))
+
     def numpy(self) -> "Prior":
         """The same prior with NumPy arrays (for stacking, padding, saving)."""
         return jax.tree.map(np.asarray, self)

@@ -301,6 +301,10 @@ def _check_workdir(workdir: Path, cfgs: dict, resume: bool) -> None:
                 saved = json.loads(json.dumps(dataclasses.asdict(MatcherConfig.from_dict(saved))))
             except (TypeError, ValueError):
                 pass  # reported as a difference below
+        else:
+            cls = DataConfig if part == "data" else TrainConfig
+            added = {f.name: f.default for f in dataclasses.fields(cls) if f.name not in saved}
+            saved = json.loads(json.dumps({**added, **saved}))
         a = {k: v for k, v in saved.items() if k not in skip}
         b = {k: v for k, v in json.loads(json.dumps(cfgs[part])).items() if k not in skip}
         if a != b:

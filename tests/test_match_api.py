@@ -102,6 +102,19 @@ def test_swapping_images_swaps_outputs(params, rng):
     np.testing.assert_allclose(np.exp(rs.log_assignment), np.exp(r.log_assignment.T), atol=2e-3, rtol=1e-4)
 
 
+def test_a_prior_without_predictions_is_prior_none(params, rng):
+    """What prior-dropout training feeds (every row invalid) is what prior=None runs."""
+    kA, kB, dA, dB, pr = make_pair(rng)
+    empty = pr.without_predictions()
+    assert not np.asarray(empty.valid_A).any() and not np.asarray(empty.valid_B).any()
+    assert not np.asarray(empty.d2_AB).any()
+    a = jaxglue.match(params, (kA, kB), (dA, dB), empty, image_size=SIZE, return_log_assignment=True)
+    b = jaxglue.match(params, (kA, kB), (dA, dB), None, image_size=SIZE, return_log_assignment=True)
+    c = jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+    np.testing.assert_allclose(a.log_assignment, b.log_assignment, atol=1e-5)
+    assert np.abs(a.log_assignment - c.log_assignment).max() > 1e-2  # the prior did matter
+
+
 def test_result_independent_of_padding(params, rng):
     kA, kB, dA, dB, pr = make_pair(rng)
     r = jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)

@@ -260,6 +260,33 @@ def test_prior_noise_draws(seq, tmp_path):
     assert d_noisy > d_clean
 
 
+def test_prior_dropout_draws(seq, tmp_path):
+    """A share of the training examples comes without a prior: a new choice per draw,
+    reproducible, never without a draw, and the pose errors stay as they were."""
+    cfg = PairConfig(max_pairs=4)
+    feat = F.FeatureConfig(max_keypoints=128, fill_random=True)
+    plain = PairDataset([seq], "synthetic", feat, cfg, tmp_path, prior_noise=(2.0, 0.04))
+    ds = PairDataset([seq], "synthetic", feat, cfg, tmp_path, prior_noise=(2.0, 0.04), prior_dropout=0.3)
+    with pytest.raises(ValueError, match="prior_dropout"):
+        PairDataset([seq], "synthetic", feat, cfg, tmp_path, prior_dropout=1.0)
+    drawn = np.array([[ds.drops_prior(k, d) for k in range(50)] for d in range(40)])
+    assert 0.25 < drawn.mean() < 0.35
+    assert (drawn != drawn[:1]).any()  # another choice in another draw
+    assert [ds.drops_prior(k, 5) for k in range(50)] == list(drawn[5])
+    assert not any(ds.drops_prior(k, None) for k in range(50))
+    assert not any(plain.drops_prior(k, d) for k in range(5) for d in range(5))
+    d_drop = next(d for d in range(40) if drawn[d, 0])
+    d_keep = next(d for d in range(40) if not drawn[d, 0])
+    np.testing.assert_array_equal(ds.prior_pose(0, d_keep), plain.prior_pose(0, d_keep))
+    pr = ds.example(0, 128, draw=d_drop).prior
+    assert not pr.valid_A.any() and not pr.valid_B.any() and not np.asarray(pr.d2_AB).any()
+    kept, ref = ds.example(0, 128, draw=d_keep).prior, plain.example(0, 128, draw=d_keep).prior
+    np.testing.assert_array_equal(kept.valid_A, ref.valid_A)
+    np.testing.assert_array_equal(kept.pred_AB, ref.pred_AB)
+    assert kept.valid_A.any()
+    assert ds.example(0, 128).prior.valid_A.any()  # no draw (test split): the pair's own prior
+
+
 def test_frame_splits_are_disjoint_with_guard_bands():
     sp = frame_splits(694, (450, 540), guard=30, val_guard=10)
     assert sp["test"] == ((450, 540),)

@@ -90,6 +90,15 @@ def test_bad_input(tmp_path, cache):
     _check_workdir(tmp_path / "exists", {**saved, "model": {**saved["model"], "compute_dtype": "bfloat16"}}, True)
     with pytest.raises(TrainingError, match=r"trained with other model settings \(layers\)"):
         _check_workdir(tmp_path / "exists", {**saved, "model": {**saved["model"], "layers": 5}}, True)
+    # a run written before a data field existed resumes when the field keeps its default ...
+    old = {**saved, "data": {k: v for k, v in saved["data"].items() if k != "prior_dropout"}}
+    (tmp_path / "exists" / "config.json").write_text(json.dumps(old))
+    _check_workdir(tmp_path / "exists", saved, True)
+    with pytest.raises(TrainingError, match=r"trained with other data settings \(prior_dropout\)"):
+        _check_workdir(tmp_path / "exists", {**saved, "data": {**saved["data"], "prior_dropout": 0.25}}, True)
+    for bad in (1.0, -0.1, True):
+        with pytest.raises(ValueError, match="--prior-dropout"):
+            DataConfig(prior_dropout=bad)
     with pytest.raises(TrainingError, match="holds no run"):
         run(tmp_path, cache, "nothing", 1, resume=True)
 

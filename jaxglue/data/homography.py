@@ -122,16 +122,17 @@ class HomographyDataset:
     """Training/evaluation examples of homography pairs, in the layout of ``PairDataset``.
 
     Features of both images are cached (``cache_dir/features/<dataset>/<settings>/``); the
-    prior uses the true H perturbed by ``corner_noise_px`` (seeded per pair), the GT the true H.
+    prior uses the true H perturbed by ``corner_noise_px`` (seeded per pair), the GT the true H;
+    with a ``draw``, a ``prior_dropout`` share of the examples comes without a prior.
     """
 
     def __init__(self, pairs: list[HomographyPair], dataset: str, feat_cfg, cache_dir: Path,
-                 corner_noise_px: float = 10.0, seed: int = 0):
+                 corner_noise_px: float = 10.0, seed: int = 0, prior_dropout: float = 0.0):
         if not pairs:
             raise DataError(f"{dataset}: no homography pairs")
         self.pairs, self.dataset, self.feat_cfg = pairs, dataset, feat_cfg
         self.dir = Path(cache_dir) / "features" / dataset / feat_cfg.key()
-        self.corner_noise_px, self.seed = corner_noise_px, seed
+        self.corner_noise_px, self.seed, self.prior_dropout = corner_noise_px, seed, float(prior_dropout)
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -171,7 +172,7 @@ class HomographyDataset:
         return perturb_homography(self.pairs[k].H, size0, rng, self.corner_noise_px)
 
     def example(self, k: int, n: int, draw: int | None = None):
-        from jaxglue.data.pairs import compact_gt, pad_example
+        from jaxglue.data.pairs import compact_gt, drops_prior, pad_example
         from jaxglue.groundtruth import gt_from_homography
         from jaxglue.prior import prior_from_homography
 
@@ -179,6 +180,8 @@ class HomographyDataset:
         H = self.pairs[k].H
         pr = prior_from_homography(f0.kpts, f1.kpts, self.noisy_H(k, s0, draw), s0, s1)
         gt = gt_from_homography(f0.kpts, f1.kpts, H, s0, s1)
+        if drops_prior(self.prior_dropout, self.seed, k, draw):
+            pr = pr.without_predictions().numpy()
         return pad_example(f0, f1, pr, compact_gt(gt), s0, s1, n)
 
     def eval_pair(self, k: int):

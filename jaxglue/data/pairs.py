@@ -317,6 +317,15 @@ class Example(NamedTuple):
     dist: np.ndarray         # [n, n] float32, mutual-minimum GT distances (inf elsewhere)
 
 
+def drops_prior(share: float, seed: int, k: int, draw: int | None) -> bool:
+    """Whether training example k of draw `draw` (an epoch) is given without a prior: true
+    for a `share` of the examples, never without a draw (the test split, evaluation)."""
+    if draw is None or share == 0.0:
+        return False
+    # a stream of its own: switching dropout on leaves every other draw (pose errors) as it was
+    return bool(np.random.default_rng([seed, int(draw), k, 0xD20]).random() < share)
+
+
 class PairDataset:
     """Selected pairs of several sequences with their cached features and GT.
 
@@ -326,13 +335,20 @@ class PairDataset:
     training sees the IMU-grade errors a real prior has (the paper's protocol only perturbs
     by 0.01 * dt, which teaches sigma a width far below a real prior's error). ``draw=None``
     (and ``prior_noise=None``) uses the pair's own prior (IMU or perturbed GT).
+
+    prior_dropout: the share of pairs that, with a ``draw``, come without any prediction (every
+    prior row invalid = ``prior=None`` at inference), drawn from (seed, draw, k) apart from the
+    pose error: a model trained so still matches when the IMU drops out.
     """
 
     def __init__(self, sequences: list[Sequence], dataset: str, feat_cfg: FeatureConfig,
-                 pair_cfg: PairConfig, cache_dir: Path, prior_noise: tuple[float, float] | None = None):
+                 pair_cfg: PairConfig, cache_dir: Path, prior_noise: tuple[float, float] | None = None,
+                 prior_dropout: float = 0.0):
+        if not 0.0 <= prior_dropout < 1.0:
+            raise ValueError(f"prior_dropout: expected a share in [0, 1), got {prior_dropout!r}")
         self.seqs = {s.name: s for s in sequences}
         self.dataset, self.pair_cfg, self.cache_dir = dataset, pair_cfg, Path(cache_dir)
-        self.prior_noise = prior_noise
+        self.prior_noise, self.prior_dropout = prior_noise, float(prior_dropout)
         self.features = FeatureCache(cache_dir, dataset, feat_cfg)
         self.records: list[PairRecord] = []
         self.failures: list[tuple[str, str]] = []   # (pair name, reason): unreadable frames
@@ -351,6 +367,10 @@ class PairDataset:
         max_deg, max_m = self.prior_noise
         return motion.pose_with_error(r.T_gt, rng.uniform(0, max_deg), rng.uniform(0, max_m), rng)
 
+    def drops_prior(self, k: int, draw: int | None) -> bool:
+        """Whether pair k comes without a prior in draw `draw` (see ``prior_dropout``)."""
+        return drops_prior(self.prior_dropout, self.pair_cfg.seed, k, draw)
+
     def example(self, k: int, n: int, draw: int | None = None):
         """Pair k padded to n keypoints (an :class:`Example`)."""
         r = self.records[k]
@@ -362,6 +382,8 @@ class PairDataset:
         f32 = np.float32
         pr = prior_from_keypoint_depth(fa.kpts, za, fb.kpts, zb, seq.K.astype(f32), seq.K.astype(f32),
                                        self.prior_pose(k, draw).astype(f32), size, size)
+        if self.drops_prior(k, draw):
+            pr = pr.without_predictions().numpy()
         return pad_example(fa, fb, pr, gt, size, size, n)
 
     def eval_pair(self, k: int) -> EvalPair:

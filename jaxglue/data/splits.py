@@ -59,6 +59,9 @@ class DataConfig:
     # per epoch (validation: one fixed draw); 0 and 0 = the pairs' own priors
     prior_noise_deg: float = 2.0
     prior_noise_cm: float = 4.0
+    # share of training / validation pairs without any prior (as prior=None), a new draw per
+    # epoch: teaches the model to match when the IMU drops out
+    prior_dropout: float = 0.0
     # one-sequence datasets (or those named here) are split by frames: "name=START:END" items
     # give the test frames, comma-separated (default: the last 20 %); see pairs.frame_splits
     test_frames: str | None = None
@@ -90,6 +93,10 @@ class DataConfig:
                                  f"{'> 0' if field == 'synthetic_duration_s' else '>= 0'}, got {v!r}")
         if self.prior_noise_deg < 0 or self.prior_noise_cm < 0:
             raise ValueError("DataConfig.prior_noise_deg / prior_noise_cm: expected >= 0")
+        if (not isinstance(self.prior_dropout, (int, float)) or isinstance(self.prior_dropout, bool)
+                or not 0.0 <= self.prior_dropout < 1.0):
+            raise ValueError(f"DataConfig.prior_dropout (--prior-dropout): expected a share in [0, 1), "
+                             f"got {self.prior_dropout!r}")
         if self.guard_frames < 0:
             raise ValueError(f"DataConfig.guard_frames: expected >= 0, got {self.guard_frames}")
         parse_test_frames(self.test_frames)
@@ -198,7 +205,8 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
             for split, members in sp.items():
                 sel = [p for p in pairs if p.name.split("/")[0] in members]
                 if sel and split in which:
-                    splits[split].append(HomographyDataset(sel, name, feat, cache, dcfg.homography_noise_px, dcfg.seed))
+                    splits[split].append(HomographyDataset(sel, name, feat, cache, dcfg.homography_noise_px, dcfg.seed,
+                                                             dcfg.prior_dropout if split != "test" else 0.0))
             continue
         if name == "synthetic":
             scfg = syn.SyntheticConfig(sequences=dcfg.synthetic_sequences, duration_s=dcfg.synthetic_duration_s,
@@ -240,8 +248,9 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
                     continue
                 t0 = time.perf_counter()
                 noise = dcfg.prior_noise if split != "test" else None
+                drop = dcfg.prior_dropout if split != "test" else 0.0
                 ds = PairDataset([s], name, feat, PairConfig(seed=dcfg.seed, refine_gt=dcfg.refine_gt, **kw), cache,
-                                 prior_noise=noise)
+                                 prior_noise=noise, prior_dropout=drop)
                 if time.perf_counter() - t0 > 2 or by_frames:
                     where = f" (frames {', '.join(f'{a}-{b - 1}' for a, b in kw['frames'])})" if by_frames else ""
                     log(f"{name}/{s.name}: {len(ds)} {split} pairs{where} ({time.perf_counter() - t0:.0f} s)")
