@@ -49,6 +49,9 @@ from jaxglue.prior import Prior, prior_from_homography, prior_from_keypoint_dept
 from jaxglue.version import __version__
 
 THRESHOLDS = tuple(round(0.05 * k, 2) for k in range(20))   # F1-curve confidence thresholds
+# confidences at which the models' relative pose is also estimated (one RANSAC each): F1 peaks
+# at a higher confidence than pose accuracy does, which wants more matches
+POSE_THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.65, 0.7, 0.8)
 
 
 class EvaluationError(RuntimeError):
@@ -317,6 +320,9 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
                 if s0 is not None:
                     out["curve"] = [list(match_counts(np.where(s0 > t, m0, -1), pair.gt_matches0))
                                     for t in THRESHOLDS]
+                    if pair.kind == "pose":
+                        out["pose_curve"] = [[r["err_R"], r["err"]] for r in
+                                             (pose_result(pair, np.where(s0 > t, m0, -1), cfg) for t in POSE_THRESHOLDS)]
                 out.update(pose_result(pair, m_at, cfg) if pair.kind == "pose" else homography_result(pair, m_at, cfg))
                 if k in viz_idx and out_dir is not None:
                     _draw(pair, m, m_at, priors[0], Path(out_dir) / "viz", log)
@@ -385,7 +391,8 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
     fail_pose = len(failed) - fail_h
     res: dict = {"pairs": len(ok) + len(failed), "failed_pairs": failed, "pose_pairs": len(pose) + fail_pose,
                  "homography_pairs": len(homo) + fail_h, "methods": {}, "prior_noise": {}, "f1_curve": {}, "per_gap": {},
-                 "levels": [lv.name for lv in cfg.prior_noise], "thresholds": list(THRESHOLDS)}
+                 "levels": [lv.name for lv in cfg.prior_noise], "thresholds": list(THRESHOLDS),
+                 "pose_curve": {}, "pose_thresholds": list(POSE_THRESHOLDS), "auc_thresholds": list(cfg.auc_thresholds)}
     if ok:
         kp = np.array([r["keypoints"] for r in ok])
         res["keypoints"] = {"mean0": float(kp[:, 0].mean()), "mean1": float(kp[:, 1].mean()),
@@ -423,6 +430,13 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
             cs = [MatchCounts(*map(int, t)) for t in tot]
             res["f1_curve"][name] = {"f1": [x.f1 for x in cs], "precision": [x.precision for x in cs],
                                      "recall": [x.recall for x in cs]}
+        pcs = [r["methods"][name]["pose_curve"] for r in pose if "pose_curve" in r["methods"][name]]
+        if pcs:
+            e = np.array(pcs, np.float64)  # [pairs, T, (rotation, pose)]
+            e = np.concatenate([e, np.full((fail_pose, *e.shape[1:]), math.inf)])
+            res["pose_curve"][name] = {
+                "rotation_auc": [estimation.pose_auc(e[:, t, 0], cfg.auc_thresholds) for t in range(e.shape[1])],
+                "pose_auc": [estimation.pose_auc(e[:, t, 1], cfg.auc_thresholds) for t in range(e.shape[1])]}
     for lv in cfg.prior_noise:
         res["prior_noise"][lv.name] = {}
         for name in prior_methods:
@@ -502,6 +516,15 @@ def markdown_table(res: dict, cfg: EvalConfig) -> str:
         for name in pm:
             rows.append(f"| {name} | " + " | ".join(_f(res["prior_noise"][lv][name]["f1"]) for lv in levels) + " |")
         out.append("F1 by prior quality (GT pose + rotation/translation error):\n\n" + "\n".join(rows))
+    if res.get("pose_curve"):
+        ts_p = res["pose_thresholds"]
+        rows = [f"| method | {' | '.join(f'{t:g}' for t in ts_p)} |", "|" + "---|" * (len(ts_p) + 1)]
+        for name, c in res["pose_curve"].items():
+            f1 = dict(zip(res["thresholds"], res["f1_curve"].get(name, {}).get("f1", [])))
+            rows.append(f"| {name} | " + " | ".join(
+                f"{100 * a[0]:.1f} ({_f(f1.get(t), 3)})" for t, a in zip(ts_p, c["rotation_auc"])) + " |")
+        out.append(f"Models by confidence threshold: rotation AUC@{cfg.auc_thresholds[0]:g}° (F1) with the matches "
+                   f"above it:\n\n" + "\n".join(rows))
     if res["per_gap"]:
         names = list(res["methods"])
         rows = [f"| gap | pairs | GT proxy px (unrefined) | refined | supported | "

@@ -151,9 +151,12 @@ def _save(fig, path: Path) -> Path:
 
 def plot_f1_curve(res: dict, path: Path) -> Path:
     """F1 over the confidence threshold for the models (a dot at the threshold each was counted
-    at, ``res["methods"][name]["threshold"]``); baselines as horizontal lines."""
+    at, ``res["methods"][name]["threshold"]``); baselines as horizontal lines. With pose pairs,
+    a second panel: rotation AUC at the first AUC threshold over the confidence threshold."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 4))
+    pose = res.get("pose_curve") or {}
+    fig, axes = plt.subplots(1, 2 if pose else 1, figsize=(11 if pose else 6, 4), squeeze=False)
+    ax = axes[0, 0]
     ts = res["thresholds"]
     for name, c in res["f1_curve"].items():
         line, = ax.plot(ts, c["f1"], "o-", ms=3, label=name)
@@ -165,6 +168,15 @@ def plot_f1_curve(res: dict, path: Path) -> Path:
             ax.axhline(r["f1"], ls="--", lw=1, label=f"{name} (no confidence)", color=f"C{len(ax.lines) % 10}")
     ax.set(xlabel="match confidence threshold", ylabel="F1", ylim=(0, 1), title="F1 over threshold")
     ax.legend(fontsize=7)
+    if pose:
+        ax = axes[0, 1]
+        for k, (name, c) in enumerate(pose.items()):
+            ax.plot(res["pose_thresholds"], [100 * a[0] for a in c["rotation_auc"]], "o-", ms=3, label=name, color=f"C{k}")
+        for name, r in res["methods"].items():
+            if name not in pose and "rotation_auc" in r:
+                ax.axhline(100 * r["rotation_auc"][0], ls="--", lw=1, label=name, color=f"C{len(ax.lines) % 10}")
+        ax.set(xlabel="match confidence threshold", ylabel=f"rotation AUC@{res.get('auc_thresholds', [5])[0]:g}° (%)", title="pose over threshold")
+        ax.legend(fontsize=7)
     return _save(fig, path)
 
 

@@ -186,6 +186,13 @@ def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
     assert run_row["threshold"] == 0.2 and res["methods"]["mutual NN"]["threshold"] is None
     assert res["f1_curve"]["run"]["f1"][res["thresholds"].index(0.2)] == pytest.approx(run_row["f1"])
     assert "models counted at confidence > 0.2 (run)" in (out / "results.md").read_text()
+    # pose by confidence: the same RANSAC on the same matches at 0.2 gives the main row's AUC
+    pc = res["pose_curve"]["run"]
+    assert len(pc["rotation_auc"]) == len(res["pose_thresholds"]) and "mutual NN" not in res["pose_curve"]
+    k = res["pose_thresholds"].index(0.2)
+    assert pc["rotation_auc"][k] == pytest.approx(run_row["rotation_auc"])
+    assert pc["pose_auc"][k] == pytest.approx(run_row["pose_auc"])
+    assert "rotation AUC@5° (F1) with the matches above it" in (out / "results.md").read_text()
     assert abs(res["methods"]["run"]["f1"] - res["methods"]["run [float32]"]["f1"]) < 0.1
     for row in res["methods"].values():
         assert 0 <= row["precision"] <= 1 and 0 <= row["recall"] <= 1 and len(row["pose_auc"]) == 3
