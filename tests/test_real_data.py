@@ -191,7 +191,7 @@ def test_shipped_model_matches_real_pairs_better_than_mutual_nn(shared_data):
 
     seq = read_tum(shared_data / "tum_fr1_rpy")[0]
     params = jaxglue.load("pretrained")
-    model, mnn = MatchCounts(0, 0, 0), MatchCounts(0, 0, 0)
+    model, blind, mnn = MatchCounts(0, 0, 0), MatchCounts(0, 0, 0), MatchCounts(0, 0, 0)
     rng = np.random.default_rng(0)
     for i, j in ((5, 6), (20, 23), (40, 45), (60, 62), (75, 80)):
         fa, fb = extract(seq.image(i)), extract(seq.image(j))
@@ -204,5 +204,9 @@ def test_shipped_model_matches_real_pairs_better_than_mutual_nn(shared_data):
         prior = jaxglue.prior_from_depth(fa.kpts, fb.kpts, da, db, seq.K, seq.K, pose_with_error(T, 1.0, 0.01, rng))
         r = jaxglue.match(params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), prior, image_size=seq.image_size)
         model = model + match_counts(r.matches0, gt.matches0)
+        # the IMU lost: trained with prior dropout, the model still beats descriptor matching
+        r = jaxglue.match(params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), None, image_size=seq.image_size)
+        blind = blind + match_counts(r.matches0, gt.matches0)
         mnn = mnn + match_counts(m_nn, gt.matches0)
     assert model.f1 > mnn.f1 and model.recall > mnn.recall, (model, mnn)
+    assert blind.f1 > mnn.f1 and blind.precision > mnn.precision, (blind, mnn)
