@@ -264,6 +264,8 @@ def test_readme_onnxruntime_example_on_tum(shared_data, tmp_path):
     code = _readme_block("onnx-example").replace('"../shared/data/tum_fr1_rpy"', repr(str(data)))
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
-    m = re.search(r"(\d+) matches, (\d+) within 10 px of the depth \+ mocap warp", r.stdout)
+    m = re.search(r"(\d+) matches; of the (\d+) with depth, (\d+) within 10 px of the depth \+ mocap warp", r.stdout)
     assert m, r.stdout
-    assert int(m.group(1)) >= 100 and int(m.group(2)) >= 0.85 * int(m.group(1)), r.stdout
+    # matches of keypoints without depth cannot be checked (the model matches them too, without a prior row)
+    total, checked, close = (int(x) for x in m.groups())
+    assert total >= 100 and checked >= 0.7 * total and close >= 0.85 * checked, r.stdout
