@@ -51,6 +51,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     m.add_argument("--prior-noise", default="dataset,0.5/1,1/2,2/4",
                    help="prior qualities: 'dataset' (the pair's own IMU / perturbed-GT / noisy-H prior) and "
                         "ROT_DEG/TRANS_CM errors added to the GT pose; the first one is the main table's")
+    m.add_argument("--pose-estimator", default="ransac",
+                   help="essential-matrix estimator: ransac (SuperGlue's protocol: OpenCV RANSAC, no refit) or "
+                        "usac_accurate (OpenCV GC-RANSAC with local optimisation; faster, more accurate)")
     m.add_argument("--gt-support-px", type=float, default=1.5,
                    help="a frame gap's GT counts as supported when its error proxy is at most this")
     o = ap.add_argument_group("output")
@@ -70,7 +73,7 @@ def main(argv=None) -> int:
     try:  # every flag is checked before any data is read
         cfg = EvalConfig(threshold=args.threshold, guided_radii=tuple(args.guided_radius),
                          prior_noise=tuple(parse_noise_levels(args.prior_noise)), gt_support_px=args.gt_support_px,
-                         viz=args.viz, without_prior=args.without_prior, seed=args.seed)
+                         pose_estimator=args.pose_estimator, viz=args.viz, without_prior=args.without_prior, seed=args.seed)
         if args.limit is not None and args.limit < 1:
             raise ValueError(f"--limit: expected at least 1 pair, got {args.limit}")
         if not args.ckpt and not args.dataset:

@@ -11,6 +11,12 @@ mask=...)`` silently binds another one than intended (OpenCV 5.1 takes it as the
 Errors: rotation angle of R_est^T R_gt; translation-direction angle (E fixes t only up to
 sign, so min(e, 180 - e)); pose error = max of the two. AUC of the error-recall curve
 (trapezoid, curve starting at (0, 0) and ending at the threshold), failures count as inf.
+
+Estimators (``method``): "ransac" is SuperGlue's protocol (OpenCV's plain RANSAC: the returned E
+comes from the best 5-point sample, never refitted on its inliers), the default so that numbers
+compare with published ones; "usac_accurate" is OpenCV's USAC framework (GC-RANSAC with local
+optimisation on the inliers), 3-8x faster and more accurate on the real test pairs, so rankings
+of matchers by rotation AUC can change with the estimator (see the README).
 """
 
 from __future__ import annotations
@@ -24,6 +30,8 @@ from jaxglue.geometry import corner_error
 
 MIN_POSE_MATCHES = 5
 MIN_HOMOGRAPHY_MATCHES = 4
+# method names of estimate_relative_pose -> OpenCV flag
+POSE_ESTIMATORS = {"ransac": cv2.RANSAC, "usac_accurate": cv2.USAC_ACCURATE}
 
 
 class PoseEstimate(NamedTuple):
@@ -46,12 +54,17 @@ def _check_matched_points(pts0, pts1, name="pts") -> tuple[np.ndarray, np.ndarra
 
 
 def estimate_relative_pose(pts0, pts1, K0, K1, thresh_px: float = 1.0, conf: float = 0.99999,
-                           seed: int | None = 0) -> PoseEstimate | None:
+                           seed: int | None = 0, method: str = "ransac") -> PoseEstimate | None:
     """Relative pose from matched pixels pts0, pts1 [K, 2] of cameras K0, K1 [3, 3].
 
     Returns None when there are fewer than 5 matches or RANSAC finds no model (a failure).
-    `seed` seeds OpenCV's RNG so that results are reproducible (None leaves it alone).
+    `seed` seeds OpenCV's RNG so that results are reproducible (None leaves it alone; USAC
+    keeps its own fixed random state, so it is reproducible either way). `method`: a key of
+    POSE_ESTIMATORS ("ransac" = SuperGlue's protocol, "usac_accurate" = GC-RANSAC + local
+    optimisation).
     """
+    if method not in POSE_ESTIMATORS:
+        raise ValueError(f"method: expected one of {sorted(POSE_ESTIMATORS)}, got {method!r}")
     p0, p1 = _check_matched_points(pts0, pts1)
     if len(p0) < MIN_POSE_MATCHES:
         return None
@@ -62,7 +75,8 @@ def estimate_relative_pose(pts0, pts1, K0, K1, thresh_px: float = 1.0, conf: flo
     if seed is not None:
         cv2.setRNGSeed(int(seed))
     try:  # OpenCV asserts on some degenerate samples (e.g. all points identical): a failure
-        E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.RANSAC, prob=conf, threshold=thresh)
+        E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), method=POSE_ESTIMATORS[method], prob=conf,
+                                       threshold=thresh)
     except cv2.error:
         return None
     if E is None or mask is None:
@@ -129,6 +143,28 @@ def pose_auc(errors, thresholds=(5.0, 10.0, 20.0)) -> list[float]:
         y = np.r_[recall[:k], recall[k - 1]]
         out.append(float(np.sum((x[1:] - x[:-1]) * (y[1:] + y[:-1]) / 2) / t))
     return out
+
+
+def paired_auc_difference(errors_a, errors_b, threshold: float = 5.0, draws: int = 1000,
+                          seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:
+    """AUC@threshold of errors_a minus that of errors_b, with a paired-bootstrap interval.
+
+    errors_a, errors_b: [P] per-pair errors (degrees, inf = failure) of two methods on the
+    same P pairs. The pairs are resampled with replacement `draws` times (the same pairs for
+    both methods, so their shared difficulty cancels). Returns (difference, low, high) as
+    fractions of 1, the interval covering `level` of the resampled differences.
+    """
+    a = np.asarray(errors_a, np.float64).ravel()
+    b = np.asarray(errors_b, np.float64).ravel()
+    if a.shape != b.shape or len(a) == 0:
+        raise ValueError(f"errors_a/errors_b: expected two non-empty lists of one length (the same pairs), "
+                         f"got {a.shape} and {b.shape}")
+    if not (isinstance(draws, int) and draws > 0 and 0 < level < 1):
+        raise ValueError(f"draws/level: expected draws > 0 and level in (0, 1), got {draws!r}, {level!r}")
+    idx = np.random.default_rng(seed).integers(0, len(a), (draws, len(a)))
+    d = np.array([pose_auc(a[k], (threshold,))[0] - pose_auc(b[k], (threshold,))[0] for k in idx])
+    lo, hi = np.quantile(d, [(1 - level) / 2, (1 + level) / 2])
+    return pose_auc(a, (threshold,))[0] - pose_auc(b, (threshold,))[0], float(lo), float(hi)
 
 
 def estimate_homography(pts0, pts1, thresh_px: float = 3.0, seed: int | None = 0) -> np.ndarray | None:

@@ -99,6 +99,7 @@ class EvalConfig:
     guided_ratio: float = 0.9
     ransac_px: float = 1.0                 # essential matrix: 1 px / mean focal
     ransac_conf: float = 0.99999
+    pose_estimator: str = "ransac"         # estimation.POSE_ESTIMATORS: SuperGlue's plain RANSAC
     homography_ransac_px: float = 3.0
     auc_thresholds: tuple[float, ...] = (5.0, 10.0, 20.0)
     homography_acc_px: tuple[float, ...] = (1.0, 3.0, 5.0)
@@ -125,6 +126,8 @@ class EvalConfig:
         need(all(pos(r) for r in self.guided_radii), "guided_radii", "--guided-radius", "radii > 0 (pixels)")
         need(pos(self.ransac_px) and pos(self.homography_ransac_px), "ransac_px", "ransac_px", "> 0 pixels")
         need(0 < self.ransac_conf < 1, "ransac_conf", "ransac_conf", "a confidence in (0, 1)")
+        need(self.pose_estimator in estimation.POSE_ESTIMATORS, "pose_estimator", "--pose-estimator",
+             f"one of {sorted(estimation.POSE_ESTIMATORS)}")
         need(pos(self.gt_support_px), "gt_support_px", "--gt-support-px", "> 0 pixels")
         need(isinstance(self.viz, int) and self.viz >= 0, "viz", "--viz", "an int >= 0")
         need(isinstance(self.timing_pairs, int) and self.timing_pairs >= 0, "timing_pairs", "timing_pairs", "an int >= 0")
@@ -167,8 +170,11 @@ def method_threshold(m: Method, cfg: EvalConfig) -> float | None:
     return cfg.threshold if cfg.threshold is not None else m.params.config.match_threshold
 
 
+MUTUAL_NN = "mutual NN"  # the baseline every rotation AUC is compared with (paired bootstrap)
+
+
 def baseline_methods(cfg: EvalConfig) -> list[Method]:
-    out = [Method("mutual NN", lambda p, _: (baselines.mutual_nearest_neighbour(p.feats0.desc, p.feats1.desc), None),
+    out = [Method(MUTUAL_NN, lambda p, _: (baselines.mutual_nearest_neighbour(p.feats0.desc, p.feats1.desc), None),
                   False),
            Method(f"FLANN ratio {cfg.flann_ratio:g}",
                   lambda p, _: (baselines.flann_ratio_match(p.feats0.desc, p.feats1.desc, cfg.flann_ratio,
@@ -219,7 +225,8 @@ def _matched(pair: EvalPair, m0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
 
 def pose_result(pair: EvalPair, m0: np.ndarray, cfg: EvalConfig) -> dict:
     _, p0, p1 = _matched(pair, m0)
-    est = estimation.estimate_relative_pose(p0, p1, pair.K0, pair.K1, cfg.ransac_px, cfg.ransac_conf, cfg.seed)
+    est = estimation.estimate_relative_pose(p0, p1, pair.K0, pair.K1, cfg.ransac_px, cfg.ransac_conf, cfg.seed,
+                                            cfg.pose_estimator)
     e_R, e_t = estimation.relative_pose_error(est, pair.T_gt)
     return {"err_R": e_R, "err_t": e_t, "err": max(e_R, e_t),
             "inliers": 0 if est is None else int(est.inliers.sum())}
@@ -236,6 +243,7 @@ def gt_error_proxy(pair: EvalPair, cfg: EvalConfig) -> tuple[list[float], list[f
     labels use, and under the dataset's own GT pose (the same list unless GT was refined)."""
     m0 = baselines.mutual_nearest_neighbour(pair.feats0.desc, pair.feats1.desc)
     i, p0, p1 = _matched(pair, m0)
+    # always plain RANSAC: the GT proxy must not change with the estimator under test
     est = estimation.estimate_relative_pose(p0, p1, pair.K0, pair.K1, cfg.ransac_px, cfg.ransac_conf, cfg.seed)
     if est is None:
         return [], []
@@ -458,6 +466,13 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
             entry["rotation_auc"][name] = estimation.pose_auc([r["methods"][name]["err_R"] for r in rs],
                                                               cfg.auc_thresholds)
         res["per_gap"][str(g)] = entry
+    if res["pose_pairs"] and MUTUAL_NN in methods:
+        rot = {n: [r["methods"][n]["err_R"] for r in pose] + [math.inf] * fail_pose for n in methods}
+        for name in methods:
+            if name != MUTUAL_NN:
+                d, lo, hi = estimation.paired_auc_difference(rot[name], rot[MUTUAL_NN], cfg.auc_thresholds[0],
+                                                             seed=cfg.seed)
+                res["methods"][name]["rotation_auc_vs_mutual_nn"] = {"difference": d, "ci95": [lo, hi]}
     res["records"] = records
     return res
 
@@ -504,6 +519,15 @@ def markdown_table(res: dict, cfg: EvalConfig) -> str:
     loop = {n: r.get("ms_in_loop_median") for n, r in res["methods"].items()}
     notes.append(f"ms/pair: median of back-to-back calls on the first {cfg.timing_pairs} pairs (inside the "
                  f"evaluation loop: " + ", ".join(f"{n} {_f(v, 1)}" for n, v in loop.items()) + ")")
+    if has_pose:
+        notes.append(f"relative pose: {cfg.pose_estimator} (--pose-estimator), {cfg.ransac_px:g} px, "
+                     f"confidence {cfg.ransac_conf:g}")
+    vs = {n: r["rotation_auc_vs_mutual_nn"] for n, r in res["methods"].items() if "rotation_auc_vs_mutual_nn" in r}
+    if vs:
+        notes.append(f"rotation AUC@{cfg.auc_thresholds[0]:g}° minus {MUTUAL_NN}'s, with a 95 % paired-bootstrap "
+                     f"interval over the pairs: " + "; ".join(
+                         f"{n} {100 * v['difference']:+.1f} [{100 * v['ci95'][0]:+.1f}, {100 * v['ci95'][1]:+.1f}]"
+                         for n, v in vs.items()))
     compile_s = {n: r["compile_s"] for n, r in res["methods"].items() if r["compile_s"]}
     if compile_s:
         notes.append("compile (first call per keypoint bucket, s): "

@@ -66,6 +66,47 @@ def test_pose_failures_and_error_definitions(rng):
         estimation.estimate_relative_pose(np.full((6, 2), np.nan), np.zeros((6, 2)), K, K)
 
 
+def test_usac_estimator_recovers_a_pose_through_outliers_and_is_reproducible(rng):
+    p0, p1, K, T = exact_two_view(rng, 300)
+    p1 = p1 + rng.normal(0, 0.3, p1.shape)                          # keypoint noise
+    bad = rng.choice(300, 90, replace=False)                         # 30 % outliers
+    p1[bad] = rng.uniform([0, 0], [640, 480], (90, 2))
+    errors = {}
+    for method in estimation.POSE_ESTIMATORS:
+        est = estimation.estimate_relative_pose(p0, p1, K, K, method=method)
+        errors[method] = estimation.relative_pose_error(est, T)
+        assert est.inliers[bad].mean() < 0.1 and np.delete(est.inliers, bad).mean() > 0.8, method
+        again = estimation.estimate_relative_pose(p0, p1, K, K, method=method)
+        np.testing.assert_array_equal(again.R, est.R)
+    # plain RANSAC keeps the best 5-point sample's E; USAC's local optimisation refits on the
+    # inliers, which averages the 0.3 px keypoint noise away
+    assert errors["ransac"][0] < 1.0 and errors["ransac"][1] < 5.0, errors
+    assert errors["usac_accurate"][0] < 0.2 and errors["usac_accurate"][1] < 1.0, errors
+    assert errors["usac_accurate"][0] < errors["ransac"][0], errors
+    with pytest.raises(ValueError, match="method: expected one of"):
+        estimation.estimate_relative_pose(p0, p1, K, K, method="lmeds")
+    with pytest.raises(ValueError, match="--pose-estimator"):
+        EvalConfig(pose_estimator="magsac")
+
+
+def test_paired_auc_difference_and_its_bootstrap_interval(rng):
+    a = rng.uniform(0, 8, 200)
+    d, lo, hi = estimation.paired_auc_difference(a, a)
+    assert d == lo == hi == 0.0                                      # a method against itself
+    better = a * 0.5                                                 # the same pairs, half the error
+    d, lo, hi = estimation.paired_auc_difference(better, a, 5.0)
+    assert d == pytest.approx(estimation.pose_auc(better, (5.0,))[0] - estimation.pose_auc(a, (5.0,))[0])
+    assert 0 < lo < d < hi
+    # pairing: a method that differs by noise on every pair is not "significantly" better
+    noisy = np.abs(a + rng.normal(0, 0.5, 200))
+    d, lo, hi = estimation.paired_auc_difference(noisy, a, 5.0)
+    assert lo < 0 < hi or abs(d) < 0.02
+    assert estimation.paired_auc_difference(better, a, 5.0, seed=3) == estimation.paired_auc_difference(
+        better, a, 5.0, seed=3)
+    with pytest.raises(ValueError, match="same pairs"):
+        estimation.paired_auc_difference(a, a[:10])
+
+
 def test_pose_auc_against_hand_computed_values():
     # curve (0,0) (1,1/3) (3,2/3) then flat to 5: area 1/6 + 1 + 4/3 = 2.5 -> 0.5
     assert estimation.pose_auc([3.0, np.inf, 1.0], (5.0,)) == [pytest.approx(0.5)]
@@ -193,6 +234,12 @@ def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
     assert pc["rotation_auc"][k] == pytest.approx(run_row["rotation_auc"])
     assert pc["pose_auc"][k] == pytest.approx(run_row["pose_auc"])
     assert "rotation AUC@5° (F1) with the matches above it" in (out / "results.md").read_text()
+    # every other method's rotation AUC@5 against mutual NN's, with its bootstrap interval
+    vs = run_row["rotation_auc_vs_mutual_nn"]
+    assert vs["ci95"][0] <= vs["difference"] <= vs["ci95"][1]
+    assert vs["difference"] == pytest.approx(run_row["rotation_auc"][0] - res["methods"]["mutual NN"]["rotation_auc"][0])
+    assert "rotation_auc_vs_mutual_nn" not in res["methods"]["mutual NN"]
+    assert "paired-bootstrap" in (out / "results.md").read_text() and res["config"]["pose_estimator"] == "ransac"
     assert abs(res["methods"]["run"]["f1"] - res["methods"]["run [float32]"]["f1"]) < 0.1
     for row in res["methods"].values():
         assert 0 <= row["precision"] <= 1 and 0 <= row["recall"] <= 1 and len(row["pose_auc"]) == 3
