@@ -47,6 +47,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="test frames of one-sequence datasets, NAME=START:END items (e.g. 'tum=450:540'); "
                         "default: the last 20 %% of the frames")
     d.add_argument("--guard-frames", type=int, default=DataConfig.guard_frames, help="frames dropped between test and train/val frames")
+    d.add_argument("--epipolar-labels", action="store_true",
+                   help="also label keypoints without depth from their ray segments under the GT pose (train / "
+                        "validation only; evaluation keeps depth-only labels)")
     d.add_argument("--refine-gt", action="store_true",
                    help="re-estimate each pair's GT pose from correspondences near the GT prediction (TUM mocap)")
     m = ap.add_argument_group("model")
@@ -130,7 +133,8 @@ def main(argv=None) -> int:
                           synthetic_sequences=args.synthetic_sequences, synthetic_duration_s=args.synthetic_duration,
                           synthetic_texture_dir=args.texture_dir, prior_noise_deg=args.prior_noise_deg,
                           prior_noise_cm=args.prior_noise_cm, prior_dropout=args.prior_dropout, test_frames=args.test_frames,
-                          guard_frames=args.guard_frames, refine_gt=args.refine_gt, seed=args.seed)
+                          guard_frames=args.guard_frames, refine_gt=args.refine_gt,
+                          epipolar_labels=args.epipolar_labels, seed=args.seed)
         budget = args.max_minutes if args.max_minutes is not None else (10.0 if args.dataset == "synthetic" else None)
         tcfg = TrainConfig(loss=args.loss, lr=args.lr, batch_size=args.batch_size, epochs=args.epochs,
                            patience=args.patience, max_minutes=budget, max_steps=args.max_steps,

@@ -637,6 +637,8 @@ def data_config_for(metas: list[dict], overrides: dict):
     trained_on = base.get("dataset")
     if overrides.get("dataset") and overrides["dataset"] != trained_on:
         base.pop("data_root", None)  # the training data's folder belongs to the other dataset
+    # every split is scored with SuperGlue's depth-only labels, whatever a model trained with
+    base["epipolar_labels"] = False
     base.update({k: v for k, v in overrides.items() if v is not None})
     if "dataset" not in base:
         raise EvaluationError("--dataset: required when no checkpoint records its training data")

@@ -17,6 +17,19 @@ From depth and pose (``gt_from_depth``; SuperGlue/glue-factory protocol):
    ``neg_th`` from every keypoint of the other image (this includes landing outside the
    image or behind the camera) or if it is occluded there; otherwise (between the
    thresholds) it is IGNOREd.
+
+Optional epipolar labels for keypoints without depth (``epipolar=True``, off by default):
+SuperGlue's rule leaves them IGNOREd, so a model trained on it learns nothing about the
+regions a depth sensor misses (far background, glass, dark surfaces), which are often what
+fixes the rotation. With the true pose such a keypoint's ray over the depth range
+[``depth_range_m``] is a segment in the other image; its one-directional distance to a keypoint
+there is the distance to that segment (for a keypoint with depth it stays the exact warp
+distance, kept whenever the warp lands in view and unoccluded). A pair that needs a segment
+becomes a positive only when it is the mutual nearest, below ``pos_th``, and unambiguous (the
+second-nearest of its row and of its column farther than ``neg_th``); a keypoint without depth
+is UNMATCHED when nothing lies within ``neg_th`` of its segment. Distances that need a segment
+are kept in ``dist`` only for positives (the projection loss must not pull towards a point that
+merely lies on the line).
 """
 
 from __future__ import annotations
@@ -32,7 +45,8 @@ import numpy as np
 
 from jaxglue import checks
 from jaxglue.estimation import rotation_error_deg
-from jaxglue.geometry import sample_depth, se3_inverse, warp_points_homography, warp_points_with_depth
+from jaxglue.geometry import (backproject, project, sample_depth, se3_apply, se3_inverse, warp_points_homography,
+                              warp_points_with_depth)
 
 UNMATCHED, IGNORE = -1, -2
 
@@ -56,14 +70,17 @@ def _pairwise(a, b):
     return jnp.sqrt(dx * dx + dy * dy)
 
 
-def _labels(dist, near0, near1, has0, has1, pos_th):
-    """Mutual-nearest positives of `dist` below pos_th, then the UNMATCHED / IGNORE split."""
+def _labels(dist, near0, near1, has0, has1, pos_th, allowed=None):
+    """Mutual-nearest positives of `dist` below pos_th (and `allowed` [N, M] there, if given),
+    then the UNMATCHED / IGNORE split."""
     N, M = dist.shape
     j_best = jnp.argmin(dist, 1)
     i_best = jnp.argmin(dist, 0)
     d_best = jnp.min(dist, 1)
     mutual0 = i_best[j_best] == jnp.arange(N)
     pos0 = mutual0 & (d_best < pos_th)
+    if allowed is not None:
+        pos0 = pos0 & allowed[jnp.arange(N), j_best]
     m0 = jnp.where(pos0, j_best, IGNORE)
     m0 = jnp.where(~pos0 & has0 & ~near0, UNMATCHED, m0)
     pos1 = jnp.zeros(M, bool).at[j_best].max(pos0)
@@ -73,25 +90,52 @@ def _labels(dist, near0, near1, has0, has1, pos_th):
     return m0.astype(jnp.int32), m1.astype(jnp.int32)
 
 
-@partial(jax.jit, static_argnames=("depth_mode",))
-def _gt_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th, neg_th, max_rel, depth_mode):
+def _segment_dist(a, b, q):
+    """[N, M] pixel distance of points q [M, 2] to the segments a [N, 2] - b [N, 2]."""
+    ax, ay, dx, dy = a[:, 0, None], a[:, 1, None], (b - a)[:, 0, None], (b - a)[:, 1, None]
+    qx, qy = q[None, :, 0], q[None, :, 1]
+    s = jnp.clip(((qx - ax) * dx + (qy - ay) * dy) / jnp.maximum(dx * dx + dy * dy, 1e-12), 0.0, 1.0)
+    ex, ey = qx - ax - s * dx, qy - ay - s * dy
+    return jnp.sqrt(ex * ex + ey * ey)
+
+
+def _ray_segments(kp, Ka, Kb, T, z_near, z_far):
+    """End points [N, 2], [N, 2] in image b of the rays of kp (image a) over z in
+    [z_near, z_far] metres, and whether both lie in front of camera b [N] (then every point
+    between does: depth in b is affine in z, so the image of the ray piece is that segment)."""
+    ones = jnp.ones(kp.shape[0], kp.dtype)
+    a, ok_a = project(Kb, se3_apply(T, backproject(Ka, kp, z_near * ones)))
+    b, ok_b = project(Kb, se3_apply(T, backproject(Ka, kp, z_far * ones)))
+    return a, b, ok_a & ok_b
+
+
+def _second_smallest(x, axis):
+    x = jnp.moveaxis(x, axis, -1)
+    if x.shape[-1] < 2:  # one keypoint: nothing to confuse it with
+        return jnp.full(x.shape[:-1], jnp.inf, x.dtype)
+    return -jax.lax.top_k(-x, 2)[0][..., 1]
+
+
+@partial(jax.jit, static_argnames=("depth_mode", "epipolar"))
+def _gt_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th, neg_th, max_rel, depth_mode,
+              epipolar=False, z_near=0.3, z_far=100.0):
     H1, W1 = depth1.shape
     H0, W0 = depth0.shape
     z0, has0 = sample_depth(depth0, kpts0, depth_mode)
     z1, has1 = sample_depth(depth1, kpts1, depth_mode)
     T_10 = se3_inverse(T_01)
 
-    def project(kp, z, has, Ka, Kb, T, depth_b, Hb, Wb):
+    def warp_into(kp, z, has, Ka, Kb, T, depth_b, Hb, Wb):
         w, zw, ok = warp_points_with_depth(kp, jnp.where(has, z, 0.0), Ka, Kb, T)
         inside = (w[:, 0] > -0.5) & (w[:, 0] < Wb - 0.5) & (w[:, 1] > -0.5) & (w[:, 1] < Hb - 0.5)
         zb, hasb = sample_depth(depth_b, w, "nearest")
         consistent = jnp.abs(zw - zb) <= max_rel * zb
         visible = ok & inside & hasb & consistent
         occluded = ok & inside & hasb & ~consistent
-        return w, ok, visible, occluded
+        return w, ok, visible, occluded, ok & inside & ~occluded
 
-    w01, ok0, vis0, occ0 = project(kpts0, z0, has0, K0, K1, T_01, depth1, H1, W1)
-    w10, ok1, vis1, occ1 = project(kpts1, z1, has1, K1, K0, T_10, depth0, H0, W0)
+    w01, ok0, vis0, occ0, land0 = warp_into(kpts0, z0, has0, K0, K1, T_01, depth1, H1, W1)
+    w10, ok1, vis1, occ1, land1 = warp_into(kpts1, z1, has1, K1, K0, T_10, depth0, H0, W0)
     d0 = _pairwise(w01, kpts1)           # [N, M] in image 1
     d1 = _pairwise(kpts0, w10)           # [N, M] in image 0
     inf = jnp.asarray(jnp.inf, d0.dtype)
@@ -99,8 +143,24 @@ def _gt_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th, neg_th, max_re
     # "near" = close to some keypoint of the other image in the one-directional distance
     near0 = ok0 & ~occ0 & (jnp.min(jnp.where(ok0[:, None], d0, inf), 1) <= neg_th)
     near1 = ok1 & ~occ1 & (jnp.min(jnp.where(ok1[:, None], d1.T, inf), 1) <= neg_th)
-    m0, m1 = _labels(dist, near0, near1, has0, has1, pos_th)
-    return m0, m1, dist
+    if not epipolar:
+        m0, m1 = _labels(dist, near0, near1, has0, has1, pos_th)
+        return m0, m1, dist
+    a01, b01, seg0 = _ray_segments(kpts0, K0, K1, T_01, z_near, z_far)   # image-0 rays in image 1
+    a10, b10, seg1 = _ray_segments(kpts1, K1, K0, T_10, z_near, z_far)
+    e0 = _segment_dist(a01, b01, kpts1)                                    # [N, M] in image 1
+    e1 = _segment_dist(a10, b10, kpts0).T                                  # [N, M] in image 0
+    ray0, ray1 = ~has0 & seg0, ~has1 & seg1                                # keypoints that use a segment
+    t0 = jnp.where((has0 & land0)[:, None], d0, jnp.where(ray0[:, None], e0, inf))
+    t1 = jnp.where((has1 & land1)[None, :], d1, jnp.where(ray1[None, :], e1, inf))
+    uses_ray = ray0[:, None] | ray1[None, :]
+    full = jnp.where(uses_ray, jnp.maximum(t0, t1), dist)
+    unique = (_second_smallest(full, 1)[:, None] > neg_th) & (_second_smallest(full, 0)[None, :] > neg_th)
+    near0e = jnp.where(ray0, jnp.min(e0, 1) <= neg_th, near0)
+    near1e = jnp.where(ray1, jnp.min(e1, 0) <= neg_th, near1)
+    m0, m1 = _labels(full, near0e, near1e, has0 | ray0, has1 | ray1, pos_th, ~uses_ray | unique)
+    positive = m0[:, None] == jnp.arange(full.shape[1])[None, :]
+    return m0, m1, jnp.where(uses_ray & ~positive, inf, full)
 
 
 def _check_pair(kpts0, kpts1):
@@ -121,7 +181,8 @@ def _empty(n, m) -> GroundTruth:
 
 def gt_from_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th: float = 3.0,
                   neg_th: float = 5.0, max_rel_depth_error: float = 0.05,
-                  depth_mode: str = "nearest") -> GroundTruth:
+                  depth_mode: str = "nearest", epipolar: bool = False,
+                  depth_range_m: tuple[float, float] = (0.3, 100.0)) -> GroundTruth:
     """Ground truth of an RGB-D pair.
 
     Args:
@@ -130,10 +191,15 @@ def gt_from_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th: float = 3.
       pos_th, neg_th: pixels (3 and 5 as SuperGlue / glue-factory).
       max_rel_depth_error: occlusion test tolerance (relative).
       depth_mode: depth sampling at the keypoints ("nearest" avoids flying depth at edges).
+      epipolar: also label keypoints without depth from their ray segments (module docstring).
+      depth_range_m: (near, far) depth of those rays, metres.
 
     Returns:
       GroundTruth (NumPy). Empty keypoint sets give empty labels.
     """
+    near, far = depth_range_m
+    if not (0 < near < far and math.isfinite(far)):
+        raise ValueError(f"depth_range_m: expected 0 < near < far < inf (metres), got {depth_range_m!r}")
     k0, k1 = _check_pair(kpts0, kpts1)
     checks.check_intrinsics("K0", K0)
     checks.check_intrinsics("K1", K1)
@@ -145,7 +211,7 @@ def gt_from_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th: float = 3.
         return _empty(len(k0), len(k1))
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     m0, m1, dist = _gt_depth(f(k0), f(k1), f(d0), f(d1), f(K0), f(K1), f(T_01), pos_th, neg_th,
-                             max_rel_depth_error, depth_mode)
+                             max_rel_depth_error, depth_mode, bool(epipolar), float(near), float(far))
     return GroundTruth(np.asarray(m0), np.asarray(m1), np.asarray(dist))
 
 

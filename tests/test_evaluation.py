@@ -207,8 +207,9 @@ def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
     r = cli("train.py", "--cache-dir", str(cache), "--synthetic-sequences", "3", "--synthetic-duration", "1",
             "--keypoints", "64", "--max-pairs", "8", "--max-steps", "2", "--batch-size", "2", "--val-pairs", "4",
             "--model-dim", "32", "--layers", "1", "--sinkhorn-iterations", "10", "--workdir", str(run),
-            "--compute-dtype", "bfloat16", "--no-progress")
+            "--compute-dtype", "bfloat16", "--epipolar-labels", "--no-progress")
     assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((run / "config.json").read_text())["data"]["epipolar_labels"] is True
     assert jaxglue.load(run / "best", compute_dtype=None).config.compute_dtype == "bfloat16"  # as trained
     assert jaxglue.load(run / "best").config.compute_dtype == "auto"  # what inference runs with
     # the bf16-trained weights also run in float32: one row per requested dtype

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 
 import cv2
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -136,6 +137,103 @@ def test_gt_occluder_no_depth_and_between_thresholds():
     assert gt.matches0[1] == 1
     assert gt.matches0[2] == GT.IGNORE  # 4 px: between pos_th 3 and neg_th 5
     assert gt.matches0[3] == GT.IGNORE  # no depth: ignored, never "unmatched"
+
+
+def _plane_pair(rng, n=60):
+    """Keypoints on a plane 2 m away seen from two cameras 10 cm apart with a small rotation,
+    with image 1's keypoints the true projections (index j = index i), then shuffled."""
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([0.01, -0.03, 0.02]))[0]
+    T[:3, 3] = [-0.1, 0.02, 0.01]
+    depth = np.full((480, 640), 2.0, np.float32)
+    # the same plane in camera 1: n1 . X1 = 2 + n1 . t with n1 = R (0, 0, 1)
+    n1 = T[:3, :3] @ [0.0, 0.0, 1.0]
+    u, v = np.meshgrid(np.arange(640.0), np.arange(480.0))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    depth1 = ((2.0 + n1 @ T[:3, 3]) / (rays @ n1)).astype(np.float32)
+    kp0 = rng.uniform([40, 40], [600, 440], (4 * n, 2)).astype(np.float32)
+    kp0 = kp0[F.nms(kp0, np.ones(len(kp0)), 30.0)][:n]
+    w, _, ok = g.warp_points_with_depth(kp0, np.full(len(kp0), 2.0, np.float32), K, K, T)
+    w = np.asarray(w)
+    inside = np.asarray(ok) & (w[:, 0] > 0) & (w[:, 0] < 639) & (w[:, 1] > 0) & (w[:, 1] < 479)
+    return kp0, w[inside].astype(np.float32), np.nonzero(inside)[0], depth, depth1, T
+
+
+def test_epipolar_labels_without_depth_are_true_or_ignored(rng):
+    kp0, kp1, src, depth, depth1, T = _plane_pair(rng)
+    truth = np.full(len(kp0), GT.UNMATCHED)
+    truth[src] = np.arange(len(src))                  # kp1[j] is the image of kp0[src[j]]
+    # with depth everywhere the epipolar mode changes nothing
+    a = GT.gt_from_depth(kp0, kp1, depth, depth1, K, K, T)
+    b = GT.gt_from_depth(kp0, kp1, depth, depth1, K, K, T, epipolar=True)
+    np.testing.assert_array_equal(a.matches0, b.matches0)
+    np.testing.assert_array_equal(a.matches1, b.matches1)
+    np.testing.assert_array_equal(a.dist, b.dist)
+    np.testing.assert_array_equal(a.matches0, truth)
+    # remove the depth of half the keypoints of image 0 and a third of image 1
+    d0, d1 = depth.copy(), depth1.copy()
+    no0 = rng.permutation(len(kp0))[: len(kp0) // 2]
+    no1 = rng.permutation(len(kp1))[: len(kp1) // 3]
+    for d, kp, idx in ((d0, kp0, no0), (d1, kp1, no1)):
+        for x, y in np.round(kp[idx]).astype(int):
+            d[y - 2:y + 3, x - 2:x + 3] = 0.0
+    plain = GT.gt_from_depth(kp0, kp1, d0, d1, K, K, T)
+    epi = GT.gt_from_depth(kp0, kp1, d0, d1, K, K, T, epipolar=True)
+    assert np.all(plain.matches0[no0] == GT.IGNORE)    # SuperGlue's rule: no depth, no label
+    pos = epi.matches0 >= 0
+    np.testing.assert_array_equal(epi.matches0[pos], truth[pos])        # never a wrong partner
+    assert np.all((epi.matches0 == truth) | (epi.matches0 == GT.IGNORE))
+    gained = np.intersect1d(no0, np.nonzero(pos)[0])
+    assert len(gained) >= len(no0) // 3, (len(gained), len(no0))       # many unambiguous ones
+    # matches1 is the inverse of matches0
+    j = epi.matches0[pos]
+    np.testing.assert_array_equal(epi.matches1[j], np.nonzero(pos)[0])
+    # a distance that needs a segment is kept for positives only (the loss's pull targets)
+    ray = np.zeros_like(epi.dist, bool)
+    ray[no0, :] = True
+    ray[:, no1] = True
+    keep = np.isfinite(epi.dist) & ray
+    assert np.all(epi.matches0[np.nonzero(keep)[0]] == np.nonzero(keep)[1])
+    np.testing.assert_allclose(epi.dist[gained, epi.matches0[gained]], 0.0, atol=0.01)
+    np.testing.assert_allclose(epi.dist[pos, epi.matches0[pos]], 0.0, atol=0.01)
+    with pytest.raises(ValueError, match="depth_range_m"):
+        GT.gt_from_depth(kp0, kp1, d0, d1, K, K, T, epipolar=True, depth_range_m=(1.0, 0.5))
+
+
+def test_epipolar_label_of_a_keypoint_that_leaves_the_view_is_unmatched():
+    # identity rotation, 1 m sideways: a point 2 m away at x = 20 px lands at x = -230 px; its
+    # ray over 0.3-100 m spans x = 20-5 ... 20-1667 px: outside image 1 except the far end
+    T = np.eye(4)
+    T[0, 3] = 1.0
+    kp0 = np.array([[20.0, 240.0]], np.float32)
+    kp1 = np.array([[600.0, 100.0]], np.float32)       # nothing near the segment
+    d0 = np.zeros((480, 640), np.float32)
+    depth = np.full((480, 640), 2.0, np.float32)
+    gt = GT.gt_from_depth(kp0, kp1, d0, depth, K, K, T, epipolar=True)
+    assert gt.matches0[0] == GT.UNMATCHED
+    plain = GT.gt_from_depth(kp0, kp1, d0, depth, K, K, T)
+    assert plain.matches0[0] == GT.IGNORE
+
+
+def test_segment_distance_against_dense_sampling(rng):
+    a, b = rng.uniform(0, 100, (7, 2)), rng.uniform(0, 100, (7, 2))
+    b[0] = a[0]                                          # a degenerate segment is a point
+    q = rng.uniform(-20, 120, (11, 2))
+    s = np.linspace(0, 1, 20001)[:, None, None]
+    pts = a[None] + s * (b - a)[None]                    # [S, 7, 2]
+    ref = np.min(np.linalg.norm(pts[:, :, None, :] - q[None, None], axis=-1), 0)
+    got = np.asarray(GT._segment_dist(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32),
+                                      jnp.asarray(q, jnp.float32)))
+    np.testing.assert_allclose(got, ref, atol=1e-2)
+
+
+def test_pair_cache_keys_survive_new_fields_and_evaluation_keeps_depth_only_labels():
+    from jaxglue.evaluation import data_config_for
+    # the key every cache written before `epipolar_labels` existed was filed under
+    assert PairConfig().key() == "d396946d05"
+    assert PairConfig(epipolar_labels=True).key() != PairConfig().key()
+    meta = {"extra": {"configs": {"data": {"dataset": "synthetic", "epipolar_labels": True}}}}
+    assert data_config_for([meta], {}).epipolar_labels is False   # scored as every other model
 
 
 def test_gt_from_homography(rng):

@@ -99,6 +99,8 @@ def test_bad_input(tmp_path, cache):
     for bad in (1.0, -0.1, True):
         with pytest.raises(ValueError, match="--prior-dropout"):
             DataConfig(prior_dropout=bad)
+    with pytest.raises(ValueError, match="--epipolar-labels"):
+        DataConfig(epipolar_labels="yes")
     with pytest.raises(TrainingError, match="holds no run"):
         run(tmp_path, cache, "nothing", 1, resume=True)
 

@@ -61,6 +61,8 @@ class PairConfig:
     # re-estimate each pair's GT pose from correspondences near the GT prediction
     # (groundtruth.refine_relative_pose): for datasets whose GT is a few pixels off (TUM mocap)
     refine_gt: bool = False
+    # also label keypoints without depth from their ray segments (groundtruth.gt_from_depth)
+    epipolar_labels: bool = False
     seed: int = 0
 
     def __post_init__(self):
@@ -76,7 +78,11 @@ class PairConfig:
         return self.frames is None or any(a <= i < b for a, b in self.frames)
 
     def key(self) -> str:
-        return hashlib.sha1(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:10]
+        d = dataclasses.asdict(self)
+        for f in _ADDED_LATER:  # hashed only when set, so the caches written before them stay valid
+            if d[f] == _ADDED_LATER[f]:
+                del d[f]
+        return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
 
 
 class PairRecord(NamedTuple):
@@ -92,6 +98,10 @@ class PairRecord(NamedTuple):
     err_deg: float
     err_m: float
     T_gt_raw: np.ndarray | None = None   # the dataset's GT when T_gt was refined, else None
+
+
+# PairConfig fields added after caches existed, with the value that leaves a pair list unchanged
+_ADDED_LATER = {"epipolar_labels": False}
 
 
 class EvalPair(NamedTuple):
@@ -232,7 +242,7 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
             if ref.accepted:
                 T_gt, refined = ref.T_01, T_raw
         gt = groundtruth.gt_from_depth(fa.kpts, fb.kpts, depth(i), depth(j), seq.K, seq.K, T_gt,
-                                       cfg.pos_th, cfg.neg_th, cfg.max_rel_depth_error)
+                                       cfg.pos_th, cfg.neg_th, cfg.max_rel_depth_error, epipolar=cfg.epipolar_labels)
         if gt.num_matches < cfg.min_matches:
             continue
         save_gt(out_dir / f"{i:06d}_{j:06d}.npz", gt)

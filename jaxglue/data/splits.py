@@ -67,6 +67,9 @@ class DataConfig:
     test_frames: str | None = None
     guard_frames: int = 30            # frames dropped between test and the other splits
     refine_gt: bool = False           # re-estimate GT poses per pair (groundtruth.refine_relative_pose)
+    # train/val labels also for keypoints without depth, from their ray segments (gt_from_depth
+    # epipolar=True); the test split keeps SuperGlue's depth-only labels so numbers compare
+    epipolar_labels: bool = False
     seed: int = 0
 
     def __post_init__(self):
@@ -97,6 +100,9 @@ class DataConfig:
                 or not 0.0 <= self.prior_dropout < 1.0):
             raise ValueError(f"DataConfig.prior_dropout (--prior-dropout): expected a share in [0, 1), "
                              f"got {self.prior_dropout!r}")
+        if not isinstance(self.epipolar_labels, bool):
+            raise ValueError(f"DataConfig.epipolar_labels (--epipolar-labels): expected True or False, "
+                             f"got {self.epipolar_labels!r}")
         if self.guard_frames < 0:
             raise ValueError(f"DataConfig.guard_frames: expected >= 0, got {self.guard_frames}")
         parse_test_frames(self.test_frames)
@@ -249,8 +255,9 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
                 t0 = time.perf_counter()
                 noise = dcfg.prior_noise if split != "test" else None
                 drop = dcfg.prior_dropout if split != "test" else 0.0
-                ds = PairDataset([s], name, feat, PairConfig(seed=dcfg.seed, refine_gt=dcfg.refine_gt, **kw), cache,
-                                 prior_noise=noise, prior_dropout=drop)
+                pcfg = PairConfig(seed=dcfg.seed, refine_gt=dcfg.refine_gt,
+                                  epipolar_labels=dcfg.epipolar_labels and split != "test", **kw)
+                ds = PairDataset([s], name, feat, pcfg, cache, prior_noise=noise, prior_dropout=drop)
                 if time.perf_counter() - t0 > 2 or by_frames:
                     where = f" (frames {', '.join(f'{a}-{b - 1}' for a, b in kw['frames'])})" if by_frames else ""
                     log(f"{name}/{s.name}: {len(ds)} {split} pairs{where} ({time.perf_counter() - t0:.0f} s)")
