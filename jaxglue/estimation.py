@@ -15,7 +15,7 @@ sign, so min(e, 180 - e)); pose error = max of the two. AUC of the error-recall 
 Estimators (``method``): "ransac" is SuperGlue's protocol (OpenCV's plain RANSAC: the returned E
 comes from the best 5-point sample, never refitted on its inliers), the default so that numbers
 compare with published ones; "usac_accurate" is OpenCV's USAC framework (GC-RANSAC with local
-optimisation on the inliers), 3-8x faster and more accurate on the real test pairs, so rankings
+optimisation on the inliers), 5-8x faster and more accurate on the real test pairs, so rankings
 of matchers by rotation AUC can change with the estimator (see the README).
 """
 
