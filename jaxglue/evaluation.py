@@ -409,6 +409,7 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
         res["prior_ms_median"] = _median([r["prior_ms"] for r in ok])
         res["prior_sources"] = sorted({r["prior_source"] for r in ok})
     level0 = cfg.prior_noise[0].name
+    rot_errors: dict[str, list[float]] = {}  # per method, per pose pair (failures inf)
     for name in methods:
         per = [r["methods"][name] for r in ok]
         c = sum((MatchCounts(*p["levels"][level0]) for p in per), MatchCounts(0, 0, 0))
@@ -419,7 +420,7 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
         if res["pose_pairs"]:
             pp = [r["methods"][name] for r in pose]
             errs = [p["err"] for p in pp] + [math.inf] * fail_pose
-            rot = [p["err_R"] for p in pp] + [math.inf] * fail_pose
+            rot = rot_errors[name] = [p["err_R"] for p in pp] + [math.inf] * fail_pose
             row["pose_auc"] = estimation.pose_auc(errs, cfg.auc_thresholds)
             row["rotation_auc"] = estimation.pose_auc(rot, cfg.auc_thresholds)
             row["pose_failures"] = int(sum(not math.isfinite(e) for e in errs))
@@ -467,10 +468,10 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
                                                               cfg.auc_thresholds)
         res["per_gap"][str(g)] = entry
     if res["pose_pairs"] and MUTUAL_NN in methods:
-        rot = {n: [r["methods"][n]["err_R"] for r in pose] + [math.inf] * fail_pose for n in methods}
         for name in methods:
             if name != MUTUAL_NN:
-                d, lo, hi = estimation.paired_auc_difference(rot[name], rot[MUTUAL_NN], cfg.auc_thresholds[0],
+                d, lo, hi = estimation.paired_auc_difference(rot_errors[name], rot_errors[MUTUAL_NN],
+                                                             cfg.auc_thresholds[0],
                                                              seed=cfg.seed)
                 res["methods"][name]["rotation_auc_vs_mutual_nn"] = {"difference": d, "ci95": [lo, hi]}
     res["records"] = records
