@@ -29,10 +29,12 @@ import sys
 from pathlib import Path
 from typing import Mapping
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import traverse_util
 
-from jaxglue.model import MatcherConfig, MatcherParams
+from jaxglue.model import MatcherConfig, MatcherParams, init_variables
 
 BN_EPS = 1e-5  # torch.nn.BatchNorm1d default, used by SuperGlue
 
@@ -152,6 +154,30 @@ def with_prior(params: MatcherParams, attention: str = "probabilistic",
     if attention == "probabilistic":
         new["log_sigma"] = jnp.full((config.layers, 2), np.log(sigma_init), jnp.float32)
     return MatcherParams({**params.variables, "params": new}, config)
+
+
+def with_descriptor_dim(params: MatcherParams, descriptor_dim: int, key=0) -> tuple[MatcherParams, list[str]]:
+    """The same model for descriptors of another size (e.g. a SIFT-128 model to start an ORB-256
+    fine-tune from).
+
+    Every weight whose name and shape exist in the new architecture is kept; the rest, i.e. the
+    descriptor input projection (``input_proj``, present only when descriptor_dim != model_dim),
+    is dropped or initialised fresh from `key`. Returns (params, names initialised fresh).
+    """
+    if not isinstance(descriptor_dim, int) or descriptor_dim < 1:
+        raise ValueError(f"descriptor_dim: expected a positive int, got {descriptor_dim!r}")
+    config = dataclasses.replace(params.config, descriptor_dim=descriptor_dim)
+    key = jax.random.PRNGKey(key) if isinstance(key, int) else key
+    fresh = traverse_util.flatten_dict(init_variables(config, key), sep="/")
+    old = traverse_util.flatten_dict(params.variables, sep="/")
+    out, new_names = {}, []
+    for name, leaf in fresh.items():
+        if name in old and np.shape(old[name]) == np.shape(leaf):
+            out[name] = old[name]
+        else:
+            out[name] = leaf
+            new_names.append(name)
+    return MatcherParams(traverse_util.unflatten_dict(out, sep="/"), config), new_names
 
 
 def main(argv: list[str] | None = None) -> int:

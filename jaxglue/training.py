@@ -37,7 +37,7 @@ from jax.sharding import Mesh, PartitionSpec as P
 
 from jaxglue import checkpoint, losses, viz
 from jaxglue.baselines import mutual_nearest_neighbour
-from jaxglue.convert import with_prior
+from jaxglue.convert import with_descriptor_dim, with_prior
 from jaxglue.data import DataError
 from jaxglue.data.splits import DataConfig, build_splits
 from jaxglue.data.pairs import TrainingBatch, iterate_batches
@@ -364,8 +364,13 @@ def _initial_params(path: str, requested: MatcherConfig, log) -> tuple[MatcherPa
         params = with_prior(params, requested.attention, requested.sigma_init)
         log(f"--init: {path} has no prior; switched to attention={requested.attention!r} for fine-tuning")
     if params.config.descriptor_dim != requested.descriptor_dim:
-        raise TrainingError(f"--init: {path} expects {params.config.descriptor_dim}-dim descriptors, the "
-                            f"extractor gives {requested.descriptor_dim}")
+        # e.g. an ORB model started from a SIFT one: all but the descriptor input projection carry over
+        old_dim = params.config.descriptor_dim
+        params, fresh = with_descriptor_dim(params, requested.descriptor_dim)
+        log(f"--init: {path} takes {old_dim}-dim descriptors, the extractor gives {requested.descriptor_dim}: "
+            f"every other weight is reused; initialised fresh: {', '.join(fresh) or 'none'}"
+            + ("; the descriptor input projection is dropped" if old_dim != params.config.model_dim
+               and requested.descriptor_dim == params.config.model_dim else ""))
     if params.config != requested:
         log(f"--init: using the architecture of {path}: {params.config}")
     return params, params.config

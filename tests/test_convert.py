@@ -179,3 +179,33 @@ def test_convert_cli_and_bad_input(rng, tmp_path, capsys):
         convert.read_state_dict(tmp_path / "w.bin")
     assert convert.main([str(tmp_path / "w.bin"), str(tmp_path / "o2")]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_with_descriptor_dim_keeps_every_weight_but_the_input_projection(rng):
+    from flax import traverse_util
+
+    cfg = jaxglue.MatcherConfig(descriptor_dim=32, model_dim=64, layers=1, keypoint_encoder_layers=(16, 32))
+    src = jaxglue.init(cfg, 0)
+    flat_src = traverse_util.flatten_dict(src.variables, sep="/")
+    # 32 -> 64 = model_dim: the projection goes, everything else is the same array
+    same, fresh = convert.with_descriptor_dim(src, 64)
+    flat = traverse_util.flatten_dict(same.variables, sep="/")
+    assert same.config.descriptor_dim == 64 and fresh == []
+    assert set(flat) == set(flat_src) - {"params/input_proj/kernel", "params/input_proj/bias"}
+    for name, leaf in flat.items():
+        np.testing.assert_array_equal(leaf, flat_src[name])
+    # 64 -> 48: a new projection of the new shape, initialised fresh; the rest carried over
+    back, fresh = convert.with_descriptor_dim(same, 48, key=1)
+    flat_back = traverse_util.flatten_dict(back.variables, sep="/")
+    assert sorted(fresh) == ["params/input_proj/bias", "params/input_proj/kernel"]
+    assert flat_back["params/input_proj/kernel"].shape == (48, 64)
+    for name, leaf in flat.items():
+        np.testing.assert_array_equal(flat_back[name], leaf)
+    # and the result is a working model for the new descriptors
+    n = 16
+    k0 = rng.uniform([20, 20], [620, 460], (n, 2))
+    d = rng.normal(size=(n, 48))
+    out = jaxglue.match(back, (k0, k0 + 2.0), (d, d), None, image_size=SIZE, threshold=0.0)
+    assert out.matches0.shape == (n,) and np.isfinite(out.matching_scores0).all()
+    with pytest.raises(ValueError, match="descriptor_dim"):
+        convert.with_descriptor_dim(src, 0)
