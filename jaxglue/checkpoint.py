@@ -38,6 +38,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 PRETRAINED = {
     "pretrained": "sift-prior-l2",
     "sift-prior-l2": "sift-prior-l2",
+    "orb-prior-l2": "orb-prior-l2",   # ORB-256 features (ORB-SLAM front ends)
 }
 
 

@@ -183,18 +183,28 @@ def test_shipped_model_loads_and_fits_the_size_budget():
         jaxglue.load("pretrained-nonexistent")
 
 
-def test_shipped_model_matches_real_pairs_better_than_mutual_nn(shared_data):
-    """The README's quick start on pairs of the TUM sample (test frames, never trained on),
-    labelled with the refined GT pose as in the evaluation, at a 1 deg / 1 cm prior error."""
-    from jaxglue.data.motion import gt_relative_pose, pose_with_error
+def test_shipped_orb_model_loads_and_fits_the_size_budget():
+    from jaxglue import checkpoint
+
+    folder = checkpoint.resolve("orb-prior-l2")
+    assert sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) < 15e6
+    c = jaxglue.load("orb-prior-l2").config
+    assert (c.descriptor_dim, c.layers, c.attention, c.match_threshold) == (256, 2, "probabilistic", 0.2)
+    assert checkpoint.read_metadata("orb-prior-l2")["extra"]["configs"]["data"]["extractor"] == "orb"
+
+
+def _tum_sample_counts(shared_data, name: str, fcfg: FeatureConfig):
+    """(with prior, prior=None, mutual NN) match counts of the shipped model `name` on five pairs
+    of the TUM sample (test frames, never trained on), labelled with the refined GT pose as in the
+    evaluation, at a 1 deg / 1 cm prior error: the README's quick start."""
     from jaxglue.metrics import MatchCounts, match_counts
 
     seq = read_tum(shared_data / "tum_fr1_rpy")[0]
-    params = jaxglue.load("pretrained")
+    params = jaxglue.load(name)
     model, blind, mnn = MatchCounts(0, 0, 0), MatchCounts(0, 0, 0), MatchCounts(0, 0, 0)
     rng = np.random.default_rng(0)
     for i, j in ((5, 6), (20, 23), (40, 45), (60, 62), (75, 80)):
-        fa, fb = extract(seq.image(i)), extract(seq.image(j))
+        fa, fb = extract(seq.image(i), fcfg), extract(seq.image(j), fcfg)
         da, db = seq.depth(i), seq.depth(j)
         T = gt_relative_pose(seq, i, j)
         za = np.asarray(g.sample_depth(da, fa.kpts, "nearest")[0])
@@ -208,5 +218,16 @@ def test_shipped_model_matches_real_pairs_better_than_mutual_nn(shared_data):
         r = jaxglue.match(params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), None, image_size=seq.image_size)
         blind = blind + match_counts(r.matches0, gt.matches0)
         mnn = mnn + match_counts(m_nn, gt.matches0)
+    return model, blind, mnn
+
+
+def test_shipped_model_matches_real_pairs_better_than_mutual_nn(shared_data):
+    model, blind, mnn = _tum_sample_counts(shared_data, "pretrained", FeatureConfig())
     assert model.f1 > mnn.f1 and model.recall > mnn.recall, (model, mnn)
     assert blind.f1 > mnn.f1 and blind.precision > mnn.precision, (blind, mnn)
+
+
+def test_shipped_orb_model_matches_real_pairs_better_than_mutual_nn(shared_data):
+    model, blind, mnn = _tum_sample_counts(shared_data, "orb-prior-l2", FeatureConfig(extractor="orb"))
+    assert model.f1 > mnn.f1 + 0.05 and model.recall > mnn.recall, (model, mnn)
+    assert blind.f1 > mnn.f1, (blind, mnn)
