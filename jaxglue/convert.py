@@ -29,12 +29,12 @@ import sys
 from pathlib import Path
 from typing import Mapping
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
-from jaxglue.model import MatcherConfig, MatcherParams, init_variables
+from jaxglue.api import init
+from jaxglue.model import MatcherConfig, MatcherParams
 
 BN_EPS = 1e-5  # torch.nn.BatchNorm1d default, used by SuperGlue
 
@@ -167,8 +167,7 @@ def with_descriptor_dim(params: MatcherParams, descriptor_dim: int, key=0) -> tu
     if not isinstance(descriptor_dim, int) or descriptor_dim < 1:
         raise ValueError(f"descriptor_dim: expected a positive int, got {descriptor_dim!r}")
     config = dataclasses.replace(params.config, descriptor_dim=descriptor_dim)
-    key = jax.random.PRNGKey(key) if isinstance(key, int) else key
-    fresh = traverse_util.flatten_dict(init_variables(config, key), sep="/")
+    fresh = traverse_util.flatten_dict(init(config, key).variables, sep="/")
     old = traverse_util.flatten_dict(params.variables, sep="/")
     out, new_names = {}, []
     for name, leaf in fresh.items():
