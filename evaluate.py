@@ -54,6 +54,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     m.add_argument("--pose-estimator", default="ransac",
                    help="essential-matrix estimator: ransac (SuperGlue's protocol: OpenCV RANSAC, no refit) or "
                         "usac_accurate (OpenCV GC-RANSAC with local optimisation; faster, more accurate)")
+    m.add_argument("--pose-repeats", type=int, default=1,
+                   help="pose estimates per pair and method whose rotation / pose AUC is averaged: each after the "
+                        "first draws the first --prior-noise level's error anew and hands the matches to RANSAC in "
+                        "another order. One estimate moves rotation AUC@5 by several points with the draw alone; "
+                        "use 5 or more to compare matchers on rotation")
     m.add_argument("--gt-support-px", type=float, default=1.5,
                    help="a frame gap's GT counts as supported when its error proxy is at most this")
     o = ap.add_argument_group("output")
@@ -61,7 +66,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     m.add_argument("--without-prior", action=argparse.BooleanOptionalAction, default=True,
                    help="also run every prior model with prior=None (its own row)")
     o.add_argument("--viz", type=int, default=0, help="pictures per method (match pictures; attention for prior models)")
-    o.add_argument("--seed", type=int, default=0, help="RANSAC / FLANN / prior-noise seed")
+    o.add_argument("--seed", type=int, default=0, help="FLANN / prior-noise / RANSAC-order (repeats) seed")
     o.add_argument("--no-progress", action="store_true")
     return ap.parse_args(argv)
 
@@ -73,7 +78,8 @@ def main(argv=None) -> int:
     try:  # every flag is checked before any data is read
         cfg = EvalConfig(threshold=args.threshold, guided_radii=tuple(args.guided_radius),
                          prior_noise=tuple(parse_noise_levels(args.prior_noise)), gt_support_px=args.gt_support_px,
-                         pose_estimator=args.pose_estimator, viz=args.viz, without_prior=args.without_prior, seed=args.seed)
+                         pose_estimator=args.pose_estimator, pose_repeats=args.pose_repeats, viz=args.viz,
+                         without_prior=args.without_prior, seed=args.seed)
         if args.limit is not None and args.limit < 1:
             raise ValueError(f"--limit: expected at least 1 pair, got {args.limit}")
         if not args.ckpt and not args.dataset:

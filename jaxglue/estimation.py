@@ -53,15 +53,24 @@ def _check_matched_points(pts0, pts1, name="pts") -> tuple[np.ndarray, np.ndarra
     return p0, p1
 
 
+def _sample_order(n: int, seed: int | None) -> np.ndarray:
+    """The order [n] the matches are handed to RANSAC in. OpenCV's RANSAC and USAC draw their
+    minimal samples from a fixed internal random state (``cv2.setRNGSeed`` does not reach it),
+    so their result depends only on the points and their order: seed None keeps the given
+    order; an int shuffles it with that seed, which draws other samples (one RANSAC "repeat")."""
+    if seed is None:
+        return np.arange(n)
+    return np.random.default_rng(seed).permutation(n)
+
+
 def estimate_relative_pose(pts0, pts1, K0, K1, thresh_px: float = 1.0, conf: float = 0.99999,
-                           seed: int | None = 0, method: str = "ransac") -> PoseEstimate | None:
+                           seed: int | None = None, method: str = "ransac") -> PoseEstimate | None:
     """Relative pose from matched pixels pts0, pts1 [K, 2] of cameras K0, K1 [3, 3].
 
     Returns None when there are fewer than 5 matches or RANSAC finds no model (a failure).
-    `seed` seeds OpenCV's RNG so that results are reproducible (None leaves it alone; USAC
-    keeps its own fixed random state, so it is reproducible either way). `method`: a key of
-    POSE_ESTIMATORS ("ransac" = SuperGlue's protocol, "usac_accurate" = GC-RANSAC + local
-    optimisation).
+    `method`: a key of POSE_ESTIMATORS ("ransac" = SuperGlue's protocol, "usac_accurate" =
+    GC-RANSAC + local optimisation). `seed`: see :func:`_sample_order`; None (the default) keeps
+    the given order, so the result is a deterministic function of the points.
     """
     if method not in POSE_ESTIMATORS:
         raise ValueError(f"method: expected one of {sorted(POSE_ESTIMATORS)}, got {method!r}")
@@ -72,8 +81,8 @@ def estimate_relative_pose(pts0, pts1, K0, K1, thresh_px: float = 1.0, conf: flo
     n0 = (p0 - K0[[0, 1], [2, 2]]) / K0[[0, 1], [0, 1]]
     n1 = (p1 - K1[[0, 1], [2, 2]]) / K1[[0, 1], [0, 1]]
     thresh = thresh_px / np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
-    if seed is not None:
-        cv2.setRNGSeed(int(seed))
+    order = _sample_order(len(p0), seed)
+    n0, n1 = n0[order], n1[order]
     try:  # OpenCV asserts on some degenerate samples (e.g. all points identical): a failure
         E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), method=POSE_ESTIMATORS[method], prob=conf,
                                        threshold=thresh)
@@ -94,7 +103,9 @@ def estimate_relative_pose(pts0, pts1, K0, K1, thresh_px: float = 1.0, conf: flo
         return None
     # inliers: RANSAC's epipolar inliers (the chirality check of recoverPose rejects most points
     # at a near-zero baseline, where they triangulate at infinity, although they fit E)
-    return PoseEstimate(best[1], best[2] / max(np.linalg.norm(best[2]), 1e-12), mask.ravel() > 0)
+    inliers = np.empty(len(order), bool)
+    inliers[order] = mask.ravel() > 0  # back in the caller's order
+    return PoseEstimate(best[1], best[2] / max(np.linalg.norm(best[2]), 1e-12), inliers)
 
 
 def rotation_error_deg(R_est, R_gt) -> float:
@@ -145,37 +156,53 @@ def pose_auc(errors, thresholds=(5.0, 10.0, 20.0)) -> list[float]:
     return out
 
 
+def repeated_pose_auc(errors, thresholds=(5.0, 10.0, 20.0)) -> list[float]:
+    """:func:`pose_auc` of errors [P] or [P, R] (R repeats of the estimate per pair, e.g. new
+    prior draws and RANSAC sample orders): the mean over the R columns of each column's AUC."""
+    e = np.asarray(errors, np.float64)
+    e = e[:, None] if e.ndim == 1 else e
+    if e.ndim != 2 or e.shape[1] == 0:
+        raise ValueError(f"errors: expected [P] or [P, R] per-pair errors, got shape {e.shape}")
+    return [float(x) for x in np.mean([pose_auc(e[:, r], thresholds) for r in range(e.shape[1])], axis=0)]
+
+
 def paired_auc_difference(errors_a, errors_b, threshold: float = 5.0, draws: int = 1000,
                           seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:
     """AUC@threshold of errors_a minus that of errors_b, with a paired-bootstrap interval.
 
     errors_a, errors_b: [P] per-pair errors (degrees, inf = failure) of two methods on the
-    same P pairs. The pairs are resampled with replacement `draws` times (the same pairs for
-    both methods, so their shared difficulty cancels). Returns (difference, low, high) as
-    fractions of 1, the interval covering `level` of the resampled differences.
+    same P pairs, or [P, R] with R repeats per pair (the AUC is then :func:`repeated_pose_auc`,
+    and a resampled pair brings all its repeats along). The pairs are resampled with
+    replacement `draws` times (the same pairs for both methods, so their shared difficulty
+    cancels). Returns (difference, low, high) as fractions of 1, the interval covering `level`
+    of the resampled differences.
     """
-    a = np.asarray(errors_a, np.float64).ravel()
-    b = np.asarray(errors_b, np.float64).ravel()
-    if a.shape != b.shape or len(a) == 0:
-        raise ValueError(f"errors_a/errors_b: expected two non-empty lists of one length (the same pairs), "
-                         f"got {a.shape} and {b.shape}")
+    a = np.asarray(errors_a, np.float64)
+    b = np.asarray(errors_b, np.float64)
+    if a.shape != b.shape or a.ndim not in (1, 2) or a.size == 0:
+        raise ValueError(f"errors_a/errors_b: expected two non-empty [P] or [P, R] arrays of one shape (the same "
+                         f"pairs), got {a.shape} and {b.shape}")
     if not (isinstance(draws, int) and draws > 0 and 0 < level < 1):
         raise ValueError(f"draws/level: expected draws > 0 and level in (0, 1), got {draws!r}, {level!r}")
+
+    def auc(x):
+        return repeated_pose_auc(x, (threshold,))[0]
+
     idx = np.random.default_rng(seed).integers(0, len(a), (draws, len(a)))
-    d = np.array([pose_auc(a[k], (threshold,))[0] - pose_auc(b[k], (threshold,))[0] for k in idx])
+    d = np.array([auc(a[k]) - auc(b[k]) for k in idx])
     lo, hi = np.quantile(d, [(1 - level) / 2, (1 + level) / 2])
-    return pose_auc(a, (threshold,))[0] - pose_auc(b, (threshold,))[0], float(lo), float(hi)
+    return auc(a) - auc(b), float(lo), float(hi)
 
 
-def estimate_homography(pts0, pts1, thresh_px: float = 3.0, seed: int | None = 0) -> np.ndarray | None:
-    """H [3, 3] with pts1 ~ H pts0 by RANSAC, or None (fewer than 4 matches / no model)."""
+def estimate_homography(pts0, pts1, thresh_px: float = 3.0, seed: int | None = None) -> np.ndarray | None:
+    """H [3, 3] with pts1 ~ H pts0 by RANSAC, or None (fewer than 4 matches / no model).
+    `seed`: see :func:`_sample_order`."""
     p0, p1 = _check_matched_points(pts0, pts1)
     if len(p0) < MIN_HOMOGRAPHY_MATCHES:
         return None
-    if seed is not None:
-        cv2.setRNGSeed(int(seed))
+    order = _sample_order(len(p0), seed)
     try:
-        H, _ = cv2.findHomography(p0, p1, cv2.RANSAC, thresh_px)
+        H, _ = cv2.findHomography(p0[order], p1[order], cv2.RANSAC, thresh_px)
     except cv2.error:
         return None
     if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:

@@ -108,6 +108,7 @@ class EvalConfig:
     viz: int = 0                           # pictures per method
     without_prior: bool = True             # also run every prior model with prior=None (own row)
     timing_pairs: int = 10                 # pairs re-timed back to back (see evaluate)
+    pose_repeats: int = 1                  # pose estimates per pair and method (see evaluate)
     seed: int = 0
 
     def __post_init__(self):
@@ -132,6 +133,8 @@ class EvalConfig:
         need(isinstance(self.viz, int) and self.viz >= 0, "viz", "--viz", "an int >= 0")
         need(isinstance(self.timing_pairs, int) and self.timing_pairs >= 0, "timing_pairs", "timing_pairs", "an int >= 0")
         need(isinstance(self.seed, int) and self.seed >= 0, "seed", "--seed", "an int >= 0")
+        need(isinstance(self.pose_repeats, int) and not isinstance(self.pose_repeats, bool) and self.pose_repeats >= 1,
+             "pose_repeats", "--pose-repeats", "an int >= 1")
 
 
 # ----------------------------------------------------------------------------- methods
@@ -223,9 +226,11 @@ def _matched(pair: EvalPair, m0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
     return i, pair.feats0.kpts[i], pair.feats1.kpts[m0[i]]
 
 
-def pose_result(pair: EvalPair, m0: np.ndarray, cfg: EvalConfig) -> dict:
+def pose_result(pair: EvalPair, m0: np.ndarray, cfg: EvalConfig, order_seed=None) -> dict:
+    """Relative pose from the matches m0 [N_A] and its errors; order_seed: RANSAC's sample
+    order (None: the matches in keypoint order, see estimation._sample_order)."""
     _, p0, p1 = _matched(pair, m0)
-    est = estimation.estimate_relative_pose(p0, p1, pair.K0, pair.K1, cfg.ransac_px, cfg.ransac_conf, cfg.seed,
+    est = estimation.estimate_relative_pose(p0, p1, pair.K0, pair.K1, cfg.ransac_px, cfg.ransac_conf, order_seed,
                                             cfg.pose_estimator)
     e_R, e_t = estimation.relative_pose_error(est, pair.T_gt)
     return {"err_R": e_R, "err_t": e_t, "err": max(e_R, e_t),
@@ -234,7 +239,7 @@ def pose_result(pair: EvalPair, m0: np.ndarray, cfg: EvalConfig) -> dict:
 
 def homography_result(pair: EvalPair, m0: np.ndarray, cfg: EvalConfig) -> dict:
     _, p0, p1 = _matched(pair, m0)
-    H = estimation.estimate_homography(p0, p1, cfg.homography_ransac_px, cfg.seed)
+    H = estimation.estimate_homography(p0, p1, cfg.homography_ransac_px)
     return {"corner_err": estimation.homography_error(H, pair.H_gt, pair.size0)}
 
 
@@ -244,7 +249,7 @@ def gt_error_proxy(pair: EvalPair, cfg: EvalConfig) -> tuple[list[float], list[f
     m0 = baselines.mutual_nearest_neighbour(pair.feats0.desc, pair.feats1.desc)
     i, p0, p1 = _matched(pair, m0)
     # always plain RANSAC: the GT proxy must not change with the estimator under test
-    est = estimation.estimate_relative_pose(p0, p1, pair.K0, pair.K1, cfg.ransac_px, cfg.ransac_conf, cfg.seed)
+    est = estimation.estimate_relative_pose(p0, p1, pair.K0, pair.K1, cfg.ransac_px, cfg.ransac_conf)
     if est is None:
         return [], []
     keep = est.inliers & (pair.z0[i] > 0)
@@ -261,8 +266,42 @@ def gt_error_proxy(pair: EvalPair, cfg: EvalConfig) -> tuple[list[float], list[f
 
 # ----------------------------------------------------------------------------- the run
 
-def _level_seed(cfg: EvalConfig, k: int, level: int) -> np.random.Generator:
-    return np.random.default_rng([cfg.seed, k, level])
+def _level_seed(cfg: EvalConfig, k: int, level: int, repeat: int = 0) -> np.random.Generator:
+    return np.random.default_rng([cfg.seed, k, level] + ([repeat] if repeat else []))
+
+
+def _thresholded(m: Method, cfg: EvalConfig, m0, s0) -> np.ndarray:
+    m0 = np.asarray(m0, np.int64)
+    return m0 if s0 is None else np.where(np.asarray(s0, np.float32) > method_threshold(m, cfg), m0, -1)
+
+
+def _pose_curve(pair: EvalPair, m0: np.ndarray, s0: np.ndarray, cfg: EvalConfig, order_seed=None) -> list:
+    """[[rotation error, pose error] per POSE_THRESHOLDS confidence] of a model's matches."""
+    return [[r["err_R"], r["err"]] for r in (pose_result(pair, np.where(s0 > t, m0, -1), cfg, order_seed)
+                                             for t in POSE_THRESHOLDS)]
+
+
+def pose_repeats(pair: EvalPair, m: Method, cfg: EvalConfig, k: int, out: dict, m0, s0) -> None:
+    """Repeats 1 .. R-1 of pose pair k's estimates, added to the method's record `out` (whose
+    err_R / err / pose_curve are repeat 0, the main table's): ``repeats`` [R, 2] (rotation, pose
+    error) and, for a model, ``pose_curve_repeats`` [R-1, thresholds, 2]. Each repeat draws the
+    prior error of the first noise level anew (methods that use a prior, which then match again)
+    and hands the matches to RANSAC in another order (OpenCV's RANSAC has a fixed random state,
+    so the order is what draws other samples)."""
+    out["repeats"] = [[out["err_R"], out["err"]]]
+    curves = []
+    for r in range(1, cfg.pose_repeats):
+        if m.uses_prior:
+            m0, s0 = m.run(pair, pair_prior(pair, cfg.prior_noise[0], _level_seed(cfg, k, 0, r)))
+            m0 = np.asarray(m0, np.int64)
+            s0 = None if s0 is None else np.asarray(s0, np.float32)
+        seed = [cfg.seed, k, r]
+        res = pose_result(pair, _thresholded(m, cfg, m0, s0), cfg, order_seed=seed)
+        out["repeats"].append([res["err_R"], res["err"]])
+        if s0 is not None:
+            curves.append(_pose_curve(pair, m0, s0, cfg, seed))
+    if curves:
+        out["pose_curve_repeats"] = curves
 
 
 def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | None = None,
@@ -306,11 +345,8 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
                 m0, s0 = m.run(pair, priors[li])
                 dt = time.perf_counter() - t0
                 m0 = np.asarray(m0, np.int64)
-                if s0 is not None:
-                    s0 = np.asarray(s0, np.float32)
-                    m_at = np.where(s0 > method_threshold(m, cfg), m0, -1)
-                else:
-                    m_at = m0
+                s0 = None if s0 is None else np.asarray(s0, np.float32)
+                m_at = _thresholded(m, cfg, m0, s0)
                 c = match_counts(m_at, pair.gt_matches0)
                 out["levels"][lv.name] = list(c)
                 if li != 0:
@@ -329,9 +365,10 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
                     out["curve"] = [list(match_counts(np.where(s0 > t, m0, -1), pair.gt_matches0))
                                     for t in THRESHOLDS]
                     if pair.kind == "pose":
-                        out["pose_curve"] = [[r["err_R"], r["err"]] for r in
-                                             (pose_result(pair, np.where(s0 > t, m0, -1), cfg) for t in POSE_THRESHOLDS)]
+                        out["pose_curve"] = _pose_curve(pair, m0, s0, cfg)
                 out.update(pose_result(pair, m_at, cfg) if pair.kind == "pose" else homography_result(pair, m_at, cfg))
+                if pair.kind == "pose" and cfg.pose_repeats > 1:
+                    pose_repeats(pair, m, cfg, k, out, m0, s0)
                 if k in viz_idx and out_dir is not None:
                     _draw(pair, m, m_at, priors[0], Path(out_dir) / "viz", log)
             rec["methods"][m.name] = out
@@ -388,6 +425,12 @@ def _median(xs) -> float | None:
     return float(np.median(xs)) if xs else None
 
 
+def _pose_errors(per_pair: list[dict], failed: int, repeats: int) -> np.ndarray:
+    """[P + failed, repeats, (rotation, pose)] errors in degrees; pairs that failed to load are inf."""
+    e = np.array([p.get("repeats", [[p["err_R"], p["err"]]]) for p in per_pair], np.float64).reshape(-1, repeats, 2)
+    return np.concatenate([e, np.full((failed, repeats, 2), math.inf)])
+
+
 def summarise(records: list[dict], methods: list[str], prior_methods: list[str], cfg: EvalConfig) -> dict:
     """Aggregate per-pair records into the results dictionary written to results.json."""
     ok = [r for r in records if "failed" not in r]
@@ -418,13 +461,15 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
                      "ms_in_loop_median": _median([p.get("ms") for p in per]),
                      "compile_s": [round(p["compile_s"], 3) for p in per if "compile_s" in p]}
         if res["pose_pairs"]:
-            pp = [r["methods"][name] for r in pose]
-            errs = [p["err"] for p in pp] + [math.inf] * fail_pose
-            rot = rot_errors[name] = [p["err_R"] for p in pp] + [math.inf] * fail_pose
-            row["pose_auc"] = estimation.pose_auc(errs, cfg.auc_thresholds)
-            row["rotation_auc"] = estimation.pose_auc(rot, cfg.auc_thresholds)
-            row["pose_failures"] = int(sum(not math.isfinite(e) for e in errs))
-            row["rotation_error_median_deg"] = float(np.median(rot)) if rot else None
+            e = _pose_errors([r["methods"][name] for r in pose], fail_pose, cfg.pose_repeats)  # [P, R, 2]
+            rot = rot_errors[name] = e[..., 0]
+            row["pose_auc"] = estimation.repeated_pose_auc(e[..., 1], cfg.auc_thresholds)
+            row["rotation_auc"] = estimation.repeated_pose_auc(rot, cfg.auc_thresholds)
+            row["pose_failures"] = int(np.sum(~np.isfinite(e[:, 0, 1])))  # of the main estimate (repeat 0)
+            row["rotation_error_median_deg"] = float(np.median(rot)) if rot.size else None
+            if cfg.pose_repeats > 1:
+                row["rotation_auc_repeats"] = [estimation.pose_auc(rot[:, r], cfg.auc_thresholds[:1])[0]
+                                               for r in range(rot.shape[1])]
         if res["homography_pairs"]:
             ce = np.array([r["methods"][name]["corner_err"] for r in homo] + [math.inf] * fail_h)
             fin = ce[np.isfinite(ce)]
@@ -439,13 +484,14 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
             cs = [MatchCounts(*map(int, t)) for t in tot]
             res["f1_curve"][name] = {"f1": [x.f1 for x in cs], "precision": [x.precision for x in cs],
                                      "recall": [x.recall for x in cs]}
-        pcs = [r["methods"][name]["pose_curve"] for r in pose if "pose_curve" in r["methods"][name]]
+        pcs = [[p["pose_curve"]] + p.get("pose_curve_repeats", []) for p in (r["methods"][name] for r in pose)
+               if "pose_curve" in p]
         if pcs:
-            e = np.array(pcs, np.float64)  # [pairs, T, (rotation, pose)]
+            e = np.array(pcs, np.float64)  # [pairs, repeats, T, (rotation, pose)]
             e = np.concatenate([e, np.full((fail_pose, *e.shape[1:]), math.inf)])
             res["pose_curve"][name] = {
-                "rotation_auc": [estimation.pose_auc(e[:, t, 0], cfg.auc_thresholds) for t in range(e.shape[1])],
-                "pose_auc": [estimation.pose_auc(e[:, t, 1], cfg.auc_thresholds) for t in range(e.shape[1])]}
+                key: [estimation.repeated_pose_auc(e[:, :, t, i], cfg.auc_thresholds) for t in range(e.shape[2])]
+                for i, key in enumerate(("rotation_auc", "pose_auc"))}
     for lv in cfg.prior_noise:
         res["prior_noise"][lv.name] = {}
         for name in prior_methods:
@@ -464,8 +510,8 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
         for name in methods:
             c = sum((MatchCounts(*r["methods"][name]["levels"][level0]) for r in rs), MatchCounts(0, 0, 0))
             entry["f1"][name] = c.f1
-            entry["rotation_auc"][name] = estimation.pose_auc([r["methods"][name]["err_R"] for r in rs],
-                                                              cfg.auc_thresholds)
+            entry["rotation_auc"][name] = estimation.repeated_pose_auc(
+                _pose_errors([r["methods"][name] for r in rs], 0, cfg.pose_repeats)[..., 0], cfg.auc_thresholds)
         res["per_gap"][str(g)] = entry
     if res["pose_pairs"] and MUTUAL_NN in methods:
         for name in methods:
@@ -523,6 +569,12 @@ def markdown_table(res: dict, cfg: EvalConfig) -> str:
     if has_pose:
         notes.append(f"relative pose: {cfg.pose_estimator} (--pose-estimator), {cfg.ransac_px:g} px, "
                      f"confidence {cfg.ransac_conf:g}")
+        reps = {n: r["rotation_auc_repeats"] for n, r in res["methods"].items() if "rotation_auc_repeats" in r}
+        if reps:
+            notes.append(f"pose and rotation AUC: mean over {cfg.pose_repeats} estimates per pair (--pose-repeats; each "
+                         f"after the first with a new draw of the {res['levels'][0]} prior error and a new RANSAC "
+                         f"sample order); rotation AUC@{cfg.auc_thresholds[0]:g}° of single repeats: " + "; ".join(
+                             f"{n} {100 * min(v):.1f}-{100 * max(v):.1f}" for n, v in reps.items()))
     vs = {n: r["rotation_auc_vs_mutual_nn"] for n, r in res["methods"].items() if "rotation_auc_vs_mutual_nn" in r}
     if vs:
         notes.append(f"rotation AUC@{cfg.auc_thresholds[0]:g}° minus {MUTUAL_NN}'s, with a 95 % paired-bootstrap "

@@ -15,7 +15,8 @@ import jaxglue
 from conftest import REPO
 from jaxglue import baselines, estimation
 from jaxglue.data.homography import HomographyDataset, HomographyPair
-from jaxglue.evaluation import EvalConfig, NoiseLevel, baseline_methods, evaluate, parse_noise_levels
+from jaxglue.evaluation import (EvalConfig, NoiseLevel, baseline_methods, evaluate, markdown_table,
+                                parse_noise_levels)
 from jaxglue.features import FeatureConfig
 from jaxglue.metrics import match_counts
 
@@ -87,6 +88,45 @@ def test_usac_estimator_recovers_a_pose_through_outliers_and_is_reproducible(rng
         estimation.estimate_relative_pose(p0, p1, K, K, method="lmeds")
     with pytest.raises(ValueError, match="--pose-estimator"):
         EvalConfig(pose_estimator="magsac")
+
+
+def test_ransac_sample_order_is_the_seed_and_inliers_keep_the_callers_order(rng):
+    p0, p1, K, T = exact_two_view(rng, 300)
+    p1 = p1 + rng.normal(0, 0.5, p1.shape)
+    bad = rng.choice(300, 90, replace=False)
+    p1[bad] = rng.uniform([0, 0], [640, 480], (90, 2))
+    for method in estimation.POSE_ESTIMATORS:
+        default = estimation.estimate_relative_pose(p0, p1, K, K, method=method)
+        # OpenCV's RANSAC has a fixed random state: cv2.setRNGSeed does not change its samples
+        cv2.setRNGSeed(12345)
+        np.testing.assert_array_equal(estimation.estimate_relative_pose(p0, p1, K, K, method=method).R, default.R)
+        runs = [estimation.estimate_relative_pose(p0, p1, K, K, seed=s, method=method) for s in range(4)]
+        for est in runs:  # the mask comes back in the caller's order: it still flags the outliers
+            assert est.inliers[bad].mean() < 0.1 and np.delete(est.inliers, bad).mean() > 0.8, method
+            assert estimation.relative_pose_error(est, T)[0] < 1.5, method
+        np.testing.assert_array_equal(estimation.estimate_relative_pose(p0, p1, K, K, seed=2, method=method).R,
+                                      runs[2].R)                                  # a seed is reproducible
+    # plain RANSAC keeps the best 5-point sample: other orders give other (slightly different) E
+    rots = {tuple(np.round(e.R.ravel(), 9)) for e in (
+        estimation.estimate_relative_pose(p0, p1, K, K, seed=s) for s in range(4))}
+    assert len(rots) > 1
+
+
+def test_repeated_pose_auc_is_the_mean_of_its_columns(rng):
+    a = rng.uniform(0, 8, (50, 3))
+    a[4, 1] = np.inf                                                 # a failed repeat
+    cols = [estimation.pose_auc(a[:, r]) for r in range(3)]
+    np.testing.assert_allclose(estimation.repeated_pose_auc(a), np.mean(cols, 0))
+    assert estimation.repeated_pose_auc(a[:, 0]) == pytest.approx(cols[0])
+    # identical repeats = one estimate, also in the paired bootstrap
+    b = rng.uniform(0, 8, 50)
+    one = estimation.paired_auc_difference(a[:, 0], b)
+    three = estimation.paired_auc_difference(np.repeat(a[:, :1], 3, 1), np.repeat(b[:, None], 3, 1))
+    np.testing.assert_allclose(three, one)
+    d, lo, hi = estimation.paired_auc_difference(a, np.repeat(b[:, None], 3, 1))
+    assert d == pytest.approx(np.mean(cols, 0)[0] - estimation.pose_auc(b, (5.0,))[0]) and lo <= d <= hi
+    with pytest.raises(ValueError, match="same pairs"):
+        estimation.paired_auc_difference(a, a[:, :2])
 
 
 def test_paired_auc_difference_and_its_bootstrap_interval(rng):
@@ -200,6 +240,69 @@ def test_unreadable_pair_is_counted_as_a_failure(tmp_path, rng):
     assert h["failures"] >= 1 and h["acc@3px"] <= 0.5   # the broken pair counts as a failure
 
 
+def _pose_pairs(rng, pairs=6, n=150):
+    """EvalPairs of points seen by two cameras (depth and exact GT known); a point's descriptor
+    is the same up to noise in both views; a fifth of frame 1's keypoints are moved to clutter."""
+    from jaxglue.data.pairs import EvalPair
+    from jaxglue.features import Features
+
+    out = []
+    for k in range(pairs):
+        K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+        X = np.c_[rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(3, 8, n)]
+        R, _ = cv2.Rodrigues(rng.normal(0, 0.05, 3))
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, [0.3, rng.normal(0, 0.05), 0.05]
+        X1 = X @ R.T + T[:3, 3]
+        p0, p1 = (X / X[:, 2:]) @ K.T, (X1 / X1[:, 2:]) @ K.T
+        p1 = p1[:, :2] + rng.normal(0, 0.7, (n, 2))
+        d = rng.normal(size=(n, 32))
+        d1 = d + rng.normal(0, 0.3, d.shape)
+        gt = np.arange(n)
+        clutter = rng.choice(n, n // 5, replace=False)
+        p1[clutter] = rng.uniform([0, 0], [640, 480], (len(clutter), 2))
+        gt[clutter] = -1
+        unit = lambda a: (a / np.linalg.norm(a, axis=1, keepdims=True)).astype(np.float32)  # noqa: E731
+        f0 = Features(p0[:, :2].astype(np.float32), unit(d), np.ones(n, np.float32), np.zeros(n, bool))
+        f1 = Features(p1.astype(np.float32), unit(d1), np.ones(n, np.float32), np.zeros(n, bool))
+        out.append(EvalPair(f"toy/{k}", "pose", f0, f1, (480, 640), (480, 640), gt, "perturbed",
+                            lambda: (None, None), 1, K, K, T, T, X[:, 2].astype(np.float32),
+                            X1[:, 2].astype(np.float32)))
+
+    class Pairs(list):
+        def eval_pair(self, k):
+            return self[k]
+
+    return Pairs(out)
+
+
+def test_pose_repeats_average_rotation_auc_and_keep_the_first_estimate(rng):
+    ds = _pose_pairs(rng)
+    one = EvalConfig(prior_noise=tuple(parse_noise_levels("2/2")), timing_pairs=0)
+    four = EvalConfig(prior_noise=one.prior_noise, timing_pairs=0, pose_repeats=4)
+    r1 = evaluate(baseline_methods(one), ds, one, progress=False)
+    r4 = evaluate(baseline_methods(four), ds, four, progress=False)
+    for name, row in r4["methods"].items():
+        assert row["f1"] == r1["methods"][name]["f1"]               # counts come from the first estimate
+        reps = np.array([rec["methods"][name]["repeats"] for rec in r4["records"]], np.float64)  # [P, 4, 2]
+        assert reps.shape == (6, 4, 2)
+        first = np.array([[rec["methods"][name]["err_R"], rec["methods"][name]["err"]] for rec in r4["records"]])
+        np.testing.assert_array_equal(reps[:, 0], first)              # repeat 0 = the main estimate
+        # with one repeat, the AUC is repeat 0's; with four, the mean of the four
+        assert r1["methods"][name]["rotation_auc"] == pytest.approx(estimation.pose_auc(reps[:, 0, 0]))
+        assert row["rotation_auc"] == pytest.approx(estimation.repeated_pose_auc(reps[..., 0]))
+        assert row["rotation_auc"][0] == pytest.approx(np.mean(row["rotation_auc_repeats"]))
+        assert row["pose_auc"] == pytest.approx(estimation.repeated_pose_auc(reps[..., 1]))
+    # plain RANSAC draws other samples in another order: the repeats are not copies
+    mnn = np.array([rec["methods"]["mutual NN"]["repeats"] for rec in r4["records"]])[..., 0]
+    assert np.any(mnn[:, 1:] != mnn[:, :1])
+    assert "mean over 4 estimates per pair" in markdown_table(r4, four)
+    vs = r4["methods"]["guided r=15px"]["rotation_auc_vs_mutual_nn"]
+    assert vs["ci95"][0] <= vs["difference"] <= vs["ci95"][1]
+    with pytest.raises(ValueError, match="--pose-repeats"):
+        EvalConfig(pose_repeats=0)
+
+
 # ----------------------------------------------------------------------------- end to end
 
 def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
@@ -214,7 +317,7 @@ def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
     assert jaxglue.load(run / "best").config.compute_dtype == "auto"  # what inference runs with
     # the bf16-trained weights also run in float32: one row per requested dtype
     r = cli("evaluate.py", "--ckpt", str(run), "--out", str(out), "--viz", "1", "--no-progress",
-            "--prior-noise", "dataset,1/2", "--compute-dtype", "bfloat16", "float32")
+            "--prior-noise", "dataset,1/2", "--compute-dtype", "bfloat16", "float32", "--pose-repeats", "2")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| method |" in r.stdout and "mutual NN" in r.stdout
     res = json.loads((out / "results.json").read_text())
@@ -228,7 +331,10 @@ def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
     assert run_row["threshold"] == 0.2 and res["methods"]["mutual NN"]["threshold"] is None
     assert res["f1_curve"]["run"]["f1"][res["thresholds"].index(0.2)] == pytest.approx(run_row["f1"])
     assert "models counted at confidence > 0.2 (run)" in (out / "results.md").read_text()
-    # pose by confidence: the same RANSAC on the same matches at 0.2 gives the main row's AUC
+    # two pose estimates per pair (--pose-repeats 2), the AUCs their mean; by confidence, the same
+    # RANSAC orders on the same matches at 0.2 give the main row's AUC
+    rec = json.loads((out / "pairs.jsonl").read_text().splitlines()[0])["methods"]["run"]
+    assert len(rec["repeats"]) == 2 and len(rec["pose_curve_repeats"]) == 1 and len(run_row["rotation_auc_repeats"]) == 2
     pc = res["pose_curve"]["run"]
     assert len(pc["rotation_auc"]) == len(res["pose_thresholds"]) and "mutual NN" not in res["pose_curve"]
     k = res["pose_thresholds"].index(0.2)
