@@ -21,6 +21,7 @@ of matchers by rotation AUC can change with the estimator (see the README).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import cv2
@@ -53,18 +54,19 @@ def _check_matched_points(pts0, pts1, name="pts") -> tuple[np.ndarray, np.ndarra
     return p0, p1
 
 
-def _sample_order(n: int, seed: int | None) -> np.ndarray:
+def _sample_order(n: int, seed: int | Sequence[int] | None) -> np.ndarray:
     """The order [n] the matches are handed to RANSAC in. OpenCV's RANSAC and USAC draw their
     minimal samples from a fixed internal random state (``cv2.setRNGSeed`` does not reach it),
     so their result depends only on the points and their order: seed None keeps the given
-    order; an int shuffles it with that seed, which draws other samples (one RANSAC "repeat")."""
+    order; an int (or a sequence of ints, as np.random.default_rng takes) shuffles it with that
+    seed, which draws other samples (one RANSAC "repeat")."""
     if seed is None:
         return np.arange(n)
     return np.random.default_rng(seed).permutation(n)
 
 
 def estimate_relative_pose(pts0, pts1, K0, K1, thresh_px: float = 1.0, conf: float = 0.99999,
-                           seed: int | None = None, method: str = "ransac") -> PoseEstimate | None:
+                           seed: int | Sequence[int] | None = None, method: str = "ransac") -> PoseEstimate | None:
     """Relative pose from matched pixels pts0, pts1 [K, 2] of cameras K0, K1 [3, 3].
 
     Returns None when there are fewer than 5 matches or RANSAC finds no model (a failure).
@@ -194,7 +196,8 @@ def paired_auc_difference(errors_a, errors_b, threshold: float = 5.0, draws: int
     return auc(a) - auc(b), float(lo), float(hi)
 
 
-def estimate_homography(pts0, pts1, thresh_px: float = 3.0, seed: int | None = None) -> np.ndarray | None:
+def estimate_homography(pts0, pts1, thresh_px: float = 3.0,
+                        seed: int | Sequence[int] | None = None) -> np.ndarray | None:
     """H [3, 3] with pts1 ~ H pts0 by RANSAC, or None (fewer than 4 matches / no model).
     `seed`: see :func:`_sample_order`."""
     p0, p1 = _check_matched_points(pts0, pts1)
