@@ -270,9 +270,14 @@ def _level_seed(cfg: EvalConfig, k: int, level: int, repeat: int = 0) -> np.rand
     return np.random.default_rng([cfg.seed, k, level] + ([repeat] if repeat else []))
 
 
-def _thresholded(m: Method, cfg: EvalConfig, m0, s0) -> np.ndarray:
-    m0 = np.asarray(m0, np.int64)
-    return m0 if s0 is None else np.where(np.asarray(s0, np.float32) > method_threshold(m, cfg), m0, -1)
+def _as_arrays(m0, s0) -> tuple[np.ndarray, np.ndarray | None]:
+    """A method's (matches0, scores0 or None) as int64 / float32 NumPy arrays."""
+    return np.asarray(m0, np.int64), None if s0 is None else np.asarray(s0, np.float32)
+
+
+def _thresholded(m: Method, cfg: EvalConfig, m0: np.ndarray, s0: np.ndarray | None) -> np.ndarray:
+    """m0 with the matches at or below the method's confidence threshold removed (baselines: m0)."""
+    return m0 if s0 is None else np.where(s0 > method_threshold(m, cfg), m0, -1)
 
 
 def _pose_curve(pair: EvalPair, m0: np.ndarray, s0: np.ndarray, cfg: EvalConfig, order_seed=None) -> list:
@@ -292,9 +297,7 @@ def pose_repeats(pair: EvalPair, m: Method, cfg: EvalConfig, k: int, out: dict, 
     curves = []
     for r in range(1, cfg.pose_repeats):
         if m.uses_prior:
-            m0, s0 = m.run(pair, pair_prior(pair, cfg.prior_noise[0], _level_seed(cfg, k, 0, r)))
-            m0 = np.asarray(m0, np.int64)
-            s0 = None if s0 is None else np.asarray(s0, np.float32)
+            m0, s0 = _as_arrays(*m.run(pair, pair_prior(pair, cfg.prior_noise[0], _level_seed(cfg, k, 0, r))))
         seed = [cfg.seed, k, r]
         res = pose_result(pair, _thresholded(m, cfg, m0, s0), cfg, order_seed=seed)
         out["repeats"].append([res["err_R"], res["err"]])
@@ -344,8 +347,7 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
                 t0 = time.perf_counter()
                 m0, s0 = m.run(pair, priors[li])
                 dt = time.perf_counter() - t0
-                m0 = np.asarray(m0, np.int64)
-                s0 = None if s0 is None else np.asarray(s0, np.float32)
+                m0, s0 = _as_arrays(m0, s0)
                 m_at = _thresholded(m, cfg, m0, s0)
                 c = match_counts(m_at, pair.gt_matches0)
                 out["levels"][lv.name] = list(c)
