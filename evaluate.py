@@ -36,7 +36,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="split by sequence as in training; datasets with < 3 sequences need 'all'")
     d.add_argument("--keypoints", type=int, default=None, help="keypoints per image (default: the checkpoint's)")
     d.add_argument("--max-pairs-per-sequence", type=int, default=None,
-                   help="pairs mined per sequence (default: the paper's per dataset)")
+                   help="pairs mined per sequence and split (a sequence split by frames mines its "
+                        "train, val and test frames separately; default: the paper's per dataset)")
     d.add_argument("--limit", type=int, default=None, help="evaluate at most this many pairs (evenly spaced)")
     d.add_argument("--test-frames", default=None,
                    help="test frames of one-sequence datasets, NAME=START:END (default: the checkpoint's, else the last 20 %%)")

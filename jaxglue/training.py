@@ -572,7 +572,11 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
         viz.plot_curves(read_log(workdir / "log.jsonl") if (workdir / "log.jsonl").is_file() else [],
                         workdir / "curves.png")
     test = None
-    if len(splits["test"]) and best_variables is not None:
+    if reason == "interrupt" and len(splits["test"]):
+        # a scheduler's SIGTERM leaves seconds, not the minutes a test split takes; the test
+        # split of a stopped run would also describe a model that is still training
+        log("test split skipped (interrupted); it runs when the run finishes, e.g. after --resume")
+    elif len(splits["test"]) and best_variables is not None:
         test = _test_split(eval_step, best_variables, splits["test"], tcfg, dcfg.keypoints, mesh, log)
         if main:
             checkpoint.write_atomic(workdir / "test.json", json.dumps(test, indent=2))

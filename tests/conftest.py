@@ -2,14 +2,27 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
-import jax
+REPO = Path(__file__).resolve().parents[1]
+
+# The training and CLI tests compile the same tiny train / eval steps again and again (each
+# train() call and each subprocess jits its own closures). A persistent XLA cache in a private
+# temporary folder, removed at exit, lets the repeats load the compiled program instead; the
+# subprocesses inherit it through the environment. A folder the user set is used as it is.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _xla_cache = tempfile.mkdtemp(prefix="jaxglue-tests-xla-cache-")
+    atexit.register(shutil.rmtree, _xla_cache, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _xla_cache
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+
+import jax  # noqa: E402  (after the cache settings, which jax reads at import)
 import numpy as np
 import pytest
-
-REPO = Path(__file__).resolve().parents[1]
 
 # "auto" (the default compute dtype) picks bf16 products on CPUs with bf16 units; the suite
 # compares against float32 references, so it pins "auto" to float32 (subprocesses inherit it).

@@ -305,6 +305,7 @@ def test_pose_repeats_average_rotation_auc_and_keep_the_first_estimate(rng):
 
 # ----------------------------------------------------------------------------- end to end
 
+@pytest.mark.slow  # ~2 min on 2 cores (train.py, then evaluate.py with two dtypes); python -m pytest -m slow
 def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
     cache, run, out = tmp_path / "cache", tmp_path / "run", tmp_path / "eval"
     r = cli("train.py", "--cache-dir", str(cache), "--synthetic-sequences", "3", "--synthetic-duration", "1",
@@ -375,7 +376,9 @@ def test_evaluate_on_real_tum_and_hpatches_samples(tmp_path, shared_data):
             "--out", str(tmp_path / "tum"), "--prior-noise", "dataset", "--no-progress")
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((tmp_path / "tum" / "results.json").read_text())
-    assert res["pairs"] == 4 and not res["failed_pairs"]
+    # one sequence is split by frames: --split all is its train, val and test frames, each
+    # mined with up to --max-pairs-per-sequence pairs
+    assert res["pairs"] == 3 * 4 and not res["failed_pairs"]
     mnn = res["methods"]["mutual NN"]
     assert mnn["rotation_auc"][1] > 0.5          # real pairs, small gaps: rotation within 10 degrees
     assert res["methods"]["untrained"]["f1"] < mnn["f1"]

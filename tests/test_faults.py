@@ -230,6 +230,7 @@ def _launch(cmd, env):
     return p, lines, t
 
 
+@pytest.mark.slow  # ~2.5 min on 2 cores (five train.py processes); python -m pytest -m slow
 def test_sigkill_sigterm_and_double_ctrl_c_at_random_moments_then_exact_resume(tmp_path, cache):
     """SIGKILL at random moments (mid-step, mid-save, mid-validation), a scheduler's SIGTERM
     (handled like Ctrl-C: save, exit 0), a double Ctrl-C (clean abort, exit 130, no "FATAL"),
@@ -263,6 +264,8 @@ def test_sigkill_sigterm_and_double_ctrl_c_at_random_moments_then_exact_resume(t
         if how == "term":
             assert p.returncode == 0 and "SIGTERM: saving" in out, out
             assert "done (interrupt)" in out or "done (max steps)" in out, out
+            if "done (interrupt)" in out:  # no minutes of test split inside a scheduler's grace period
+                assert "test split skipped (interrupted)" in out and "test split (" not in out, out
         if how == "int2":
             assert p.returncode in (0, 130), out
             assert p.returncode == 0 or "SIGINT again: aborting without saving" in out, out
@@ -272,6 +275,7 @@ def test_sigkill_sigterm_and_double_ctrl_c_at_random_moments_then_exact_resume(t
     final = subprocess.run(_cli(cache, wd, steps, "--resume"), capture_output=True, text=True, cwd=REPO,
                            env=env, timeout=600)
     assert final.returncode == 0, final.stdout + final.stderr
+    assert "test split (" in final.stdout + final.stderr  # the finished run evaluates its test split
     assert json.loads((wd / "latest" / "jaxglue.json").read_text())["extra"]["step"] == steps, outcomes
     for a, b in zip(leaves(jaxglue.load(tmp_path / "straight" / "latest")), leaves(jaxglue.load(wd / "latest"))):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)

@@ -206,6 +206,7 @@ TWO_PROCESSES = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # ~2 min on 2 cores (two jax.distributed processes); python -m pytest -m slow
 def test_two_processes_match_one_process(cache, tmp_path):
     """Multi-host data parallelism, on one machine: 2 processes x 1 CPU device (gloo collectives)."""
     import socket
