@@ -55,8 +55,27 @@ def shared_data():
 @pytest.fixture(scope="session")
 def tiny_synthetic_cache(tmp_path_factory):
     """A cache folder shared by the training tests: the tiny synthetic world (3 sequences of
-    1 s) is rendered once per session by the first run that needs it."""
-    return tmp_path_factory.mktemp("tiny-synthetic-cache")
+    1 s) is rendered once per session by the first run that needs it.
+
+    Under pytest-xdist (``-n auto``) the workers share one folder in the run's common temporary
+    directory (the data layer is safe for concurrent writers): the first worker renders the
+    world and mines the tiny pairs under a file lock while the others wait, instead of each
+    rendering its own (~1 min per worker on 2 cores)."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        return tmp_path_factory.mktemp("tiny-synthetic-cache")
+    root = tmp_path_factory.getbasetemp().parent / "tiny-synthetic-cache"  # the run's, not a worker's
+    root.mkdir(exist_ok=True)
+    from jaxglue.data.splits import build_splits
+
+    with open(root.with_suffix(".lock"), "w") as lock:
+        try:
+            import fcntl
+
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        except ImportError:  # no fcntl (Windows): the workers may render it concurrently, which is safe
+            pass
+        build_splits(tiny_data_cfg(root), log=lambda *_: None)
+    return root
 
 
 def tiny_model():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 
 import cv2
 import jax.numpy as jnp
@@ -436,3 +437,46 @@ def test_camera_effects(tmp_path):
     again = S.generate(tmp_path / "c", cfg)[0]
     name = s.frames[3].image.name
     assert (root / "rgb" / name).read_bytes() == (again / "rgb" / name).read_bytes()
+
+
+SHARED_CACHE_WRITER = """
+import json, sys, time
+from pathlib import Path
+from jaxglue import features as F
+from jaxglue.data import read_eth3d
+from jaxglue.data import synthetic as S
+from jaxglue.data.pairs import PairConfig, PairDataset
+
+out, go = Path(sys.argv[1]), Path(sys.argv[2])
+cfg = S.SyntheticConfig(sequences=1, duration_s=0.2, imu_noise=None, photometric=None, seed=11)
+while not go.exists():  # both writers start together
+    time.sleep(0.01)
+root = S.generate(out / "synthetic", cfg)[0]
+ds = PairDataset(read_eth3d(root), "synthetic", F.FeatureConfig(max_keypoints=64, fill_random=True),
+                 PairConfig(max_pairs=3, max_gap=2, min_matches=5), out / "pairs")
+print(json.dumps([[r.i, r.j, r.num_matches] for r in ds.records]))
+"""
+
+
+def test_two_processes_sharing_a_cache_render_and_mine_the_same_data(tmp_path):
+    """Two processes that render the same synthetic sequence and mine the same pairs into one
+    cache at the same moment both succeed, agree, and leave no temporaries behind."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "writer.py"
+    script.write_text(SHARED_CACHE_WRITER)
+    cache, go = tmp_path / "cache", tmp_path / "go"
+    procs = [subprocess.Popen([sys.executable, str(script), str(cache), str(go)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    go.touch()
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+    records = [json.loads(o.strip().splitlines()[-1]) for o, _ in outs]
+    assert records[0] == records[1] and len(records[0]) > 0
+    assert [p.name for p in (cache / "synthetic").iterdir()] == ["synthetic_011_000"]
+    hidden = [p for p in cache.rglob(".*")]
+    assert hidden == [], hidden
+    seq = read_eth3d(cache / "synthetic" / "synthetic_011_000")[0]  # complete and readable
+    assert len(seq) == 6 and all(f.image.is_file() for f in seq.frames)
