@@ -33,7 +33,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     d.add_argument("--data-root", default=None, help="dataset folder(s), comma-separated")
     d.add_argument("--cache-dir", default=None, help="features and pair lists (default: the checkpoint's, else cache)")
     d.add_argument("--split", choices=("test", "val", "train", "all"), default="test",
-                   help="split by sequence as in training; datasets with < 3 sequences need 'all'")
+                   help="the split as in training (by sequence; a dataset with < 3 sequences or named in --test-frames "
+                        "by frame ranges with guard bands between them), or 'all': the three splits together "
+                        "(pairs with a frame in a guard band are in none of them)")
     d.add_argument("--keypoints", type=int, default=None, help="keypoints per image (default: the checkpoint's)")
     d.add_argument("--max-pairs-per-sequence", type=int, default=None,
                    help="pairs mined per sequence and split (a sequence split by frames mines its "

@@ -721,7 +721,7 @@ def evaluation_pairs(dcfg, split: str, limit: int | None, log=print):
         ds.failures = [f for part in parts for f in part.failures]
     if len(ds) == 0 and not ds.failures:
         hint = (" (datasets with fewer than 3 sequences are split by frames: the last 20 % or --test-frames "
-                "are the test split; --split all evaluates every pair)" if split != "all" else "")
+                "are the test split; --split all evaluates the train, val and test splits together)" if split != "all" else "")
         raise EvaluationError(f"no pairs with ground truth in the {split} split of {dcfg.dataset}{hint}; pairs need "
                               f"GT poses and depth (overlap >= 0.3, >= 50 GT matches) or homographies")
     if limit is not None and len(ds) > limit:
