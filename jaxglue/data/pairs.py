@@ -32,9 +32,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxglue import geometry, groundtruth
-from jaxglue.checkpoint import write_atomic
 from jaxglue.baselines import mutual_nearest_neighbour
 from jaxglue.batch import PairBatch
+from jaxglue.checkpoint import write_atomic
 from jaxglue.estimation import rotation_error_deg
 from jaxglue.data import motion
 from jaxglue.data.common import DataError, Sequence
