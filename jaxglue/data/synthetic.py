@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxglue import geometry
+from jaxglue.checkpoint import atomic_replace, make_tmp_dir, recover
 from jaxglue.imu import EUROC_NOISE, ImuNoise
 from jaxglue.data.common import DataError
 
@@ -546,8 +547,6 @@ def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress=None)
     Safe for several processes sharing `out`: each renders into its own hidden temporary
     folder (named with its pid; a dead writer's is removed) and a sequence appears only when
     complete; when another process finished the same sequence first, its copy is kept."""
-    from jaxglue.checkpoint import atomic_replace, make_tmp_dir, recover
-
     out = Path(out)
     paths = []
     for i in range(cfg.sequences):
