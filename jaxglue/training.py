@@ -570,7 +570,7 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
                 break
     if main:
         viz.plot_curves(read_log(workdir / "log.jsonl") if (workdir / "log.jsonl").is_file() else [],
-                        workdir / "curves.png")
+                        workdir / "curves.png", mcfg.match_threshold)
     test = None
     if reason == "interrupt" and len(splits["test"]):
         # a scheduler's SIGTERM leaves seconds, not the minutes a test split takes; the test

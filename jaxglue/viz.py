@@ -217,9 +217,10 @@ def plot_per_gap(res: dict, support_px: float, path: Path) -> Path:
     return _save(fig, path)
 
 
-def plot_curves(rows: list[dict], out: Path) -> Path | None:
+def plot_curves(rows: list[dict], out: Path, threshold: float) -> Path | None:
     """The training curves (train/val loss, validation F1, sigma) of a run's log rows
-    (``training.read_log``) as a picture at `out`; None without rows."""
+    (``training.read_log``) as a picture at `out`; None without rows. `threshold`: the match
+    confidence the validation P/R/F1 were counted at (the model's ``match_threshold``)."""
     if not rows:
         return None
     plt = _plt()
@@ -233,7 +234,7 @@ def plot_curves(rows: list[dict], out: Path) -> Path | None:
     ax[1].plot(steps, [r["val_f1"] for r in rows], "o-", label="F1")
     ax[1].plot(steps, [r["val_precision"] for r in rows], ".--", label="P")
     ax[1].plot(steps, [r["val_recall"] for r in rows], ".--", label="R")
-    ax[1].set(xlabel="step", title="validation matching (conf. 0.2)", ylim=(0, 1))
+    ax[1].set(xlabel="step", title=f"validation matching (conf. {threshold:g})", ylim=(0, 1))
     ax[1].legend()
     if rows[0].get("sigma") is not None:
         s = np.array([r["sigma"] for r in rows])  # [epochs, L, 2]
