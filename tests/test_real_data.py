@@ -189,7 +189,7 @@ def test_shipped_orb_model_loads_and_fits_the_size_budget():
     folder = checkpoint.resolve("orb-prior-l2")
     assert sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) < 15e6
     c = jaxglue.load("orb-prior-l2").config
-    assert (c.descriptor_dim, c.layers, c.attention, c.match_threshold) == (256, 2, "probabilistic", 0.2)
+    assert (c.descriptor_dim, c.layers, c.attention, c.match_threshold) == (256, 2, "probabilistic", 0.4)
     assert checkpoint.read_metadata("orb-prior-l2")["extra"]["configs"]["data"]["extractor"] == "orb"
 
 
