@@ -4,7 +4,7 @@
 
 Run folder (``--workdir``)::
 
-    config.json      model / data / training configs of the run
+    config.json      model / data / training configs of the run (a --resume rewrites it with its budget)
     state/           full training state (weights, Adam moments, step, epoch, position, best
                      validation loss, patience counter): what --resume continues from
     latest/, best/   models (jaxglue.save format) loadable by jaxglue.load and evaluate.py
@@ -463,6 +463,8 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
     if resume:
         state, meta = load_state(workdir, state)
         log(f"resumed at step {int(state.step)}, epoch {meta['epoch']}, batch {meta['batch_in_epoch']}")
+        if main:  # _check_workdir allowed only budget / save / dtype changes: record the ones in force
+            checkpoint.write_atomic(workdir / "config.json", json.dumps(cfgs, indent=2))
     elif main:
         checkpoint.write_atomic(workdir / "config.json", json.dumps(cfgs, indent=2))
         save_state(workdir, to_host(state), meta)  # step 0: --resume works from the first moment

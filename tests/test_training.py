@@ -56,6 +56,8 @@ def test_relative_workdir(tmp_path, cache, monkeypatch):
     train(MODEL, data_cfg(cache), dataclasses.replace(tcfg, max_steps=2), "runs/rel", resume=True,
           progress=False, log=lambda *_: None)
     assert json.loads((tmp_path / "runs" / "rel" / "log.jsonl").read_text().splitlines()[-1])["step"] == 2
+    # config.json holds the budget of the latest session, not the first one's
+    assert json.loads((tmp_path / "runs" / "rel" / "config.json").read_text())["train"]["max_steps"] == 2
 
 
 def test_resume_continues_exactly_and_runs_are_deterministic(tmp_path, cache):
