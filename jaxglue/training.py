@@ -463,11 +463,10 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
     if resume:
         state, meta = load_state(workdir, state)
         log(f"resumed at step {int(state.step)}, epoch {meta['epoch']}, batch {meta['batch_in_epoch']}")
-        if main:  # _check_workdir allowed only budget / save / dtype changes: record the ones in force
-            checkpoint.write_atomic(workdir / "config.json", json.dumps(cfgs, indent=2))
-    elif main:
+    if main:  # on resume _check_workdir allowed only budget / save / dtype changes: record those in force
         checkpoint.write_atomic(workdir / "config.json", json.dumps(cfgs, indent=2))
-        save_state(workdir, to_host(state), meta)  # step 0: --resume works from the first moment
+        if not resume:
+            save_state(workdir, to_host(state), meta)  # step 0: --resume works from the first moment
     state = shard(to_host(state), mesh, False)
     best_variables = checkpoint.load(workdir / "best").variables if resume and (workdir / "best").is_dir() else None
     train_step = make_train_step(mcfg, tcfg, tx, mesh)
