@@ -250,13 +250,11 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
         records.append(PairRecord(seq.name, i, j, T_prior, T_gt, ov, gt.num_matches, e_R, e_t, refined))
     records.sort(key=lambda r: (r.i, r.j))
     out_dir.mkdir(parents=True, exist_ok=True)
+    rows = [{"i": r.i, "j": r.j, "T_prior": r.T_prior.tolist(), "T_gt": r.T_gt.tolist(), "overlap": r.overlap,
+             "num_matches": r.num_matches, "err_deg": r.err_deg, "err_m": r.err_m,
+             "T_gt_raw": None if r.T_gt_raw is None else r.T_gt_raw.tolist()} for r in records]
     # a unique temporary per writer: processes sharing a cache may mine the same sequence
-    write_atomic(index, json.dumps({"pairs": [{"i": r.i, "j": r.j, "T_prior": r.T_prior.tolist(), "T_gt": r.T_gt.tolist(),
-                                          "overlap": r.overlap, "num_matches": r.num_matches, "err_deg": r.err_deg,
-                                          "err_m": r.err_m,
-                                          "T_gt_raw": None if r.T_gt_raw is None else r.T_gt_raw.tolist()}
-                                         for r in records],
-                               "failures": failed}))
+    write_atomic(index, json.dumps({"pairs": rows, "failures": failed}))
     if failures is not None:
         failures += [(f"{seq.name}/{f['i']:06d}_{f['j']:06d}", f["reason"]) for f in failed]
     return records
