@@ -1,0 +1,48 @@
+"""benchmarks/imu_prior_error.py on the real EuRoC V1_01 segment: its errors follow the analytic
+first-order laws of the error it injects (a gyro bias b gives |b| dt of rotation; a velocity
+error V gives V dt of translation)."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "imu_prior_error.py"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("imu_prior_error", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_imu_prior_error_matches_first_order_laws(shared_data, tmp_path):
+    root = shared_data / "euroc_v101_micro"
+    if not (root / "extra_v101_segment_gt_imu_no_images").is_dir():
+        pytest.skip(f"{root}/extra_v101_segment_gt_imu_no_images not found")
+    mod = load_script()
+    out = tmp_path / "err.json"
+    dt, v = 0.1, 0.05
+    assert mod.main(["--data", str(root), "--dt", str(dt), "--velocity-error", str(v), "--out", str(out)]) == 0
+    rows = {r["case"]: r for r in json.loads(out.read_text())["results"]}
+    gt = np.loadtxt(root / "extra_v101_segment_gt_imu_no_images" / "gt0_data.csv", delimiter=",", comments="#")
+    bias_deg = np.degrees(np.linalg.norm(gt[:, 11:14], axis=1).mean()) * dt
+    ideal = rows["GT bias, GT velocity"]
+    assert ideal["pairs"] >= 100
+    assert ideal["rot_deg"]["max"] < 0.2 and ideal["trans_cm"]["max"] < 0.3   # converged state
+    no_bias = rows["zero bias, GT velocity"]["rot_deg"]["median"]
+    assert no_bias == pytest.approx(bias_deg, rel=0.1)
+    v_err = rows[f"GT bias, velocity error {v:g} m/s"]["trans_cm"]["median"]
+    assert v_err == pytest.approx(100 * v * dt, rel=0.15)
+    assert all(r["inside_training_box"] == 1.0 for r in rows.values())
+
+
+def test_imu_prior_error_rejects_bad_arguments(tmp_path):
+    mod = load_script()
+    with pytest.raises(SystemExit):
+        mod.main(["--dt", "-1"])
+    with pytest.raises(SystemExit, match="not found"):
+        mod.main(["--data", str(tmp_path)])
