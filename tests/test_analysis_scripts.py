@@ -1,6 +1,7 @@
-"""benchmarks/imu_prior_error.py on the real EuRoC V1_01 segment: its errors follow the analytic
-first-order laws of the error it injects (a gyro bias b gives |b| dt of rotation; a velocity
-error V gives V dt of translation)."""
+"""The analysis scripts in benchmarks/: imu_prior_error.py on the real EuRoC V1_01 segment
+follows the first-order laws of the error it injects (a gyro bias b gives |b| dt of rotation,
+a velocity error V gives V dt of translation); pose_by_keypoint_depth.py builds its match sets
+as documented."""
 
 import importlib.util
 import json
@@ -46,3 +47,30 @@ def test_imu_prior_error_rejects_bad_arguments(tmp_path):
         mod.main(["--dt", "-1"])
     with pytest.raises(SystemExit, match="not found"):
         mod.main(["--data", str(tmp_path)])
+
+
+def load_depth_script():
+    path = SCRIPT.parent / "pose_by_keypoint_depth.py"
+    spec = importlib.util.spec_from_file_location("pose_by_keypoint_depth", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_pose_by_keypoint_depth_match_sets():
+    """The diagnosis' match sets on a hand-made case: keypoints 0-1 with depth, 2-4 without."""
+    mod = load_depth_script()
+    model = np.array([5, -1, -1, 7, -1])
+    mnn = np.array([5, 6, 7, 8, 9])   # mutual NN's match of keypoint 2 reuses the model's target 7
+    depth = np.array([True, True, False, False, False])
+    s = mod.match_sets(model, mnn, depth)
+    assert set(s) == set(mod.SETS)
+    np.testing.assert_array_equal(s["model, depth only"], [5, -1, -1, -1, -1])
+    np.testing.assert_array_equal(s["mutual NN, depth only"], [5, 6, -1, -1, -1])
+    np.testing.assert_array_equal(s["mutual NN, no depth only"], [-1, -1, 7, 8, 9])
+    # keypoint 2's target is taken by the model, keypoint 3 is the model's, keypoint 4 is added
+    np.testing.assert_array_equal(s["model + mutual NN without depth"], [5, -1, -1, 7, 9])
+    for m in s.values():   # every set stays one-to-one
+        assert len(set(m[m >= 0])) == int((m >= 0).sum())
+    with pytest.raises(Exception):
+        mod.gap_range("5-1")
