@@ -3,6 +3,7 @@ follows the first-order laws of the error it injects (a gyro bias b gives |b| dt
 a velocity error V gives V dt of translation); pose_by_keypoint_depth.py builds its match sets
 as documented."""
 
+import argparse
 import importlib.util
 import json
 from pathlib import Path
@@ -10,11 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "imu_prior_error.py"
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-def load_script():
-    spec = importlib.util.spec_from_file_location("imu_prior_error", SCRIPT)
+def load_script(name: str = "imu_prior_error"):
+    """benchmarks/<name>.py as a module (the folder is not a package)."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -49,17 +51,9 @@ def test_imu_prior_error_rejects_bad_arguments(tmp_path):
         mod.main(["--data", str(tmp_path)])
 
 
-def load_depth_script():
-    path = SCRIPT.parent / "pose_by_keypoint_depth.py"
-    spec = importlib.util.spec_from_file_location("pose_by_keypoint_depth", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_pose_by_keypoint_depth_match_sets():
     """The diagnosis' match sets on a hand-made case: keypoints 0-1 with depth, 2-4 without."""
-    mod = load_depth_script()
+    mod = load_script("pose_by_keypoint_depth")
     model = np.array([5, -1, -1, 7, -1])
     mnn = np.array([5, 6, 7, 8, 9])   # mutual NN's match of keypoint 2 reuses the model's target 7
     depth = np.array([True, True, False, False, False])
@@ -72,5 +66,5 @@ def test_pose_by_keypoint_depth_match_sets():
     np.testing.assert_array_equal(s["model + mutual NN without depth"], [5, -1, -1, 7, 9])
     for m in s.values():   # every set stays one-to-one
         assert len(set(m[m >= 0])) == int((m >= 0).sum())
-    with pytest.raises(Exception):
+    with pytest.raises(argparse.ArgumentTypeError):
         mod.gap_range("5-1")
