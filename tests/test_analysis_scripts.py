@@ -1,6 +1,6 @@
 """The analysis scripts in benchmarks/: imu_prior_error.py on the real EuRoC V1_01 segment
 follows the first-order laws of the error it injects (a gyro bias b gives |b| dt of rotation,
-a velocity error V gives V dt of translation); pose_by_keypoint_depth.py builds its match sets
+a velocity error V gives V dt of translation); rotation_diagnosis.py builds its match sets
 as documented."""
 
 import argparse
@@ -51,9 +51,9 @@ def test_imu_prior_error_rejects_bad_arguments(tmp_path):
         mod.main(["--data", str(tmp_path)])
 
 
-def test_pose_by_keypoint_depth_match_sets():
+def test_rotation_diagnosis_match_sets():
     """The diagnosis' match sets on a hand-made case: keypoints 0-1 with depth, 2-4 without."""
-    mod = load_script("pose_by_keypoint_depth")
+    mod = load_script("rotation_diagnosis")
     model = np.array([5, -1, -1, 7, -1])
     mnn = np.array([5, 6, 7, 8, 9])   # mutual NN's match of keypoint 2 reuses the model's target 7
     depth = np.array([True, True, False, False, False])
