@@ -201,9 +201,15 @@ def pair_prior(pair: EvalPair, level: NoiseLevel, rng: np.random.Generator) -> P
         return prior_from_homography(k0, k1, H, pair.size0, pair.size1)
     T = pair.T_prior if level.name == "dataset" else pose_with_error(pair.T_gt, level.rot_deg,
                                                                       level.trans_cm / 100, rng)
+    return prior_from_pose(pair, T)
+
+
+def prior_from_pose(pair: EvalPair, T: np.ndarray) -> Prior:
+    """The prior of an RGB-D pair built from the motion estimate T [4, 4] (camera 0 into 1) and
+    the keypoints' depths, as :func:`pair_prior` builds it at every noise level."""
     f32 = partial(np.asarray, dtype=np.float32)
-    return prior_from_keypoint_depth(k0, f32(pair.z0), k1, f32(pair.z1), f32(pair.K0), f32(pair.K1), f32(T),
-                                     pair.size0, pair.size1)
+    return prior_from_keypoint_depth(pair.feats0.kpts, f32(pair.z0), pair.feats1.kpts, f32(pair.z1), f32(pair.K0),
+                                     f32(pair.K1), f32(T), pair.size0, pair.size1)
 
 
 def _homography_with_error(pair: EvalPair, level: NoiseLevel, rng) -> np.ndarray:

@@ -57,14 +57,37 @@ def test_rotation_diagnosis_match_sets():
     model = np.array([5, -1, -1, 7, -1])
     mnn = np.array([5, 6, 7, 8, 9])   # mutual NN's match of keypoint 2 reuses the model's target 7
     depth = np.array([True, True, False, False, False])
-    s = mod.match_sets(model, mnn, depth)
+    gt = np.array([5, 6, -2, 8, -1])
+    s = mod.match_sets(model, mnn, depth, gt)
     assert set(s) == set(mod.SETS)
     np.testing.assert_array_equal(s["model, depth only"], [5, -1, -1, -1, -1])
     np.testing.assert_array_equal(s["mutual NN, depth only"], [5, 6, -1, -1, -1])
     np.testing.assert_array_equal(s["mutual NN, no depth only"], [-1, -1, 7, 8, 9])
     # keypoint 2's target is taken by the model, keypoint 3 is the model's, keypoint 4 is added
     np.testing.assert_array_equal(s["model + mutual NN without depth"], [5, -1, -1, 7, 9])
+    np.testing.assert_array_equal(s["model, label-correct only"], [5, -1, -1, -1, -1])
+    np.testing.assert_array_equal(s["mutual NN, label-correct only"], [5, 6, -1, 8, -1])
+    c = mod.label_classes(model, gt)   # keypoint 0 correct, 3 matched to 7 instead of 8
+    assert [np.nonzero(v)[0].tolist() for v in c.values()] == [[0], [], [3], []]
+    c = mod.label_classes(mnn, gt)
+    assert [np.nonzero(v)[0].tolist() for v in c.values()] == [[0, 1, 3], [4], [], [2]]
     for m in s.values():   # every set stays one-to-one
         assert len(set(m[m >= 0])) == int((m >= 0).sum())
     with pytest.raises(argparse.ArgumentTypeError):
         mod.gap_range("5-1")
+
+
+def test_rotation_diagnosis_geometry():
+    """Epipolar distances and the toward-the-prior component on exact cases."""
+    mod = load_script("rotation_diagnosis")
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    T = np.eye(4)
+    T[0, 3] = 0.1                                  # sideways motion: horizontal epipolar lines
+    k0 = np.array([[100.0, 50], [300, 200]])
+    k1 = k0 + np.array([[-20.0, 0], [-5, 3]])      # the second is 3 px off its line
+    np.testing.assert_allclose(mod.epipolar_px(k0, k1, K, K, T), [0, 3], atol=1e-9)
+    R_gt = np.asarray(mod.geometry.so3_exp(np.array([0.0, 0.1, 0.0])), np.float64)
+    err = lambda v: np.asarray(mod.geometry.so3_exp(np.array(v)), np.float64) @ R_gt
+    R_prior = err([np.radians(1.0), 0, 0])         # 1 deg about x
+    assert mod.along_axis_deg(err([np.radians(0.3), 0, 0]), R_gt, R_prior) == pytest.approx(0.3, abs=1e-4)
+    assert mod.along_axis_deg(err([0, 0, np.radians(0.5)]), R_gt, R_prior) == pytest.approx(0.0, abs=1e-4)
