@@ -179,7 +179,8 @@ def main(argv=None) -> int:
         gts = gt_poses(pair, sets, accepted)
         pairs += 1
         for s, m in sets.items():
-            _, p0, p1 = ev._matched(pair, m)
+            i = np.nonzero(m >= 0)[0]
+            p0, p1 = pair.feats0.kpts[i], pair.feats1.kpts[m[i]]
             for r in range(args.repeats):
                 est = estimation.estimate_relative_pose(p0, p1, pair.K0, pair.K1, cfg.ransac_px, cfg.ransac_conf,
                                                         None if r == 0 else 1000 * k + r, cfg.pose_estimator)
