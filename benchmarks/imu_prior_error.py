@@ -51,10 +51,9 @@ def load_segment(root: Path):
     return gt, im, T_c2i
 
 
-def gt_state(gt: np.ndarray, tg: np.ndarray, t: float):
-    """(R_WB [3, 3], p_W [3], v_W [3], b_gyro [3], b_accel [3]) at time t (nearest GT row; the
-    GT is 40 Hz and pair times are chosen on its rows, so this is exact)."""
-    k = int(np.argmin(np.abs(tg - t)))
+def gt_state(gt: np.ndarray, k: int):
+    """(R_WB [3, 3], p_W [3], v_W [3], b_gyro [3], b_accel [3]) of GT row k (pair times are
+    chosen on the 40 Hz GT rows)."""
     return (np.asarray(g.quat_to_rotmat(gt[k, 4:8], "wxyz"), np.float64), gt[k, 1:4], gt[k, 8:11],
             gt[k, 11:14], gt[k, 14:17])
 
@@ -69,8 +68,8 @@ def pose_errors(gt, im, T_c2i, dt: float, case: str, v_err: float, rng: np.rando
         j = int(np.argmin(np.abs(tg - (tg[i] + dt))))
         if j <= i or abs(tg[j] - tg[i] - dt) > 0.02 or tg[i] < ti[0] or tg[j] > ti[-1]:
             continue
-        R_i, p_i, v_i, bg, ba = gt_state(gt, tg, tg[i])
-        R_j, p_j = gt_state(gt, tg, tg[j])[:2]
+        R_i, p_i, v_i, bg, ba = gt_state(gt, i)
+        R_j, p_j = gt_state(gt, j)[:2]
         if case == "zero bias":
             bg, ba = np.zeros(3), np.zeros(3)
         if case == "velocity error":

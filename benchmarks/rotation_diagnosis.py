@@ -114,10 +114,14 @@ def gt_poses(pair, sets: dict[str, np.ndarray], accepted: dict[str, int]) -> dic
     return out
 
 
+def as_degrees(errors) -> np.ndarray:
+    """Rotation errors with a failed estimate (inf) counted as 180 degrees."""
+    return np.array([x if np.isfinite(x) else 180.0 for x in errors])
+
+
 def auc5(errors) -> float:
-    """Rotation AUC@5 in percent; a failed estimate (inf) counts as 180 degrees."""
-    e = np.array([x if np.isfinite(x) else 180.0 for x in errors])
-    return 100 * estimation.pose_auc(e, (5.0,))[0]
+    """Rotation AUC@5 in percent (failures count as 180 degrees)."""
+    return 100 * estimation.pose_auc(as_degrees(errors), (5.0,))[0]
 
 
 def main(argv=None) -> int:
@@ -137,14 +141,14 @@ def main(argv=None) -> int:
     (level,) = ev.parse_noise_levels(args.prior_error)
     if level.name == "dataset":
         ap.error("--prior-error: expected ROT_DEG/TRANS_CM")
+    if not 0 < args.ransac_conf < 1:
+        ap.error(f"--ransac-conf: expected a number in (0, 1), got {args.ransac_conf}")
     try:
         name, params, meta = ev.resolve_checkpoint(args.ckpt)
         dcfg = ev.data_config_for([meta], {"dataset": args.dataset, "data_root": args.data_root})
         ds = ev.evaluation_pairs(dcfg, "test", None)
     except ev.EvaluationError as e:
         raise SystemExit(str(e)) from None
-    if not 0 < args.ransac_conf < 1:
-        ap.error(f"--ransac-conf: expected a number in (0, 1), got {args.ransac_conf}")
     cfg = ev.EvalConfig(ransac_conf=args.ransac_conf)
     method = ev.model_method(name, params)
     threshold = params.config.match_threshold
@@ -201,10 +205,8 @@ def main(argv=None) -> int:
             print(f"gaps {g[0]}-{g[1]}: no pairs")
             continue
         for s in SETS:
-            e = np.array([x if np.isfinite(x) else 180.0 for x in errs[g][s]])
-            auc = auc5(errs[g][s])
             print(f"gaps {g[0]}-{g[1]} ({n} pairs)  {s:32s} matches {np.mean(counts[g][s]):6.1f}  "
-                  f"rot AUC@5 {auc:5.1f}  median {np.median(e):.2f} deg")
+                  f"rot AUC@5 {auc5(errs[g][s]):5.1f}  median {np.median(as_degrees(errs[g][s])):.2f} deg")
     print(f"all {pairs} pairs, rotation AUC@5 against each GT pose (refinements accepted: "
           f"{', '.join(f'{k} {v}' for k, v in accepted.items())}):")
     for src in GT_SOURCES:
