@@ -1,7 +1,8 @@
 """Evaluate jaxglue checkpoints against baselines: ``python evaluate.py --ckpt RUN_DIR``.
 
 Every checkpoint and the baselines (mutual NN, FLANN + ratio test, guided matching around the
-prior's prediction) run on the same pairs and keypoints of the dataset's test split. Printed:
+prior's prediction) run on the same pairs and keypoints of the dataset's test split, under a
+named protocol (--protocol standard, the default, or project: jaxglue/protocol.py). Printed:
 one markdown table (P/R/F1 at the confidence threshold, pose AUC from RANSAC essential
 matrices, rotation-only AUC, homography corner error / accuracy, ms per pair), the F1 by prior
 quality, and the results per frame gap with a ground-truth error proxy. Written to --out:
@@ -46,6 +47,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     d.add_argument("--refine-gt", action=argparse.BooleanOptionalAction, default=None,
                    help="refine each pair's GT pose (default: as the checkpoint was trained)")
     m = ap.add_argument_group("metrics")
+    m.add_argument("--protocol", choices=("standard", "project"), default="standard",
+                   help="standard: the detector's raw top-N keypoints (no NMS, no fill-in), occluded keypoints near "
+                        "a keypoint ignored, a wrong match into an ignored keypoint of either image not an FP; "
+                        "project: training's keypoints (4-px NMS, random fill-in), A's label alone decides "
+                        "(jaxglue/protocol.py, docs/evaluation.md)")
     m.add_argument("--threshold", type=float, default=None,
                    help="model match confidence for P/R/F1 and geometry (default: each model's match_threshold, "
                         "what jaxglue.match uses: 0.65 for the shipped model)")
@@ -82,7 +88,7 @@ def main(argv=None) -> int:
         cfg = EvalConfig(threshold=args.threshold, guided_radii=tuple(args.guided_radius),
                          prior_noise=tuple(parse_noise_levels(args.prior_noise)), gt_support_px=args.gt_support_px,
                          pose_estimator=args.pose_estimator, pose_repeats=args.pose_repeats, viz=args.viz,
-                         without_prior=args.without_prior, seed=args.seed)
+                         without_prior=args.without_prior, protocol=args.protocol, seed=args.seed)
         if args.limit is not None and args.limit < 1:
             raise ValueError(f"--limit: expected at least 1 pair, got {args.limit}")
         if not args.ckpt and not args.dataset:

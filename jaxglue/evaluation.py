@@ -7,8 +7,13 @@ Every method sees the same pairs and the same keypoints (the dataset's cached fe
 * mutual nearest neighbour, OpenCV FLANN with Lowe's ratio test, and guided matching within
   r px of the prior's predicted position (the SLAM motion-model search) for each radius.
 
+The protocol (:mod:`jaxglue.protocol`, ``EvalConfig.protocol``) fixes the keypoints, the GT
+label rules and which wrong predictions are FPs; ``standard`` is the default.
+
 Per pair and method: TP/FP/FN against the GT labels (:mod:`jaxglue.metrics`), at the model's
-confidence threshold and over a threshold sweep (the F1 curve); the relative pose from the
+confidence threshold and over a threshold sweep (the F1 curve); label-free, the share of the
+predicted matches that are epipolar-correct under the GT pose (or homography-correct) and
+their number; the relative pose from the
 matches (RANSAC essential matrix, :mod:`jaxglue.estimation`) or the homography and its corner
 error; the time. Prior-using methods are also run with the prior rebuilt from the GT pose plus
 a controlled error (``prior_noise`` levels), to show how each degrades with a worse IMU.
@@ -42,9 +47,10 @@ from jaxglue.data.homography import perturb_homography
 from jaxglue.data.pairs import EvalPair
 from jaxglue.data.splits import DATASETS, ConcatDataset, DataConfig, Subset, build_splits
 from jaxglue.features import DESCRIPTOR_DIM
-from jaxglue.metrics import MatchCounts, match_counts
+from jaxglue.metrics import MatchCounts, epipolar_correct, homography_correct
 from jaxglue.model import MatcherParams
-from jaxglue.precision import describe_compute_dtype, resolve_compute_dtype
+from jaxglue.precision import cpu_info, describe_compute_dtype, resolve_compute_dtype
+from jaxglue.protocol import PROTOCOLS, Protocol, get_protocol
 from jaxglue.prior import Prior, prior_from_homography, prior_from_keypoint_depth
 from jaxglue.version import __version__
 
@@ -109,6 +115,7 @@ class EvalConfig:
     without_prior: bool = True             # also run every prior model with prior=None (own row)
     timing_pairs: int = 10                 # pairs re-timed back to back (see evaluate)
     pose_repeats: int = 1                  # pose estimates per pair and method (see evaluate)
+    protocol: str = "standard"             # jaxglue.protocol.PROTOCOLS: keypoints, labels, FP rule
     seed: int = 0
 
     def __post_init__(self):
@@ -135,6 +142,12 @@ class EvalConfig:
         need(isinstance(self.seed, int) and self.seed >= 0, "seed", "--seed", "an int >= 0")
         need(isinstance(self.pose_repeats, int) and not isinstance(self.pose_repeats, bool) and self.pose_repeats >= 1,
              "pose_repeats", "--pose-repeats", "an int >= 1")
+        need(self.protocol in PROTOCOLS, "protocol", "--protocol", f"one of {', '.join(PROTOCOLS)}")
+
+    @property
+    def rules(self) -> Protocol:
+        """The :class:`jaxglue.protocol.Protocol` named by ``protocol``."""
+        return get_protocol(self.protocol)
 
 
 # ----------------------------------------------------------------------------- methods
@@ -336,6 +349,7 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
         except (DataError, OSError) as e:
             records.append({"index": k, "failed": f"{type(e).__name__}: {e}"})
             continue
+        count = partial(_counts, cfg.rules, pair)
         rec = {"index": k, "name": pair.name, "kind": pair.kind, "gap": pair.gap, "prior_source": pair.prior_source,
                "keypoints": [len(pair.feats0.kpts), len(pair.feats1.kpts)],
                "random_keypoints": int(pair.feats0.random.sum() + pair.feats1.random.sum()),
@@ -355,7 +369,7 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
                 dt = time.perf_counter() - t0
                 m0, s0 = _as_arrays(m0, s0)
                 m_at = _thresholded(m, cfg, m0, s0)
-                c = match_counts(m_at, pair.gt_matches0)
+                c = count(m_at)
                 out["levels"][lv.name] = list(c)
                 if li != 0:
                     continue
@@ -369,9 +383,9 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
                 else:
                     out["ms"] = 1e3 * dt
                 out["num_matches"] = int(np.sum(m_at >= 0))
+                out["correct"] = list(label_free_correct(pair, m_at))
                 if s0 is not None:
-                    out["curve"] = [list(match_counts(np.where(s0 > t, m0, -1), pair.gt_matches0))
-                                    for t in THRESHOLDS]
+                    out["curve"] = [list(count(np.where(s0 > t, m0, -1))) for t in THRESHOLDS]
                     if pair.kind == "pose":
                         out["pose_curve"] = _pose_curve(pair, m0, s0, cfg)
                 out.update(pose_result(pair, m_at, cfg) if pair.kind == "pose" else homography_result(pair, m_at, cfg))
@@ -390,6 +404,20 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
         res["methods"][m.name]["ms_median"] = back_to_back_ms(m, timing)
         res["methods"][m.name]["threshold"] = method_threshold(m, cfg)
     return res
+
+
+def _counts(rules: Protocol, pair: EvalPair, m0: np.ndarray) -> MatchCounts:
+    if rules.ignore_rule == "either" and pair.gt_matches1 is None:
+        raise EvaluationError(f"pair {pair.name}: protocol {rules.name} needs B's GT labels (EvalPair.gt_matches1)")
+    return rules.counts(m0, pair.gt_matches0, pair.gt_matches1)
+
+
+def label_free_correct(pair: EvalPair, m0: np.ndarray) -> tuple[int, int]:
+    """(correct, predicted) matches of m0 [N_A] without labels: epipolar-correct under the GT
+    pose (RGB-D pairs) or within 3 px under the GT homography (:mod:`jaxglue.metrics`)."""
+    if pair.kind == "homography":
+        return homography_correct(m0, pair.feats0.kpts, pair.feats1.kpts, pair.H_gt)
+    return epipolar_correct(m0, pair.feats0.kpts, pair.feats1.kpts, pair.K0, pair.K1, pair.T_gt)
 
 
 def back_to_back_ms(m: Method, pairs: list, repeats: int = 3) -> float | None:
@@ -464,8 +492,12 @@ def summarise(records: list[dict], methods: list[str], prior_methods: list[str],
     for name in methods:
         per = [r["methods"][name] for r in ok]
         c = sum((MatchCounts(*p["levels"][level0]) for p in per), MatchCounts(0, 0, 0))
+        correct = np.sum([p.get("correct", [0, 0]) for p in per], 0) if per else np.zeros(2)
         row: dict = {"precision": c.precision, "recall": c.recall, "f1": c.f1, "tp": c.tp, "fp": c.fp, "fn": c.fn,
                      "matches_mean": float(np.mean([p["num_matches"] for p in per])) if per else 0.0,
+                     # label-free: share of all predicted matches that are geometrically correct
+                     "epipolar_precision": float(correct[0] / correct[1]) if correct[1] else 0.0,
+                     "correct_mean": float(correct[0] / len(per)) if per else 0.0,
                      "ms_in_loop_median": _median([p.get("ms") for p in per]),
                      "compile_s": [round(p["compile_s"], 3) for p in per if "compile_s" in p]}
         if res["pose_pairs"]:
@@ -542,7 +574,7 @@ def markdown_table(res: dict, cfg: EvalConfig) -> str:
     """The results as markdown: main table, prior-noise table, per-gap table."""
     ts = "/".join(f"{t:g}" for t in cfg.auc_thresholds)
     has_pose, has_h = res["pose_pairs"] > 0, res["homography_pairs"] > 0
-    head = ["method", "P", "R", "F1"]
+    head = ["method", "P", "R", "F1", "epi. P" if has_pose and not has_h else "geo. P", "correct/pair"]
     if has_pose:
         head += [f"pose AUC@{ts}°", f"rot AUC@{ts}°", "pose fail"]
     if has_h:
@@ -550,7 +582,8 @@ def markdown_table(res: dict, cfg: EvalConfig) -> str:
     head += ["matches", "ms/pair"]
     lines = [f"| {' | '.join(head)} |", "|" + "---|" * len(head)]
     for name, r in res["methods"].items():
-        cells = [name, _f(r["precision"]), _f(r["recall"]), _f(r["f1"])]
+        cells = [name, _f(r["precision"]), _f(r["recall"]), _f(r["f1"]), _f(r.get("epipolar_precision")),
+                 _f(r.get("correct_mean"), 0)]
         if has_pose:
             cells += ["/".join(f"{100 * a:.1f}" for a in r["pose_auc"]),
                       "/".join(f"{100 * a:.1f}" for a in r["rotation_auc"]), str(r["pose_failures"])]
@@ -561,7 +594,12 @@ def markdown_table(res: dict, cfg: EvalConfig) -> str:
         lines.append(f"| {' | '.join(cells)} |")
     out = ["\n".join(lines)]
     kp = res.get("keypoints")
-    notes = [f"{res['pairs']} pairs ({len(res['failed_pairs'])} failed to load)"]
+    notes = [f"{res['pairs']} pairs ({len(res['failed_pairs'])} failed to load); {cfg.rules.describe()}",
+             f"prior of the main table: {cfg.prior_noise[0].name} ('dataset' = the pair's own IMU / perturbed-GT / "
+             f"noisy-H prior; else the GT pose with that error)",
+             f"epi. P / correct per pair (label-free, every predicted match): symmetric epipolar error under the GT pose "
+             f"< 5e-4 in normalised coordinates (SuperGlue's); homography pairs (geo. P): within 3 px under the GT H",
+             f"CPU: {res.get('cpu') or cpu_info().describe()}"]
     at = {n: r.get("threshold") for n, r in res["methods"].items() if r.get("threshold") is not None}
     if at:
         notes.append("models counted at confidence > " + ", ".join(f"{t:g} ({n})" for n, t in at.items())
@@ -773,13 +811,15 @@ def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, lim
     loaded, ckpts = with_compute_dtypes([resolve_checkpoint(c) for c in ckpts], ckpts, compute_dtypes)
     names = [n for n, _, _ in loaded]
     names = [n if names.count(n) == 1 else f"{n} [{k}]" for k, n in enumerate(names)]
-    dcfg = data_config_for([m for _, _, m in loaded], data_overrides)
+    # the protocol fixes keypoints and label rules, whatever the checkpoints trained with
+    dcfg = data_config_for([m for _, _, m in loaded], {**data_overrides, **cfg.rules.data_overrides()})
     for (_, params, _), n in zip(loaded, names):
         want = DESCRIPTOR_DIM[dcfg.extractor]
         if params.config.descriptor_dim != want:
             raise EvaluationError(f"--ckpt {n}: the model takes {params.config.descriptor_dim}-dim descriptors but "
                                   f"the {dcfg.extractor} features have {want}; evaluate models of one extractor together")
     ds = evaluation_pairs(dcfg, split, limit, log)
+    log(f"protocol {cfg.protocol}: {cfg.rules.summary}")
     log(f"evaluating {len(ds)} {split} pairs of {dcfg.dataset}"
         + (f" ({len(ds.failures)} unreadable)" if getattr(ds, "failures", None) else "")
         + f" with {len(names)} checkpoint(s) and {len(cfg.guided_radii) + 2} baselines")
@@ -791,7 +831,8 @@ def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, lim
                     for n, (_, p, _) in zip(names, loaded) if p.config.uses_prior]
     methods += baseline_methods(cfg)
     res = evaluate(methods, ds, cfg, out_dir, progress, log)
-    meta = {"jaxglue_version": __version__, "dataset": dcfg.dataset, "split": split,
+    meta = {"jaxglue_version": __version__, "dataset": dcfg.dataset, "split": split, "protocol": cfg.protocol,
+            "cpu": cpu_info().describe(),
             "data": dataclasses.asdict(dcfg),
             "checkpoints": {n: {"path": str(Path(c).absolute()), "model": dataclasses.asdict(p.config),
                                 "compute_dtype_used": resolve_compute_dtype(p.config.compute_dtype),

@@ -15,8 +15,11 @@ From depth and pose (``gt_from_depth``; SuperGlue/glue-factory protocol):
    pairs (inf otherwise); positives are mutual nearest neighbours with dist < ``pos_th``.
 4. A keypoint with depth that is not a positive is UNMATCHED if its warp lands farther than
    ``neg_th`` from every keypoint of the other image (this includes landing outside the
-   image or behind the camera) or if it is occluded there; otherwise (between the
-   thresholds) it is IGNOREd.
+   image or behind the camera) or, with ``occluded_unmatched`` (the default), if it is
+   occluded there; otherwise (between the thresholds) it is IGNOREd. With
+   ``occluded_unmatched=False`` an occluded keypoint whose warp lands within ``neg_th`` of a
+   keypoint is IGNOREd (the ``standard`` evaluation protocol's rule, :mod:`jaxglue.protocol`:
+   the occlusion test itself can be wrong at depth edges).
 
 Optional epipolar labels for keypoints without depth (``epipolar=True``, off by default):
 SuperGlue's rule leaves them IGNOREd, so a model trained on it learns nothing about the
@@ -116,9 +119,9 @@ def _second_smallest(x, axis):
     return -jax.lax.top_k(-x, 2)[0][..., 1]
 
 
-@partial(jax.jit, static_argnames=("depth_mode", "epipolar"))
+@partial(jax.jit, static_argnames=("depth_mode", "epipolar", "occluded_unmatched"))
 def _gt_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th, neg_th, max_rel, depth_mode,
-              epipolar=False, z_near=0.3, z_far=100.0):
+              epipolar=False, z_near=0.3, z_far=100.0, occluded_unmatched=True):
     H1, W1 = depth1.shape
     H0, W0 = depth0.shape
     z0, has0 = sample_depth(depth0, kpts0, depth_mode)
@@ -141,8 +144,11 @@ def _gt_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th, neg_th, max_re
     inf = jnp.asarray(jnp.inf, d0.dtype)
     dist = jnp.where(vis0[:, None] & vis1[None, :], jnp.maximum(d0, d1), inf)
     # "near" = close to some keypoint of the other image in the one-directional distance
-    near0 = ok0 & ~occ0 & (jnp.min(jnp.where(ok0[:, None], d0, inf), 1) <= neg_th)
-    near1 = ok1 & ~occ1 & (jnp.min(jnp.where(ok1[:, None], d1.T, inf), 1) <= neg_th)
+    # (an occluded keypoint is never "near" when occluded_unmatched: it becomes UNMATCHED)
+    near0 = ok0 & (jnp.min(jnp.where(ok0[:, None], d0, inf), 1) <= neg_th)
+    near1 = ok1 & (jnp.min(jnp.where(ok1[:, None], d1.T, inf), 1) <= neg_th)
+    if occluded_unmatched:
+        near0, near1 = near0 & ~occ0, near1 & ~occ1
     if not epipolar:
         m0, m1 = _labels(dist, near0, near1, has0, has1, pos_th)
         return m0, m1, dist
@@ -182,7 +188,8 @@ def _empty(n, m) -> GroundTruth:
 def gt_from_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th: float = 3.0,
                   neg_th: float = 5.0, max_rel_depth_error: float = 0.05,
                   depth_mode: str = "nearest", epipolar: bool = False,
-                  depth_range_m: tuple[float, float] = (0.3, 100.0)) -> GroundTruth:
+                  depth_range_m: tuple[float, float] = (0.3, 100.0),
+                  occluded_unmatched: bool = True) -> GroundTruth:
     """Ground truth of an RGB-D pair.
 
     Args:
@@ -193,6 +200,8 @@ def gt_from_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th: float = 3.
       depth_mode: depth sampling at the keypoints ("nearest" avoids flying depth at edges).
       epipolar: also label keypoints without depth from their ray segments (module docstring).
       depth_range_m: (near, far) depth of those rays, metres.
+      occluded_unmatched: an occluded keypoint is UNMATCHED (True, SuperGlue's training labels)
+        or, when its warp lands within neg_th of a keypoint, IGNOREd (False; module docstring).
 
     Returns:
       GroundTruth (NumPy). Empty keypoint sets give empty labels.
@@ -211,7 +220,8 @@ def gt_from_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th: float = 3.
         return _empty(len(k0), len(k1))
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     m0, m1, dist = _gt_depth(f(k0), f(k1), f(d0), f(d1), f(K0), f(K1), f(T_01), pos_th, neg_th,
-                             max_rel_depth_error, depth_mode, bool(epipolar), float(near), float(far))
+                             max_rel_depth_error, depth_mode, bool(epipolar), float(near), float(far),
+                             bool(occluded_unmatched))
     return GroundTruth(np.asarray(m0), np.asarray(m1), np.asarray(dist))
 
 

@@ -1,10 +1,21 @@
-"""Matching metrics against ground-truth labels, and simple descriptor baselines.
+"""Matching metrics: counts against ground-truth labels, and label-free geometric checks.
 
 Counting (per pair, over keypoints of image A that are not IGNOREd by the GT):
 TP = predicted match equal to the GT match; FP = a predicted match that is not the GT match
 (the keypoint is unmatched in the GT, or matched to another keypoint); FN = a GT match that was
 not predicted. P = TP / (TP + FP), R = TP / (TP + FN), F1 = 2PR / (P + R); sums over pairs
 before dividing (micro average), 0 where a denominator is 0.
+
+Which wrong predictions are FPs is the ignore rule (``ignore``): "a_only" (glue-factory's
+matcher metrics, the ``project`` protocol) lets only A's label decide; "either" (the
+``standard`` protocol, :mod:`jaxglue.protocol`) also drops a wrong prediction whose target in B
+is IGNOREd, since nothing is known about B's keypoint there (no depth, or between the
+thresholds), so calling the match wrong would be a guess.
+
+Label-free checks need no depth at the keypoints and count every predicted match: a match is
+*epipolar-correct* when its symmetric epipolar distance under the GT pose is below 5e-4 in
+normalised image coordinates (SuperGlue's ScanNet protocol), or, for homography pairs, when
+the GT homography maps it to within 3 px.
 """
 
 from __future__ import annotations
@@ -14,6 +25,10 @@ from typing import NamedTuple
 import numpy as np
 
 from jaxglue.groundtruth import IGNORE
+
+IGNORE_RULES = ("a_only", "either")
+EPIPOLAR_THRESHOLD = 5e-4     # SuperGlue's ScanNet threshold on symmetric_epipolar_error
+HOMOGRAPHY_CORRECT_PX = 3.0
 
 
 class MatchCounts(NamedTuple):
@@ -38,15 +53,89 @@ class MatchCounts(NamedTuple):
         return 2 * p * r / (p + r) if p + r else 0.0
 
 
-def match_counts(pred_matches0: np.ndarray, gt_matches0: np.ndarray, mask0: np.ndarray | None = None) -> MatchCounts:
-    """TP/FP/FN of predicted matches [N] (-1 = none) against GT labels [N] (j / -1 / -2)."""
+def match_counts(pred_matches0: np.ndarray, gt_matches0: np.ndarray, mask0: np.ndarray | None = None,
+                 gt_matches1: np.ndarray | None = None, ignore: str = "a_only") -> MatchCounts:
+    """TP/FP/FN of predicted matches [N] (-1 = none) against GT labels [N] (j / -1 / -2).
+
+    ignore: "a_only" (only A's label decides) or "either" (a wrong prediction into a keypoint
+    of B whose label gt_matches1 [M] is IGNORE is neither TP nor FP; needs gt_matches1).
+    """
+    if ignore not in IGNORE_RULES:
+        raise ValueError(f"ignore: expected one of {IGNORE_RULES}, got {ignore!r}")
     pred, gt = np.asarray(pred_matches0), np.asarray(gt_matches0)
+    if pred.shape != gt.shape:
+        raise ValueError(f"pred_matches0 {pred.shape} and gt_matches0 {gt.shape}: expected the same [N]")
     keep = gt != IGNORE
     if mask0 is not None:
         keep &= np.asarray(mask0, bool)
+    if ignore == "either":
+        if gt_matches1 is None:
+            raise ValueError("gt_matches1: B's labels [M] are needed for ignore='either'")
+        gt1 = np.asarray(gt_matches1)
+        if len(pred) and pred.max(initial=-1) >= len(gt1):
+            raise ValueError(f"pred_matches0: index {int(pred.max())} out of range for gt_matches1 [{len(gt1)}]")
+        into_ignored = (pred >= 0) & (pred != gt) & (gt1[np.maximum(pred, 0)] == IGNORE)
+        # the prediction is dropped, not the keypoint: a GT match it misses is still an FN
+        pred = np.where(into_ignored, -1, pred)
     pred, gt = pred[keep], gt[keep]
     has_pred, has_gt = pred >= 0, gt >= 0
     tp = int(np.sum(has_pred & (pred == gt)))
     fp = int(np.sum(has_pred & (pred != gt)))
     fn = int(np.sum(has_gt & (pred != gt)))
     return MatchCounts(tp, fp, fn)
+
+
+def _normalised(kpts: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """[M, 2] pixels -> [M, 3] homogeneous normalised coordinates K^-1 [x, y, 1]."""
+    k = np.asarray(kpts, np.float64).reshape(-1, 2)
+    K = np.asarray(K, np.float64)
+    return np.stack([(k[:, 0] - K[0, 2]) / K[0, 0], (k[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(k))], 1)
+
+
+def symmetric_epipolar_error(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
+                             T_01: np.ndarray) -> np.ndarray:
+    """[M] symmetric squared epipolar distance of matched points kpts0 [M, 2] <-> kpts1 [M, 2]
+    (pixels) under the motion T_01 [4, 4] (X_1 = R X_0 + t), in normalised coordinates:
+    (x1' E x0)^2 (1 / |(E x0)_12|^2 + 1 / |(E' x1)_12|^2) with E = [t]x R, SuperGlue's
+    definition (its threshold 5e-4 applies to this value). Scale-free in t; with t = 0
+    (pure rotation) the epipolar geometry is undefined and every value is nan."""
+    x0, x1 = _normalised(kpts0, K0), _normalised(kpts1, K1)
+    if len(x0) != len(x1):
+        raise ValueError(f"kpts0 [{len(x0)}] and kpts1 [{len(x1)}]: expected matched rows")
+    T = np.asarray(T_01, np.float64)
+    t = T[:3, 3]
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    E = tx @ T[:3, :3]
+    Ex0 = x0 @ E.T          # epipolar lines in image 1
+    Etx1 = x1 @ E           # epipolar lines in image 0
+    r = np.sum(x1 * Ex0, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return r * r * (1.0 / (Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2) + 1.0 / (Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2))
+
+
+def epipolar_correct(pred_matches0: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray,
+                     K1: np.ndarray, T_01: np.ndarray, threshold: float = EPIPOLAR_THRESHOLD) -> tuple[int, int]:
+    """(correct, predicted): how many of the predicted matches [N] (-1 = none) have a
+    symmetric epipolar error below `threshold` under the GT motion T_01, and how many there are."""
+    m0 = np.asarray(pred_matches0)
+    i = np.nonzero(m0 >= 0)[0]
+    if len(i) == 0:
+        return 0, 0
+    e = symmetric_epipolar_error(np.asarray(kpts0)[i], np.asarray(kpts1)[m0[i]], K0, K1, T_01)
+    return int(np.sum(e < threshold)), int(len(i))
+
+
+def homography_correct(pred_matches0: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray, H_01: np.ndarray,
+                       px: float = HOMOGRAPHY_CORRECT_PX) -> tuple[int, int]:
+    """(correct, predicted): predicted matches [N] whose kpts0 maps under H_01 [3, 3] to within
+    `px` pixels of its kpts1 partner, and the number of predicted matches."""
+    m0 = np.asarray(pred_matches0)
+    i = np.nonzero(m0 >= 0)[0]
+    if len(i) == 0:
+        return 0, 0
+    p = np.asarray(kpts0, np.float64)[i]
+    q = np.asarray(kpts1, np.float64)[m0[i]]
+    w = np.concatenate([p, np.ones((len(p), 1))], 1) @ np.asarray(H_01, np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.linalg.norm(w[:, :2] / w[:, 2:] - q, axis=1)
+    return int(np.sum(err < px)), int(len(i))

@@ -267,7 +267,7 @@ def _pose_pairs(rng, pairs=6, n=150):
         f1 = Features(p1.astype(np.float32), unit(d1), np.ones(n, np.float32), np.zeros(n, bool))
         out.append(EvalPair(f"toy/{k}", "pose", f0, f1, (480, 640), (480, 640), gt, "perturbed",
                             lambda: (None, None), 1, K, K, T, T, X[:, 2].astype(np.float32),
-                            X1[:, 2].astype(np.float32)))
+                            X1[:, 2].astype(np.float32), gt_matches1=gt.copy()))
 
     class Pairs(list):
         def eval_pair(self, k):

@@ -199,4 +199,5 @@ class HomographyDataset:
 
         return EvalPair(p.name, "homography", f0, f1, tuple(int(x) for x in s0), tuple(int(x) for x in s1),
                         np.asarray(gt.matches0), f"H with {self.corner_noise_px:g} px corner noise", images,
-                        H_gt=np.asarray(p.H, np.float64), H_prior=self.noisy_H(k, s0))
+                        H_gt=np.asarray(p.H, np.float64), H_prior=self.noisy_H(k, s0),
+                        gt_matches1=np.asarray(gt.matches1))

@@ -64,6 +64,9 @@ class PairConfig:
     refine_gt: bool = False
     # also label keypoints without depth from their ray segments (groundtruth.gt_from_depth)
     epipolar_labels: bool = False
+    # an occluded keypoint is UNMATCHED (True) or, near a keypoint, IGNOREd (False: the
+    # standard evaluation protocol, jaxglue.protocol); see groundtruth.gt_from_depth
+    occluded_unmatched: bool = True
     seed: int = 0
 
     def __post_init__(self):
@@ -102,7 +105,7 @@ class PairRecord(NamedTuple):
 
 
 # PairConfig fields added after caches existed, with the value that leaves a pair list unchanged
-_ADDED_LATER = {"epipolar_labels": False}
+_ADDED_LATER = {"epipolar_labels": False, "occluded_unmatched": True}
 
 
 class EvalPair(NamedTuple):
@@ -133,6 +136,7 @@ class EvalPair(NamedTuple):
     H_gt: np.ndarray | None = None
     H_prior: np.ndarray | None = None
     T_gt_raw: np.ndarray | None = None   # the dataset's own GT pose when T_gt was refined
+    gt_matches1: np.ndarray | None = None  # B's labels (the standard protocol's ignore rule)
 
 
 # ----------------------------------------------------------------------------- caches
@@ -243,7 +247,8 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
             if ref.accepted:
                 T_gt, refined = ref.T_01, T_raw
         gt = groundtruth.gt_from_depth(fa.kpts, fb.kpts, depth(i), depth(j), seq.K, seq.K, T_gt,
-                                       cfg.pos_th, cfg.neg_th, cfg.max_rel_depth_error, epipolar=cfg.epipolar_labels)
+                                       cfg.pos_th, cfg.neg_th, cfg.max_rel_depth_error, epipolar=cfg.epipolar_labels,
+                                       occluded_unmatched=cfg.occluded_unmatched)
         if gt.num_matches < cfg.min_matches:
             continue
         save_gt(out_dir / f"{i:06d}_{j:06d}.npz", gt)
@@ -406,7 +411,7 @@ class PairDataset:
                         gt.matches0, self.pair_cfg.motion,
                         lambda: (seq.image(r.i, gray=False), seq.image(r.j, gray=False)),
                         gap=r.j - r.i, K0=K, K1=K, T_gt=r.T_gt, T_prior=r.T_prior, z0=za, z1=zb,
-                        T_gt_raw=r.T_gt_raw)
+                        T_gt_raw=r.T_gt_raw, gt_matches1=gt.matches1)
 
     def batches(self, batch_size: int, n: int, shuffle: bool = True, seed: int = 0,
                 drop_last: bool = True, prefetch: int = 2) -> Iterator[TrainingBatch]:

@@ -70,6 +70,15 @@ class DataConfig:
     # train/val labels also for keypoints without depth, from their ray segments (gt_from_depth
     # epipolar=True); the test split keeps SuperGlue's depth-only labels so numbers compare
     epipolar_labels: bool = False
+    # keypoints: greedy NMS radius (px, 0 = the detector's raw top-N) and random fill-in points
+    # up to exactly `keypoints` (what training uses; evaluation's "standard" protocol turns
+    # both off, jaxglue.protocol)
+    nms_radius: float = 4.0
+    fill_random: bool = True
+    # GT labels: relative depth tolerance of the occlusion test (and the overlap score), and
+    # whether an occluded keypoint is UNMATCHED (True) or, near a keypoint, IGNOREd
+    depth_tolerance: float = 0.05
+    occluded_unmatched: bool = True
     seed: int = 0
 
     def __post_init__(self):
@@ -103,6 +112,14 @@ class DataConfig:
         if not isinstance(self.epipolar_labels, bool):
             raise ValueError(f"DataConfig.epipolar_labels (--epipolar-labels): expected True or False, "
                              f"got {self.epipolar_labels!r}")
+        for field in ("fill_random", "occluded_unmatched"):
+            if not isinstance(getattr(self, field), bool):
+                raise ValueError(f"DataConfig.{field}: expected True or False, got {getattr(self, field)!r}")
+        for field, ok, what in (("nms_radius", lambda v: v >= 0, ">= 0 pixels"),
+                                ("depth_tolerance", lambda v: 0 < v < 1, "a relative tolerance in (0, 1)")):
+            v = getattr(self, field)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not ok(v):
+                raise ValueError(f"DataConfig.{field}: expected {what}, got {v!r}")
         if self.guard_frames < 0:
             raise ValueError(f"DataConfig.guard_frames: expected >= 0, got {self.guard_frames}")
         parse_test_frames(self.test_frames)
@@ -200,7 +217,8 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
                             f"comma-separated; got {len(roots)}")
     root_of = dict(zip(needs_root, roots))
     cache = Path(dcfg.cache_dir)
-    feat = FeatureConfig(extractor=dcfg.extractor, max_keypoints=dcfg.keypoints, fill_random=True)
+    feat = FeatureConfig(extractor=dcfg.extractor, max_keypoints=dcfg.keypoints, nms_radius=float(dcfg.nms_radius),
+                         fill_random=dcfg.fill_random)
     splits: dict[str, list] = {"train": [], "val": [], "test": []}
     for name in names:
         if name in ("hpatches", "homography"):
@@ -256,7 +274,9 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
                 noise = dcfg.prior_noise if split != "test" else None
                 drop = dcfg.prior_dropout if split != "test" else 0.0
                 pcfg = PairConfig(seed=dcfg.seed, refine_gt=dcfg.refine_gt,
-                                  epipolar_labels=dcfg.epipolar_labels and split != "test", **kw)
+                                  epipolar_labels=dcfg.epipolar_labels and split != "test",
+                                  max_rel_depth_error=float(dcfg.depth_tolerance),
+                                  occluded_unmatched=dcfg.occluded_unmatched, **kw)
                 ds = PairDataset([s], name, feat, pcfg, cache, prior_noise=noise, prior_dropout=drop)
                 if time.perf_counter() - t0 > 2 or by_frames:
                     where = f" (frames {', '.join(f'{a}-{b - 1}' for a, b in kw['frames'])})" if by_frames else ""
