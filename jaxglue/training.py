@@ -22,12 +22,11 @@ import dataclasses
 import json
 import math
 import os
-import shutil
 import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -45,6 +44,9 @@ from jaxglue.metrics import MatchCounts, match_counts
 from jaxglue.model import MatcherConfig, MatcherParams, extract_matches, forward, init_variables, sigmas
 from jaxglue.parallel import any_process, barrier, device_mesh, gather, process_slice, shard, to_host
 from jaxglue.precision import describe_compute_dtype
+from jaxglue.train_state import (TrainingError, TrainState, append_log_row, check_workdir, configs_json,  # noqa: F401
+                                 has_state, load_state, read_log, save_state)
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
@@ -104,14 +106,8 @@ class TrainConfig:
              "--save-every-steps", "an int >= 0 (0 = off)")
 
 
-class TrainState(NamedTuple):
-    variables: Any
-    opt_state: Any
-    step: jax.Array
-
-
-class TrainingError(RuntimeError):
-    """A run that cannot start or continue (the message says why and what to do)."""
+# the types and run-folder helpers live in train_state; TrainState / TrainingError are part of this API
+CONFIG_CLASSES = {"data": DataConfig, "train": TrainConfig}   # check_workdir fills fields a saved config predates
 
 
 # ----------------------------------------------------------------------------- step
@@ -218,101 +214,6 @@ def make_eval_step(model_cfg: MatcherConfig, tcfg: TrainConfig) -> Callable:
     return jax.jit(chunked)
 
 
-# ----------------------------------------------------------------------------- checkpoints
-
-def save_state(workdir: Path, state: TrainState, meta: dict) -> None:
-    """Full training state for --resume, written atomically to workdir/state."""
-    final = Path(workdir).absolute() / "state"
-    checkpoint.recover(final)
-    tmp = checkpoint.make_tmp_dir(final)
-    try:
-        ck = checkpoint.checkpointer()
-        ck.save(tmp / "tree", jax.tree.map(np.asarray, {"variables": state.variables,
-                                                        "opt_state": state.opt_state, "step": state.step}))
-        ck.wait_until_finished()
-        ck.close()
-        (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
-        checkpoint.atomic_replace(tmp, final)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-
-
-def has_state(workdir: Path) -> bool:
-    """Whether workdir holds a saved training state (after repairing an interrupted save)."""
-    return (checkpoint.recover(Path(workdir).absolute() / "state") / "meta.json").is_file()
-
-
-def _read_json(path: Path, what: str) -> dict:
-    try:
-        out = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise TrainingError(f"{what}: {path} is unreadable or not valid JSON ({e}); it was not written by a "
-                            f"complete jaxglue save") from e
-    if not isinstance(out, dict):
-        raise TrainingError(f"{what}: {path} holds a JSON {type(out).__name__}, expected an object")
-    return out
-
-
-def load_state(workdir: Path, template: TrainState) -> tuple[TrainState, dict]:
-    path = Path(workdir).absolute() / "state"
-    if not has_state(workdir):
-        raise TrainingError(f"--resume: no training state in {workdir} (state/meta.json missing)")
-    meta = _read_json(path / "meta.json", "--resume")
-    need = {"epoch": int, "batch_in_epoch": int, "bad_epochs": int, "elapsed_s": (int, float)}
-    for key, kind in need.items():
-        if not isinstance(meta.get(key), kind) or isinstance(meta.get(key), bool):
-            raise TrainingError(f"--resume: {path / 'meta.json'}: field {key!r} missing or not a number")
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
-                            {"variables": template.variables, "opt_state": template.opt_state, "step": template.step})
-    ck = checkpoint.checkpointer()
-    try:
-        tree = ck.restore(path / "tree", abstract)
-    except Exception as e:  # noqa: BLE001
-        raise TrainingError(f"--resume: the state in {path} does not match this model config ({e})") from e
-    finally:
-        ck.close()
-    return TrainState(tree["variables"], tree["opt_state"], tree["step"]), meta
-
-
-def _configs_json(mcfg, dcfg, tcfg) -> dict:
-    return {"model": dataclasses.asdict(mcfg), "data": dataclasses.asdict(dcfg), "train": dataclasses.asdict(tcfg)}
-
-
-def _check_workdir(workdir: Path, cfgs: dict, resume: bool) -> None:
-    cfg_file = checkpoint.recover(workdir / "config.json")
-    if not cfg_file.is_file():
-        if resume:
-            raise TrainingError(f"--resume: {workdir} holds no run (no config.json)")
-        if workdir.exists() and any(workdir.iterdir()):
-            raise TrainingError(f"--workdir: {workdir} is not empty and holds no jaxglue run; choose another folder")
-        return
-    old = _read_json(cfg_file, "--workdir")
-    if not resume:
-        raise TrainingError(f"--workdir: {workdir} already holds a run; pass --resume to continue it, "
-                            f"or choose another --workdir (nothing was overwritten)")
-    skip = {"epochs", "patience", "max_minutes", "max_steps",  # may change on resume
-            "save_every_minutes", "save_every_steps",
-            "compute_dtype"}  # how products run (logged), not what is trained: a run goes on in either
-    for part in ("model", "data", "train"):
-        saved = old.get(part, {})
-        if part == "model":  # fields added since the run was written take their defaults
-            try:
-                saved = json.loads(json.dumps(dataclasses.asdict(MatcherConfig.from_dict(saved))))
-            except (TypeError, ValueError):
-                pass  # reported as a difference below
-        else:
-            cls = DataConfig if part == "data" else TrainConfig
-            added = {f.name: f.default for f in dataclasses.fields(cls) if f.name not in saved}
-            saved = json.loads(json.dumps({**added, **saved}))
-        a = {k: v for k, v in saved.items() if k not in skip}
-        b = {k: v for k, v in json.loads(json.dumps(cfgs[part])).items() if k not in skip}
-        if a != b:
-            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-            raise TrainingError(f"--resume: {workdir} was trained with other {part} settings ({', '.join(diff)}); "
-                                f"resume with the same settings or start a new --workdir")
-
-
 # ----------------------------------------------------------------------------- loop
 
 VAL_DRAW = 7919  # the fixed prior-noise draw of validation (training draws depend on the epoch)
@@ -412,26 +313,9 @@ def _test_split(eval_step, variables, ds, tcfg: TrainConfig, n: int, mesh: Mesh,
     return test
 
 
-def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Path, resume: bool = False,
-          init_from: str | None = None, progress: bool = True, log=print) -> dict:
-    """Train; returns a summary (best validation loss, steps, times). Raises TrainingError."""
-    workdir = Path(workdir).absolute()  # orbax needs absolute paths
-    init_params = None
-    if init_from:
-        init_params, mcfg = _initial_params(init_from, mcfg, log)
-    cfgs = _configs_json(mcfg, dcfg, tcfg)
-    main = jax.process_index() == 0   # with several processes only process 0 writes and logs
-    if not main:
-        log, progress = (lambda *_: None), False
-    _check_workdir(workdir, cfgs, resume)
-    barrier("jaxglue-workdir-checked")  # before process 0 writes config.json
-    if mcfg.descriptor_dim != {"sift": 128, "orb": 256}[dcfg.extractor]:
-        raise TrainingError(f"model descriptor_dim {mcfg.descriptor_dim} does not match the {dcfg.extractor} "
-                            f"descriptors ({ {'sift': 128, 'orb': 256}[dcfg.extractor] })")
-    mesh = device_mesh()
-    if tcfg.batch_size % mesh.size:
-        raise TrainingError(f"--batch-size {tcfg.batch_size} must be a multiple of the {mesh.size} devices")
-    # process 0 renders / mines first; the others then read its caches (or build their own)
+def _load_splits(dcfg: DataConfig, tcfg: TrainConfig, mesh: Mesh, main: bool, log):
+    """(splits, validation subset). Process 0 renders / mines first; the others then read its
+    caches (or build their own). A dataset that yields no run is a TrainingError."""
     if not main:
         barrier("jaxglue-data")
     try:
@@ -445,13 +329,15 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
     log(f"pairs: {len(splits['train'])} train, {len(splits['val'])} val (using {len(val)}), "
         f"{len(splits['test'])} test; {mesh.size} device(s)"
         + (f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""))
-    log(describe_compute_dtype(mcfg.compute_dtype))
+    return splits, val
 
-    tx = make_optimizer(tcfg)
-    if init_params is not None:
-        variables = init_params.variables
-    else:
-        variables = init_variables(mcfg, jax.random.PRNGKey(tcfg.seed))
+
+def _start_state(mcfg: MatcherConfig, tcfg: TrainConfig, tx, init_params: MatcherParams | None, workdir: Path,
+                 cfgs: dict, resume: bool, main: bool, log) -> tuple[TrainState, dict, bool]:
+    """(state, meta, resume): a fresh state (from --init weights or a seeded init), or the saved
+    one on --resume; writes config.json (the budget in force) and, for a new run, the step-0
+    state, so that --resume works from the first moment."""
+    variables = init_params.variables if init_params is not None else init_variables(mcfg, jax.random.PRNGKey(tcfg.seed))
     state = TrainState(variables, tx.init(variables), jnp.zeros((), jnp.int32))
     meta = {"epoch": 0, "batch_in_epoch": 0, "best_val": None, "bad_epochs": 0, "elapsed_s": 0.0}
     if main:
@@ -463,10 +349,62 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
     if resume:
         state, meta = load_state(workdir, state)
         log(f"resumed at step {int(state.step)}, epoch {meta['epoch']}, batch {meta['batch_in_epoch']}")
-    if main:  # on resume _check_workdir allowed only budget / save / dtype changes: record those in force
+    if main:  # on resume check_workdir allowed only budget / save / dtype changes: record those in force
         checkpoint.write_atomic(workdir / "config.json", json.dumps(cfgs, indent=2))
         if not resume:
-            save_state(workdir, to_host(state), meta)  # step 0: --resume works from the first moment
+            save_state(workdir, to_host(state), meta)
+    return state, meta, resume
+
+
+def _save_epoch(workdir: Path, host_state: TrainState, params: MatcherParams, meta: dict, improved: bool,
+                extra: dict) -> None:
+    """best/ (when the validation loss improved), latest/ and state/ at an epoch end or a stop."""
+    if improved:
+        checkpoint.save(params, workdir / "best", extra=extra)
+    checkpoint.save(params, workdir / "latest", extra=extra)
+    save_state(workdir, host_state, meta)
+
+
+def _log_epoch(workdir: Path | None, log, params: MatcherParams, v: dict, meta: dict, tcfg: TrainConfig, *,
+               epoch: int, complete: bool, step: int, losses: list[float], seconds: float) -> None:
+    """One log.jsonl row (workdir None: not this process's to write) and the epoch's log line."""
+    sig = sigmas(params)
+    row = {"epoch": epoch, "complete": complete, "step": step,
+           "train_loss": float(np.mean(losses)) if losses else None,
+           "val_loss": v["loss"], "val_precision": v["precision"], "val_recall": v["recall"],
+           "val_f1": v["f1"], "sigma": None if sig is None else np.asarray(sig).round(5).tolist(),
+           "epoch_s": round(seconds, 1), "elapsed_s": round(meta["elapsed_s"], 1),
+           "pairs_per_s": round(len(losses) * tcfg.batch_size / max(seconds, 1e-9), 2)}
+    if workdir is not None:
+        append_log_row(workdir / "log.jsonl", row)
+    log(f"epoch {epoch}: train {row['train_loss'] if row['train_loss'] is None else round(row['train_loss'], 4)} "
+        f"val {v['loss']:.4f} P {v['precision']:.3f} R {v['recall']:.3f} F1 {v['f1']:.3f}"
+        + ("" if sig is None else " sigma " + str([[float(f"{x:.3g}") for x in r] for r in np.asarray(sig)])))
+
+
+def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Path, resume: bool = False,
+          init_from: str | None = None, progress: bool = True, log=print) -> dict:
+    """Train; returns a summary (best validation loss, steps, times). Raises TrainingError."""
+    workdir = Path(workdir).absolute()  # orbax needs absolute paths
+    init_params = None
+    if init_from:
+        init_params, mcfg = _initial_params(init_from, mcfg, log)
+    cfgs = configs_json(mcfg, dcfg, tcfg)
+    main = jax.process_index() == 0   # with several processes only process 0 writes and logs
+    if not main:
+        log, progress = (lambda *_: None), False
+    check_workdir(workdir, cfgs, resume, CONFIG_CLASSES)
+    barrier("jaxglue-workdir-checked")  # before process 0 writes config.json
+    if mcfg.descriptor_dim != {"sift": 128, "orb": 256}[dcfg.extractor]:
+        raise TrainingError(f"model descriptor_dim {mcfg.descriptor_dim} does not match the {dcfg.extractor} "
+                            f"descriptors ({ {'sift': 128, 'orb': 256}[dcfg.extractor] })")
+    mesh = device_mesh()
+    if tcfg.batch_size % mesh.size:
+        raise TrainingError(f"--batch-size {tcfg.batch_size} must be a multiple of the {mesh.size} devices")
+    splits, val = _load_splits(dcfg, tcfg, mesh, main, log)
+    log(describe_compute_dtype(mcfg.compute_dtype))
+    tx = make_optimizer(tcfg)
+    state, meta, resume = _start_state(mcfg, tcfg, tx, init_params, workdir, cfgs, resume, main, log)
     state = shard(to_host(state), mesh, False)
     best_variables = checkpoint.load(workdir / "best").variables if resume and (workdir / "best").is_dir() else None
     train_step = make_train_step(mcfg, tcfg, tx, mesh)
@@ -537,33 +475,20 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
                 break  # stopped before any step of this call: everything is saved already
             # validation + checkpoints at every epoch end and whenever the run stops
             v = evaluate_split(eval_step, state.variables, val, tcfg, dcfg.keypoints, mesh)
-            host_state = to_host(state)
+            host_state = to_host(state)   # every process (a gather); only process 0 writes
             params = MatcherParams(host_state.variables, mcfg)
-            sig = sigmas(params)
             improved = meta["best_val"] is None or v["loss"] < meta["best_val"]
             if epoch_done:
                 meta["bad_epochs"] = 0 if improved else meta["bad_epochs"] + 1
             if improved:
                 meta["best_val"] = v["loss"]
                 best_variables = params.variables
-                if main:
-                    checkpoint.save(params, workdir / "best", extra={"step": step, "val": v, "configs": cfgs})
             meta["elapsed_s"] = time.perf_counter() - t_start
             if main:
-                checkpoint.save(params, workdir / "latest", extra={"step": step, "val": v, "configs": cfgs})
-                save_state(workdir, host_state, meta)
+                _save_epoch(workdir, host_state, params, meta, improved, {"step": step, "val": v, "configs": cfgs})
             last_save.update(t=time.perf_counter(), step=step)
-            row = {"epoch": epoch, "complete": epoch_done, "step": step,
-                   "train_loss": float(np.mean(losses_epoch)) if losses_epoch else None,
-                   "val_loss": v["loss"], "val_precision": v["precision"], "val_recall": v["recall"],
-                   "val_f1": v["f1"], "sigma": None if sig is None else np.asarray(sig).round(5).tolist(),
-                   "epoch_s": round(time.perf_counter() - t_epoch, 1), "elapsed_s": round(meta["elapsed_s"], 1),
-                   "pairs_per_s": round(len(losses_epoch) * tcfg.batch_size / max(time.perf_counter() - t_epoch, 1e-9), 2)}
-            if main:
-                append_log_row(workdir / "log.jsonl", row)
-            log(f"epoch {epoch}: train {row['train_loss'] if row['train_loss'] is None else round(row['train_loss'], 4)} "
-                f"val {v['loss']:.4f} P {v['precision']:.3f} R {v['recall']:.3f} F1 {v['f1']:.3f}"
-                + ("" if sig is None else " sigma " + str([[float(f"{x:.3g}") for x in r] for r in np.asarray(sig)])))
+            _log_epoch(workdir if main else None, log, params, v, meta, tcfg, epoch=epoch, complete=epoch_done,
+                       step=step, losses=losses_epoch, seconds=time.perf_counter() - t_epoch)
             if reason != "epochs":
                 break
             if meta["bad_epochs"] >= tcfg.patience:
@@ -585,32 +510,6 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
                "elapsed_s": round(time.perf_counter() - t_start, 1), "workdir": str(workdir)}
     log(f"done ({reason}): {summary['steps']} steps, best val loss {meta['best_val']}; best model in {workdir / 'best'}")
     return summary
-
-
-def append_log_row(path: Path, row: dict) -> None:
-    """Append one JSON line; a line torn by an earlier kill is ended first so rows never merge."""
-    with open(path, "ab+") as f:
-        f.seek(0, os.SEEK_END)
-        torn = False
-        if f.tell() > 0:
-            f.seek(-1, os.SEEK_END)
-            torn = f.read(1) != b"\n"
-        f.write((("\n" if torn else "") + json.dumps(row) + "\n").encode())
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def read_log(path: Path) -> list[dict]:
-    """The rows of a run's log.jsonl, skipping a line torn by a kill (and any non-row line)."""
-    rows = []
-    for line in Path(path).read_text(errors="replace").splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(row, dict) and "step" in row:
-            rows.append(row)
-    return rows
 
 
 def _main_thread() -> bool:

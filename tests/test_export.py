@@ -1,5 +1,5 @@
 """ONNX and StableHLO export: round trips against jaxglue.match, padding invariance, shapes,
-the CLI and its folder safety, and the README's onnxruntime-only example on the TUM sample."""
+the CLI and its folder safety, and docs/export.md's onnxruntime-only example on the TUM sample."""
 
 from __future__ import annotations
 
@@ -247,15 +247,15 @@ def test_cli_writes_and_replaces_its_own_folder(tmp_path):
     assert r.returncode == 2 and "--keypoints" in r.stderr and not (tmp_path / "y").exists()
 
 
-def _readme_block(marker: str) -> str:
-    text = (REPO / "README.md").read_text()
+def _readme_block(marker: str, doc: str = "docs/export.md") -> str:
+    text = (REPO / doc).read_text()
     m = re.search(rf"<!-- {marker}[^>]*-->\s*```python\n(.*?)```", text, re.S)
-    assert m, f"README.md has no python block after <!-- {marker} -->"
+    assert m, f"{doc} has no python block after <!-- {marker} -->"
     return m.group(1)
 
 
 def test_readme_onnxruntime_example_on_tum(shared_data, tmp_path):
-    """The README's 'Use from C++ / onnxruntime' example, verbatim, on the shared TUM sample
+    """docs/export.md's 'Use from C++ / onnxruntime' example, verbatim, on the shared TUM sample
     with the shipped model exported at 512 keypoints."""
     data = shared_data / "tum_fr1_rpy"
     if not (data / "associated.txt").is_file():

@@ -86,18 +86,20 @@ def test_bad_input(tmp_path, cache):
     with pytest.raises(TrainingError, match=r"trained with other train settings \(lr\)"):
         run(tmp_path, cache, "exists", 2, resume=True, lr=1e-3)
     # the product dtype is how a run computes, not what it trains: a resume may change it
-    from jaxglue.training import _check_workdir
+    from jaxglue.training import CONFIG_CLASSES, check_workdir
 
     saved = json.loads((tmp_path / "exists" / "config.json").read_text())
-    _check_workdir(tmp_path / "exists", {**saved, "model": {**saved["model"], "compute_dtype": "bfloat16"}}, True)
+    check_workdir(tmp_path / "exists", {**saved, "model": {**saved["model"], "compute_dtype": "bfloat16"}}, True,
+                  CONFIG_CLASSES)
     with pytest.raises(TrainingError, match=r"trained with other model settings \(layers\)"):
-        _check_workdir(tmp_path / "exists", {**saved, "model": {**saved["model"], "layers": 5}}, True)
+        check_workdir(tmp_path / "exists", {**saved, "model": {**saved["model"], "layers": 5}}, True, CONFIG_CLASSES)
     # a run written before a data field existed resumes when the field keeps its default ...
     old = {**saved, "data": {k: v for k, v in saved["data"].items() if k != "prior_dropout"}}
     (tmp_path / "exists" / "config.json").write_text(json.dumps(old))
-    _check_workdir(tmp_path / "exists", saved, True)
+    check_workdir(tmp_path / "exists", saved, True, CONFIG_CLASSES)
     with pytest.raises(TrainingError, match=r"trained with other data settings \(prior_dropout\)"):
-        _check_workdir(tmp_path / "exists", {**saved, "data": {**saved["data"], "prior_dropout": 0.25}}, True)
+        check_workdir(tmp_path / "exists", {**saved, "data": {**saved["data"], "prior_dropout": 0.25}}, True,
+                      CONFIG_CLASSES)
     for bad in (1.0, -0.1, True):
         with pytest.raises(ValueError, match="--prior-dropout"):
             DataConfig(prior_dropout=bad)
