@@ -289,6 +289,44 @@ def read_metadata(path: str | os.PathLike) -> dict:
     return meta
 
 
+def _saved_shapes(folder: Path) -> dict | None:
+    """{tree path: shape} of the arrays orbax's index says `folder` holds; None if the index is
+    missing or unreadable. (A fresh checkpointer: one whose restore failed may be unusable.)"""
+    ckptr = checkpointer()
+    try:
+        tree = ckptr.metadata(folder).item_metadata.tree
+        flat = jax.tree_util.tree_flatten_with_path(tree, is_leaf=lambda x: hasattr(x, "shape"))[0]
+    except Exception:  # noqa: BLE001 - no index, or one orbax cannot parse
+        return None
+    finally:
+        ckptr.close()
+    out = {jax.tree_util.keystr(k): tuple(v.shape) for k, v in flat if hasattr(v, "shape")}
+    return out or None
+
+
+def _restore_failure(path: Path, abstract, error: Exception) -> str:
+    """What a failed restore of path/variables means: the weights are damaged (missing or cut
+    files, no index), or they are intact but of another architecture than the saved config."""
+    folder = path / "variables"
+    detail = f"{type(error).__name__}: {str(error)[:300]}"
+    fix = "restore the folder from a copy, or save or train the model again"
+    if not folder.is_dir():
+        return f"path: the checkpoint {path} is damaged: its weights folder {folder} is missing; {fix}"
+    saved = _saved_shapes(folder.absolute())
+    if saved is None:
+        return (f"path: the checkpoint {path} is damaged: the index of its weights in {folder} (orbax's "
+                f"_METADATA, manifest.ocdbt) is missing or unreadable; {fix} ({detail})")
+    want = {jax.tree_util.keystr(k): tuple(v.shape)
+            for k, v in jax.tree_util.tree_flatten_with_path(abstract)[0]}
+    if saved != want:
+        diff = sorted(k for k in set(saved) | set(want) if saved.get(k) != want.get(k))
+        return (f"path: weights in {folder} do not match the saved config in {path / META} (first of "
+                f"{len(diff)} differing arrays: {diff[0]}: saved {saved.get(diff[0])}, config "
+                f"{want.get(diff[0])}); the config file was edited or belongs to another model")
+    return (f"path: the checkpoint {path} is damaged: an array file in {folder} is missing, truncated or "
+            f"corrupt (the index lists every array of the config); {fix} ({detail})")
+
+
 def load(path: str | os.PathLike, compute_dtype: str | None = "auto") -> MatcherParams:
     """Load weights and config saved by :func:`save`, a training run's best model (its folder,
     as ``train.py`` writes it; see :func:`model_folder`), or a shipped model by name:
@@ -312,8 +350,7 @@ def load(path: str | os.PathLike, compute_dtype: str | None = "auto") -> Matcher
     try:
         variables = ckptr.restore(path / "variables", abstract)
     except Exception as e:  # noqa: BLE001 - orbax raises many types for a mismatched tree
-        raise ValueError(f"path: weights in {path / 'variables'} do not match the saved config "
-                         f"({type(e).__name__}: {e})") from e
+        raise ValueError(_restore_failure(path, abstract, e)) from e
     finally:
         ckptr.close()
     if "checksums" in meta:  # checkpoints written before jaxglue recorded checksums have none

@@ -182,7 +182,9 @@ MAX_DEPTH_M = 1000.0  # anything deeper is a unit error (raw uint16 sensor value
 
 
 def check_depth(name: str, depth: Any) -> None:
-    """Require a float depth map [H, W] in metres (0 = invalid)."""
+    """Require a float depth map [H, W] in metres (0 = invalid). NaN and +-inf are invalid
+    pixels too (several drivers write +inf for "no return"); they are masked where depth is
+    sampled (geometry.sample_depth), so only finite values are checked for raw sensor units."""
     check_shape(name, depth, (None, None))
     dtype = np.dtype(depth.dtype if hasattr(depth, "dtype") else np.asarray(depth).dtype)
     if dtype.kind != "f":
@@ -190,7 +192,8 @@ def check_depth(name: str, depth: Any) -> None:
                          f"(divide raw sensor values by the depth scale, e.g. 5000 for TUM/ETH3D)")
     if is_concrete(depth):
         d = np.asarray(depth)
-        mx = float(np.nanmax(d)) if d.size else 0.0
+        finite = d[np.isfinite(d)]
+        mx = float(finite.max()) if finite.size else 0.0
         if mx > MAX_DEPTH_M:
             raise ValueError(f"{name}: depth values up to {mx:.4g} m look like raw sensor units; "
                              f"pass metres")

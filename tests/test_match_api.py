@@ -352,6 +352,38 @@ def test_load_bad_paths(tmp_path):
         jaxglue.load(p2)
 
 
+def test_damaged_weight_files_are_named_as_damage_not_as_a_config_mismatch(tmp_path):
+    """Weight files deleted or cut short: the error says the checkpoint is damaged and what is
+    missing, not that the weights mismatch the config (which they would not, if intact)."""
+    import shutil
+
+    base = jaxglue.save(jaxglue.init(SMALL, 0), tmp_path / "base")
+
+    def damaged(name, damage):
+        d = tmp_path / name
+        shutil.copytree(base, d)
+        damage(d / "variables")
+        return d
+
+    def biggest(v):
+        return max((f for f in v.rglob("*") if f.is_file() and f.parent.name == "d"), key=lambda f: f.stat().st_size)
+
+    def truncate(v):
+        f = biggest(v)
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
+    cases = {"no_weights": (lambda v: shutil.rmtree(v), r"damaged: its weights folder .*variables is missing"),
+             "no_index": (lambda v: (v / "_METADATA").unlink(), r"damaged: the index of its weights"),
+             "no_manifest": (lambda v: (v / "manifest.ocdbt").unlink(), r"damaged: the index of its weights"),
+             "no_arrays": (lambda v: shutil.rmtree(biggest(v).parent),
+                           r"damaged: an array file .* is missing, truncated or corrupt"),
+             "truncated": (truncate, r"damaged: an array file .* is missing, truncated or corrupt")}
+    for name, (damage, message) in cases.items():
+        with pytest.raises(ValueError, match=message) as e:
+            jaxglue.load(damaged(name, damage))
+        assert "do not match the saved config" not in str(e.value), name
+
+
 def test_fast_sinkhorn_agrees_with_log_domain_model(rng):
     """The default (scaling-domain) Sinkhorn and the log-domain reference give the same model output."""
     kA, kB, dA, dB, pr = make_pair(rng, 300, 280)

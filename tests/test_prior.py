@@ -235,6 +235,23 @@ def test_prior_bad_input(rng):
         P.prior_from_depth(kp, kp, depth, np.full(SIZE, 5000.0), K, K, np.eye(4))
 
 
+def test_infinite_depth_is_an_invalid_pixel_not_a_unit_error(rng):
+    """+inf (what several drivers write for "no return"), -inf and NaN depth are masked like 0;
+    a finite value in raw sensor units is still named."""
+    kp = rng.uniform(20, 300, size=(6, 2))
+    depth = np.full(SIZE, 2.0)
+    holes = depth.copy()
+    for k, v in zip(range(3), (np.inf, -np.inf, np.nan)):
+        x, y = np.round(kp[k]).astype(int)
+        holes[y - 1:y + 2, x - 1:x + 2] = v
+    ref = P.prior_from_depth(kp, kp, depth, depth, K, K, np.eye(4))
+    pr = P.prior_from_depth(kp, kp, holes, depth, K, K, np.eye(4))
+    np.testing.assert_array_equal(np.asarray(pr.valid_A), [False, False, False, True, True, True])
+    np.testing.assert_allclose(np.asarray(pr.pred_AB)[3:], np.asarray(ref.pred_AB)[3:], atol=1e-4)
+    with pytest.raises(ValueError, match="depth_A: depth values up to 5000 m look like raw sensor units"):
+        P.prior_from_depth(kp, kp, np.where(np.isfinite(holes), 5000.0, holes), depth, K, K, np.eye(4))
+
+
 def test_real_tum_pair_prior_ranks_verified_matches_first(shared_data, x64):
     """fr1/xyz pair with mocap pose: the prior puts RANSAC-verified SIFT matches nearest."""
     case = shared_data / "tum_fr1_xyz_pairs" / "case_1"
