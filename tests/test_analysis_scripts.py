@@ -1,7 +1,7 @@
-"""The analysis scripts in benchmarks/: imu_prior_error.py on the real EuRoC V1_01 segment
+"""The analysis scripts: benchmarks/imu_prior_error.py on the real EuRoC V1_01 segment
 follows the first-order laws of the error it injects (a gyro bias b gives |b| dt of rotation,
-a velocity error V gives V dt of translation); rotation_diagnosis.py builds its match sets
-as documented."""
+a velocity error V gives V dt of translation); research/rotation_diagnosis.py builds its match
+sets as documented; research/protocol_factors.py counts every cell consistently."""
 
 import argparse
 import importlib.util
@@ -11,12 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+REPO = Path(__file__).resolve().parents[1]
 
 
 def load_script(name: str = "imu_prior_error"):
-    """benchmarks/<name>.py as a module (the folder is not a package)."""
-    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    """benchmarks/<name>.py or research/<name>.py as a module (the folders are not packages)."""
+    path = next(p for p in (REPO / "benchmarks" / f"{name}.py", REPO / "research" / f"{name}.py") if p.is_file())
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -91,3 +92,25 @@ def test_rotation_diagnosis_geometry():
     R_prior = err([np.radians(1.0), 0, 0])         # 1 deg about x
     assert mod.along_axis_deg(err([np.radians(0.3), 0, 0]), R_gt, R_prior) == pytest.approx(0.3, abs=1e-4)
     assert mod.along_axis_deg(err([0, 0, np.radians(0.5)]), R_gt, R_prior) == pytest.approx(0.0, abs=1e-4)
+
+
+@pytest.mark.slow
+def test_protocol_factors_counts_are_consistent(shared_data, tmp_path):
+    """Two real TUM pairs through every (keypoints, labels, rule, method) cell: the either-side
+    rule only removes FPs (TP and FN are the rule's to keep), and the printed path starts at
+    the project protocol and ends at the standard one."""
+    data = shared_data / "tum_fr1_rpy"
+    if not (data / "associated.txt").is_file():
+        pytest.skip(f"the TUM sample is not in {data}")
+    mod = load_script("protocol_factors")
+    out = tmp_path / "pf"
+    assert mod.main(["--data-root", str(data), "--test-frames", "0:40", "--pairs", "gaps", "--limit", "2",
+                     "--cache-dir", str(tmp_path / "cache"), "--out", str(out)]) == 0
+    counts = {tuple(k.split("|")): v for k, v in json.loads((out / "factors.json").read_text())["counts"].items()}
+    for (kp, lb, rule, m), (tp, fp, fn) in counts.items():
+        if rule == "either":
+            tp_a, fp_a, fn_a = counts[kp, lb, "a_only", m]
+            assert tp == tp_a and fn == fn_a and fp <= fp_a, (kp, lb, m)
+    assert any(v[0] > 0 for v in counts.values())
+    md = (out / "factors.md").read_text()
+    assert "| project (NMS 4 + fill" in md and "| + no NMS = standard |" in md
