@@ -27,7 +27,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="training run folder (its best/ model) or model folder; repeat to compare several")
     ap.add_argument("--compute-dtype", nargs="+", choices=("auto", "float32", "bfloat16"), default=None,
                     help="run every checkpoint with these matrix-product dtypes, one row each (default: "
-                         "auto = bfloat16 where the CPU has AMX/AVX512-BF16 units, else float32; see README 'Speed')")
+                         "auto = bfloat16 where the CPU has AMX/AVX512-BF16 units, else float32; see docs/speed.md)")
     d = ap.add_argument_group("data (default: the first checkpoint's training data)")
     d.add_argument("--dataset", default=None,
                    help="synthetic | eth3d | tum | interiornet | hpatches | homography, or several joined by commas")

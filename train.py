@@ -7,16 +7,39 @@ within a 10-minute training budget so that the whole run fits 20 minutes on a 2-
 
 from __future__ import annotations
 
-import argparse
+import signal
 import sys
-from datetime import datetime
-from pathlib import Path
+
+
+def _interrupted(signum, frame):
+    # outside the training loop (which saves first on Ctrl-C / SIGTERM) nothing is half-written:
+    # every save is atomic, so one line and the shell's code for SIGINT is all there is to say
+    import os
+    import threading
+
+    print("interrupted (Ctrl-C) outside the training loop; every file on disk is complete", file=sys.stderr,
+          flush=True)
+    # the SystemExit below ends the run normally, unless the signal landed where Python ignores
+    # exceptions (a garbage-collector callback of JAX's, say): then the timer ends it 2 s later,
+    # and the hook keeps Python's "Exception ignored" report of that SystemExit off the screen
+    threading.Timer(2.0, os._exit, (130,)).start()
+    default_hook = sys.unraisablehook
+    sys.unraisablehook = lambda u: None if isinstance(u.exc_value, SystemExit) else default_hook(u)
+    sys.exit(130)
+
+
+if __name__ == "__main__":  # before the imports below, which take seconds: Ctrl-C there exits cleanly too
+    signal.signal(signal.SIGINT, _interrupted)
+
+import argparse  # noqa: E402
+from datetime import datetime  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 # the defaults below are the config dataclasses' own (one source of truth)
-from jaxglue.data.splits import DataConfig
-from jaxglue.model import MatcherConfig
-from jaxglue.precision import CONFIG_DTYPES
-from jaxglue.training import TrainConfig, TrainingError, train
+from jaxglue.data.splits import DataConfig  # noqa: E402
+from jaxglue.model import MatcherConfig  # noqa: E402
+from jaxglue.precision import CONFIG_DTYPES  # noqa: E402
+from jaxglue.training import TrainConfig, TrainingError, train  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -65,7 +88,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     m.add_argument("--compute-dtype", choices=CONFIG_DTYPES, default=MatcherConfig.compute_dtype,
                    help="matrix-product dtype: bfloat16 = mixed precision (float32 weights, bf16 products "
                         "on the CPU's AMX/AVX512-BF16 units, ~2x faster there); auto = bfloat16 where the "
-                        "CPU has those units, else float32; see README 'Speed'")
+                        "CPU has those units, else float32; see docs/speed.md)")
     m.add_argument("--sigma-init", type=float, default=MatcherConfig.sigma_init,
                    help="initial prior width sigma (normalised units; 10 px in 640 px is d2 = 2.4e-4)")
     t = ap.add_argument_group("training")
@@ -78,7 +101,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="training-loop budget (default: 10 for --dataset synthetic, unlimited otherwise)")
     t.add_argument("--max-steps", type=int, default=None, help="train exactly this many steps in all (0 = none)")
     t.add_argument("--save-every-minutes", type=float, default=TrainConfig.save_every_minutes,
-                   help="also save the training state inside epochs this often (0 = only at epoch ends)")
+                   help="also save the training state inside epochs this often (0 = only at epoch ends). "
+                        "What a kill loses: the steps since the last save (up to this many minutes); an "
+                        "epoch's validation and best/ / latest/ models are written only at its end, so a "
+                        "kill mid-epoch resumes from the last save and validates when the epoch ends. "
+                        "Ctrl-C or SIGTERM saves first and loses nothing")
     t.add_argument("--save-every-steps", type=int, default=TrainConfig.save_every_steps, help="... or every this many steps (0 = off)")
     t.add_argument("--val-pairs", type=int, default=TrainConfig.val_pairs, help="validation pairs evaluated per epoch")
     t.add_argument("--sigma-lr-multiplier", type=float, default=TrainConfig.sigma_lr_multiplier,
@@ -89,7 +116,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     r.add_argument("--resume", action="store_true", help="continue the run in --workdir exactly")
     r.add_argument("--init", default=None, help="start from a jaxglue checkpoint (e.g. converted SuperGlue weights)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
-    h = ap.add_argument_group("multi-host (one process per host; see README 'Training on several hosts')")
+    h = ap.add_argument_group("multi-host (one process per host; see docs/training.md 'Training on several hosts')")
     h.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize (cluster auto-detection, or the three flags below)")
     h.add_argument("--coordinator", default=None, help="host:port of process 0")

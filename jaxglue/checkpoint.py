@@ -68,12 +68,29 @@ def model_folder(path: str | os.PathLike) -> Path:
     return p
 
 
+def current_umask() -> int:
+    """The process's umask, read without changing it where Linux shows it (/proc/self/status);
+    elsewhere set and restored at once."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_atomic(path: str | os.PathLike, text: str) -> None:
     """Write a small text file so that a crash leaves the old or the new content, never a
-    truncated file (temporary sibling, fsync, rename)."""
+    truncated file (temporary sibling, fsync, rename). The file gets the permissions of any
+    file this process creates (0666 less the umask), not mkstemp's private 0600."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-{os.getpid()}-", dir=path.parent)
     try:
+        os.chmod(tmp, 0o666 & ~current_umask())
         with os.fdopen(fd, "w") as f:
             f.write(text)
             f.flush()
@@ -147,8 +164,12 @@ def atomic_replace(tmp: Path, final: Path) -> None:
 
 def make_tmp_dir(final: Path) -> Path:
     """A fresh hidden temporary folder next to `final` whose name records this process's pid
-    (so that a later :func:`recover` can tell a dead writer's leftovers from a live one's)."""
-    return Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-{os.getpid()}-", dir=final.parent))
+    (so that a later :func:`recover` can tell a dead writer's leftovers from a live one's).
+    It gets the permissions of any folder this process creates (0777 less the umask), not
+    mkdtemp's private 0700, since it becomes the final folder."""
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-{os.getpid()}-", dir=final.parent))
+    os.chmod(tmp, 0o777 & ~current_umask())
+    return tmp
 
 
 CHECKPOINT_ENTRIES = {META, "variables"}

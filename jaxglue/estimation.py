@@ -16,7 +16,7 @@ Estimators (``method``): "ransac" is SuperGlue's protocol (OpenCV's plain RANSAC
 comes from the best 5-point sample, never refitted on its inliers), the default so that numbers
 compare with published ones; "usac_accurate" is OpenCV's USAC framework (GC-RANSAC with local
 optimisation on the inliers), 5-8x faster and more accurate on the real test pairs, so rankings
-of matchers by rotation AUC can change with the estimator (see the README).
+of matchers by rotation AUC can change with the estimator (see docs/results.md).
 """
 
 from __future__ import annotations

@@ -73,7 +73,7 @@ class MatcherConfig:
     # Not bit-compatible with float32 (99.6 % of matches identical, single probabilities of
     # ambiguous keypoints move by up to ~0.5; F1 unchanged to 3 digits on the real test splits).
     # "auto" = bfloat16 where the CPU has bf16 units, else float32, resolved when the model is
-    # traced (precision.resolve_compute_dtype; $JAXGLUE_COMPUTE_DTYPE overrides), see README "Speed".
+    # traced (precision.resolve_compute_dtype; $JAXGLUE_COMPUTE_DTYPE overrides), see docs/speed.md.
     compute_dtype: str = "auto"
 
     def __post_init__(self):

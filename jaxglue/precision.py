@@ -50,7 +50,7 @@ class CpuInfo:
     def native_bf16(self) -> bool:
         """True when the CPU multiplies bf16 natively (AMX or AVX512-BF16); without those units
         XLA:CPU converts bf16 operands and bf16 products are no faster than float32 (measured:
-        README "Speed")."""
+        docs/speed.md)."""
         return any(f in self.flags for f in BF16_FLAGS)
 
     def describe(self) -> str:
@@ -90,7 +90,7 @@ def resolve_compute_dtype(compute_dtype: str, cpu: CpuInfo | None = None, backen
     "auto" is "bfloat16" on a CPU backend whose CPU has native bf16 products (AMX /
     AVX512-BF16, :attr:`CpuInfo.native_bf16`), else "float32" (also on GPUs/TPUs, where the
     bf16 path has not been measured). On the real test splits bf16 products leave F1
-    unchanged to three digits (README "Speed"). ``$JAXGLUE_COMPUTE_DTYPE`` (float32 | bfloat16)
+    unchanged to three digits (docs/speed.md). ``$JAXGLUE_COMPUTE_DTYPE`` (float32 | bfloat16)
     overrides what "auto" picks. `cpu`, `backend` and `env` default to this process's
     (:func:`cpu_info`, ``jax.default_backend()``, ``os.environ``).
     """

@@ -18,6 +18,10 @@ import numpy as np
 
 from jaxglue import checkpoint
 from jaxglue.model import MatcherConfig
+from jaxglue.version import __version__
+
+# config.json's layout; a run folder written by a newer jaxglue (a larger number) is refused
+RUN_FORMAT_VERSION = 1
 
 
 class TrainState(NamedTuple):
@@ -88,7 +92,8 @@ def load_state(workdir: Path, template: TrainState) -> tuple[TrainState, dict]:
 
 def configs_json(mcfg, dcfg, tcfg) -> dict:
     """The run's config.json content: the model, data and training configs as dictionaries."""
-    return {"model": dataclasses.asdict(mcfg), "data": dataclasses.asdict(dcfg), "train": dataclasses.asdict(tcfg)}
+    return {"format_version": RUN_FORMAT_VERSION, "model": dataclasses.asdict(mcfg), "data": dataclasses.asdict(dcfg),
+            "train": dataclasses.asdict(tcfg)}
 
 
 def check_workdir(workdir: Path, cfgs: dict, resume: bool, config_classes: dict) -> None:
@@ -103,6 +108,13 @@ def check_workdir(workdir: Path, cfgs: dict, resume: bool, config_classes: dict)
             raise TrainingError(f"--workdir: {workdir} is not empty and holds no jaxglue run; choose another folder")
         return
     old = _read_json(cfg_file, "--workdir")
+    version = old.get("format_version", 1)   # runs written before the field existed are version 1
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise TrainingError(f"--workdir: {cfg_file} has format_version {version!r}, expected a positive integer")
+    if version > RUN_FORMAT_VERSION:
+        raise TrainingError(f"--workdir: {cfg_file} has format_version {version}, newer than this jaxglue "
+                            f"{__version__} knows (format_version {RUN_FORMAT_VERSION}); resume it with the "
+                            f"jaxglue that wrote it, or a newer one")
     if not resume:
         raise TrainingError(f"--workdir: {workdir} already holds a run; pass --resume to continue it, "
                             f"or choose another --workdir (nothing was overwritten)")

@@ -29,3 +29,24 @@ def test_help_works():
 def test_version_matches_pyproject():
     text = (REPO / "pyproject.toml").read_text()
     assert re.search(r'^version = "([^"]+)"', text, re.M).group(1) == jaxglue.__version__
+
+
+def test_ctrl_c_during_start_up_exits_130_with_one_line(tmp_path):
+    """SIGINT while train.py is still importing JAX and loading data: exit status 130 and one
+    line on stderr, no KeyboardInterrupt traceback (the training loop has its own handler).
+    Two moments: a signal that lands inside a callback where Python ignores exceptions (JAX's
+    garbage-collector hook, seen at ~1.5 s) must end the run as well."""
+    import signal
+    import time
+
+    for k, delay in enumerate((1.0, 1.5, 2.5)):
+        p = subprocess.Popen([sys.executable, str(REPO / "train.py"), "--workdir", str(tmp_path / f"run{k}"),
+                              "--cache-dir", str(tmp_path / "cache"), "--no-progress"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+        time.sleep(delay)   # past the interpreter's start, inside the imports (they take seconds)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+        assert p.returncode == 130, (delay, p.returncode, err[-2000:])
+        assert err.strip().splitlines() == ["interrupted (Ctrl-C) outside the training loop; every file on disk "
+                                            "is complete"], (delay, err[-2000:])
+        assert not (tmp_path / f"run{k}").exists()

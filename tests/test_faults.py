@@ -295,3 +295,49 @@ def test_train_cli_rejects_bad_flags_before_any_work(tmp_path, flags, message):
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert re.search(message, r.stderr), r.stderr
     assert not (tmp_path / "w").exists()
+
+
+# ----------------------------------------------------------------------------- file modes
+
+@pytest.mark.parametrize("umask, file_mode, dir_mode", [(0o022, 0o644, 0o755), (0o077, 0o600, 0o700),
+                                                        (0o002, 0o664, 0o775)])
+def test_written_files_and_folders_follow_the_umask(tmp_path, umask, file_mode, dir_mode):
+    """config.json / test.json (write_atomic) and the best/, latest/, state/ folders
+    (make_tmp_dir, renamed into place) get the permissions of any file the process creates,
+    not mkstemp's / mkdtemp's private 0600 / 0700: another user of a shared machine reads a run."""
+    from jaxglue.train_state import TrainState, save_state
+
+    old = os.umask(umask)
+    try:
+        assert checkpoint.current_umask() == umask
+        checkpoint.write_atomic(tmp_path / "config.json", "{}")
+        model = jaxglue.save(small(), tmp_path / "best")
+        p = small()
+        save_state(tmp_path, TrainState(p.variables, {"m": np.zeros(2)}, np.zeros((), np.int32)), {"epoch": 0})
+    finally:
+        os.umask(old)
+    assert (tmp_path / "config.json").stat().st_mode & 0o777 == file_mode
+    for folder in (model, tmp_path / "state"):
+        assert folder.stat().st_mode & 0o777 == dir_mode, folder
+    assert (model / "jaxglue.json").stat().st_mode & 0o777 == file_mode
+
+
+def test_a_run_folder_from_a_newer_jaxglue_is_refused(tmp_path):
+    """config.json records its format_version; a newer one than the code knows is refused on
+    --resume, naming both, and a run written before the field existed still resumes."""
+    from jaxglue.data.splits import DataConfig
+    from jaxglue.train_state import RUN_FORMAT_VERSION, check_workdir, configs_json
+    from jaxglue.training import CONFIG_CLASSES
+
+    cfgs = json.loads(json.dumps(configs_json(SMALL, DataConfig(), TrainConfig())))
+    assert cfgs["format_version"] == RUN_FORMAT_VERSION == 1
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({**cfgs, "format_version": RUN_FORMAT_VERSION + 1}))
+    with pytest.raises(TrainingError, match=r"format_version 2, newer than this jaxglue .* \(format_version 1\)"):
+        check_workdir(run, cfgs, True, CONFIG_CLASSES)
+    (run / "config.json").write_text(json.dumps({**cfgs, "format_version": "two"}))
+    with pytest.raises(TrainingError, match="format_version 'two', expected a positive integer"):
+        check_workdir(run, cfgs, True, CONFIG_CLASSES)
+    (run / "config.json").write_text(json.dumps({k: v for k, v in cfgs.items() if k != "format_version"}))
+    check_workdir(run, cfgs, True, CONFIG_CLASSES)   # written before the field: version 1

@@ -180,18 +180,82 @@ def check_increasing(path: Path, t: np.ndarray, what: str = "timestamps") -> Non
                         f"({t[k + 1]!r} after {t[k]!r})")
 
 
-def load_image(path: Path, gray: bool = True) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
+JPEG_START, JPEG_END = b"\xff\xd8", b"\xff\xd9"
+PNG_SIGNATURE, PNG_END = b"\x89PNG\r\n\x1a\n", b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+def _ppm_size(head: bytes) -> int | None:
+    """Bytes a binary PGM/PPM (P5/P6) with this header must have, or None if not parseable."""
+    fields, k = [], 2
+    while len(fields) < 3 and k < len(head):
+        while k < len(head) and (head[k:k + 1].isspace() or head[k:k + 1] == b"#"):
+            if head[k:k + 1] == b"#":
+                k = head.find(b"\n", k) + 1 or len(head)
+            else:
+                k += 1
+        j = k
+        while j < len(head) and head[j:j + 1].isdigit():
+            j += 1
+        if j == k:
+            return None
+        fields.append(int(head[k:j]))
+        k = j
+    if len(fields) < 3:
+        return None
+    w, h, maxval = fields
+    channels = 3 if head[:2] == b"P6" else 1
+    return k + 1 + w * h * channels * (2 if maxval > 255 else 1)
+
+
+def image_file_problem(path: Path) -> str | None:
+    """Why the image file at `path` is incomplete, or None. JPEG must end with its end-of-image
+    marker, PNG with its IEND chunk, binary PGM/PPM must hold the pixels its header declares:
+    OpenCV decodes a file cut short (a killed copy or render) into a full-size image whose
+    missing part is grey, with only a libjpeg warning on stderr."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(512)
+            f.seek(max(0, size - 64))
+            tail = f.read()
+    except OSError as e:
+        return f"unreadable ({e.strerror or e})"
+    if head.startswith(JPEG_START):
+        if not tail.rstrip(b"\x00").endswith(JPEG_END):   # some writers pad after the marker
+            return f"truncated or corrupt JPEG ({size} bytes, no end-of-image marker)"
+    elif head.startswith(PNG_SIGNATURE):
+        if not tail.endswith(PNG_END):
+            return f"truncated or corrupt PNG ({size} bytes, no IEND chunk at the end)"
+    elif head[:2] in (b"P5", b"P6"):
+        want = _ppm_size(head)
+        if want is not None and size < want:
+            return f"truncated PGM/PPM ({size} of the {want} bytes its header declares)"
+    return None
+
+
+def read_image_file(path: Path, flags: int, what: str = "image") -> np.ndarray:
+    """cv2.imread with the checks it lacks: a missing, unreadable or truncated file is a
+    DataError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: {what} missing")
+    problem = image_file_problem(path)
+    if problem:
+        raise DataError(f"{path}: {what} is a {problem}; copy or render it again" if problem.startswith("trunc")
+                        else f"{path}: {what} {problem}")
+    img = cv2.imread(str(path), flags)
     if img is None:
-        raise DataError(f"{path}: image missing or unreadable")
+        raise DataError(f"{path}: {what} unreadable (not an image OpenCV can decode)")
     return img
+
+
+def load_image(path: Path, gray: bool = True) -> np.ndarray:
+    return read_image_file(path, cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
 
 
 def load_depth(path: Path, scale: float) -> np.ndarray:
     """16-bit depth PNG -> metres float32 (0 stays 0 = invalid)."""
-    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if d is None:
-        raise DataError(f"{path}: depth map missing or unreadable")
+    d = read_image_file(path, cv2.IMREAD_UNCHANGED, "depth map")
     if d.ndim == 3:  # some writers store 3 identical channels
         d = d[..., 0]
     if d.dtype != np.uint16:

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from jaxglue.data.common import DataError, parse_floats, read_rows, require_dir
+from jaxglue.data.common import DataError, load_image, parse_floats, read_rows, require_dir
 
 
 class HomographyPair(NamedTuple):
@@ -110,9 +110,7 @@ def random_pairs_from_folder(folder: Path, per_image: int = 1, seed: int = 0,
     rng = np.random.default_rng(seed)
     out = []
     for p in imgs:
-        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-        if img is None:
-            raise DataError(f"{p}: image unreadable")
+        img = load_image(p)
         for k in range(per_image):
             out.append(HomographyPair(f"{p.stem}/rand{k}", p, None, random_homography(rng, img.shape[:2], cfg)))
     return out
@@ -139,14 +137,10 @@ class HomographyDataset:
 
     def images(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         p = self.pairs[k]
-        img0 = cv2.imread(str(p.image0), cv2.IMREAD_GRAYSCALE)
-        if img0 is None:
-            raise DataError(f"{p.image0}: image missing or unreadable")
+        img0 = load_image(p.image0)
         if p.image1 is None:
             return img0, warp_image(img0, p.H)
-        img1 = cv2.imread(str(p.image1), cv2.IMREAD_GRAYSCALE)
-        if img1 is None:
-            raise DataError(f"{p.image1}: image missing or unreadable")
+        img1 = load_image(p.image1)
         return img0, img1
 
     def features(self, k: int):

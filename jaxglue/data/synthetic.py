@@ -44,7 +44,7 @@ import numpy as np
 from jaxglue import geometry
 from jaxglue.checkpoint import atomic_replace, make_tmp_dir, recover
 from jaxglue.imu import EUROC_NOISE, ImuNoise
-from jaxglue.data.common import DataError
+from jaxglue.data.common import DataError, image_file_problem
 
 MAX_BOXES = 10
 TILE = 1024               # texels per texture tile side
@@ -168,9 +168,10 @@ def photo_paths(texture_dir: str | None) -> list[Path]:
 
 def _photo_texture(rng: np.random.Generator, path: Path) -> np.ndarray:
     """A TILE x TILE texture from a random crop of a photograph (random scale, flip, rotation)."""
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    problem = image_file_problem(path)
+    img = None if problem else cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if img is None:
-        raise ValueError(f"texture_dir: {path} is not a readable image")
+        raise ValueError(f"texture_dir: {path} is not a readable image" + (f" ({problem})" if problem else ""))
     H, W = img.shape
     side = int(min(H, W) * rng.uniform(0.35, 1.0))
     y, x = int(rng.integers(0, H - side + 1)), int(rng.integers(0, W - side + 1))
@@ -533,13 +534,23 @@ def write_sequence(root: Path, cfg: SyntheticConfig, index: int) -> dict:
 
 
 def _is_complete(root: Path, cfg: SyntheticConfig) -> bool:
-    """Whether `root` holds sequence data jaxglue wrote for exactly `cfg`."""
+    """Whether `root` holds sequence data jaxglue wrote for exactly `cfg`, every image and depth
+    map it lists present and whole (a copy cut short, or a file truncated later, is not)."""
     meta_file = root / META_FILE
     try:
         old = json.loads(meta_file.read_text()) if meta_file.is_file() else None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return False  # ours but unreadable: regenerated
-    return isinstance(old, dict) and old.get("config") == cfg.to_dict()
+    if not (isinstance(old, dict) and old.get("config") == cfg.to_dict()):
+        return False
+    try:
+        listed = [line.split() for line in (root / "associated.txt").read_text().splitlines()
+                  if line.strip() and not line.startswith("#")]
+    except (OSError, UnicodeDecodeError):
+        return False
+    files = [root / row[k] for row in listed if len(row) == 4 for k in (1, 3)]
+    return (len(files) == 2 * len(listed) == 2 * old.get("frames", -1)
+            and all(image_file_problem(f) is None for f in files))
 
 
 def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress=None) -> list[Path]:
