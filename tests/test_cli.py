@@ -24,6 +24,12 @@ def test_help_works():
     for script in ("train.py", "evaluate.py"):
         r = run(script, "--help")
         assert r.returncode == 0 and "usage" in r.stdout
+        if script == "train.py":   # what a kill costs is said where a user looks
+            text = " ".join(r.stdout.split())
+            assert "What a kill loses: the steps since the last save" in text
+            assert "Ctrl-C or SIGTERM saves first and loses nothing" in text
+        else:
+            assert "--protocol" in r.stdout
 
 
 def test_version_matches_pyproject():

@@ -182,3 +182,26 @@ def test_a_cut_synthetic_frame_makes_the_sequence_incomplete(cache):
         assert not _is_complete(copy, cfg)
     finally:
         shutil.rmtree(copy)
+
+
+@pytest.mark.parametrize("list_file", ["associated.txt", "rgb.txt"])
+def test_list_entries_that_leave_the_dataset_folder_are_refused(tmp_path, monkeypatch, list_file):
+    """associated.txt / rgb.txt naming '../x' or an absolute path would read files the dataset
+    does not hold: a DataError naming the list file, unless allowed (argument or environment)."""
+    from jaxglue.data.tum_format import ALLOW_OUTSIDE_ENV
+
+    root = write_tum_like(tmp_path / "seq", with_assoc=list_file == "associated.txt")
+    outside = tmp_path / "elsewhere.png"
+    shutil.copy(sorted((root / "rgb").iterdir())[0], outside)
+    for entry in ("../elsewhere.png", str(outside)):
+        text = (root / list_file).read_text()
+        first = [x for x in text.splitlines() if x.strip() and not x.startswith("#")][0]
+        (root / list_file).write_text(text.replace(first, first.replace(first.split()[1], entry, 1), 1))
+        monkeypatch.delenv(ALLOW_OUTSIDE_ENV, raising=False)
+        with pytest.raises(DataError, match=rf"{list_file}.*{re.escape(repr(entry))} leaves the dataset folder"):
+            read_eth3d(root)
+        seq = read_eth3d(root, allow_outside_paths=True)[0]
+        assert seq.frames[0].image.resolve() == outside.resolve()
+        monkeypatch.setenv(ALLOW_OUTSIDE_ENV, "1")
+        read_eth3d(root)
+        (root / list_file).write_text(text)

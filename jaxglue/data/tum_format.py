@@ -16,8 +16,9 @@ Depth: uint16 PNG, value / 5000 = metres, 0 = invalid.
 
 from __future__ import annotations
 
+import os
 import re
-from pathlib import Path
+from pathlib import Path, PurePath
 
 import numpy as np
 
@@ -44,17 +45,43 @@ def tum_camera(name: str) -> str | None:
     return f"freiburg{m.group(1)}" if m else None
 
 
-def read_associations(root: Path) -> list[tuple[float, str, float, str]]:
-    """(t_rgb, rgb_file, t_depth, depth_file) from associated.txt, or associated like associate.py."""
+ALLOW_OUTSIDE_ENV = "JAXGLUE_ALLOW_OUTSIDE_PATHS"   # "1": list entries may leave the dataset folder
+
+
+def _outside_allowed(allow: bool | None) -> bool:
+    return bool(allow) if allow is not None else os.environ.get(ALLOW_OUTSIDE_ENV, "") == "1"
+
+
+def check_inside(root: Path, name: str, where: str, allow: bool | None = None) -> str:
+    """`name` (a file named in a list file, `where` = "file:line") if it stays inside the
+    dataset folder `root`: relative and without ".." parts. An absolute path or one that climbs
+    out reads files the dataset does not hold (a copied list, a hostile one): a DataError unless
+    allowed (`allow=True`, or $JAXGLUE_ALLOW_OUTSIDE_PATHS=1)."""
+    p = PurePath(name)
+    if (p.is_absolute() or ".." in p.parts) and not _outside_allowed(allow):
+        raise DataError(f"{where}: {name!r} leaves the dataset folder {root} (absolute or with '..'); list "
+                        f"files must name files inside it (set {ALLOW_OUTSIDE_ENV}=1, or pass "
+                        f"allow_outside_paths=True to the reader, to allow it)")
+    return name
+
+
+def read_associations(root: Path, allow_outside_paths: bool | None = None) -> list[tuple[float, str, float, str]]:
+    """(t_rgb, rgb_file, t_depth, depth_file) from associated.txt, or associated like associate.py.
+    File names must stay inside `root` (see :func:`check_inside`)."""
     assoc = root / "associated.txt"
+    allow = allow_outside_paths
     if assoc.is_file():
         out = []
         for line, f in read_rows(assoc, 4):
             t_rgb, t_depth = parse_floats(assoc, 2, [f[0], f[2]], line)
-            out.append((float(t_rgb), f[1], float(t_depth), f[3]))
+            out.append((float(t_rgb), check_inside(root, f[1], f"{assoc}:{line}", allow), float(t_depth),
+                        check_inside(root, f[3], f"{assoc}:{line}", allow)))
         return out
     rgb = read_timestamped_files(root / "rgb.txt")
     depth = read_timestamped_files(root / "depth.txt")
+    for path, rows in ((root / "rgb.txt", rgb), (root / "depth.txt", depth)):
+        for _, name in rows:
+            check_inside(root, name, str(path), allow)
     return [(rgb[i][0], rgb[i][1], depth[j][0], depth[j][1]) for i, j in associate(rgb, depth)]
 
 
@@ -96,14 +123,14 @@ def _extrinsics(root: Path, notes: list[str]) -> np.ndarray:
     return np.eye(4)
 
 
-def read_eth3d_sequence(root: Path) -> Sequence:
+def read_eth3d_sequence(root: Path, allow_outside_paths: bool | None = None) -> Sequence:
     """One ETH3D SLAM (or jaxglue synthetic) RGB-D sequence folder."""
     root = require_dir(root, "ETH3D sequence")
     for need in ("rgb", "depth", "calibration.txt"):
         if not (root / need).exists():
             raise DataError(f"{root}: not an ETH3D RGB-D folder (missing {need})")
     K = read_calibration(root / "calibration.txt")
-    frames, notes, (gt_t, gt_poses) = _frames(root, read_associations(root), "groundtruth.txt")
+    frames, notes, (gt_t, gt_poses) = _frames(root, read_associations(root, allow_outside_paths), "groundtruth.txt")
     imu = None
     if (root / "imu.txt").is_file():
         tab = read_numeric_table(root / "imu.txt", 7)
@@ -120,7 +147,7 @@ def read_eth3d_sequence(root: Path) -> Sequence:
                     notes, gt_t, gt_poses)
 
 
-def read_tum_sequence(root: Path) -> Sequence:
+def read_tum_sequence(root: Path, allow_outside_paths: bool | None = None) -> Sequence:
     """One TUM RGB-D sequence folder (rgbd_dataset_freiburgX_*)."""
     root = require_dir(root, "TUM RGB-D sequence")
     for need in ("rgb", "depth"):
@@ -143,7 +170,7 @@ def read_tum_sequence(root: Path) -> Sequence:
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
         dist = np.array(d) if any(d) else None
         notes.append(f"intrinsics of {cam} from the TUM calibration table")
-    frames, more, (gt_t, gt_poses) = _frames(root, read_associations(root), "groundtruth.txt")
+    frames, more, (gt_t, gt_poses) = _frames(root, read_associations(root, allow_outside_paths), "groundtruth.txt")
     notes += more
     notes.append("TUM has no gyroscope: use a perturbed GT pose or synthesised IMU for the prior")
     return Sequence(root.name, root, frames, K, _image_size(root, frames), DEPTH_SCALE, "z", dist, None,
@@ -178,11 +205,14 @@ def find_sequences(root: Path, required: tuple[str, ...]) -> list[Path]:
     return seqs
 
 
-def read_eth3d(root: Path) -> list[Sequence]:
-    return [read_eth3d_sequence(p) for p in
+def read_eth3d(root: Path, allow_outside_paths: bool | None = None) -> list[Sequence]:
+    """Every ETH3D-layout sequence in `root` (or `root` itself); list entries must stay inside
+    their folder unless `allow_outside_paths` (None: $JAXGLUE_ALLOW_OUTSIDE_PATHS == "1")."""
+    return [read_eth3d_sequence(p, allow_outside_paths) for p in
             find_sequences(root, ("calibration.txt", "rgb/"))]
 
 
-def read_tum(root: Path) -> list[Sequence]:
-    return [read_tum_sequence(p) for p in
+def read_tum(root: Path, allow_outside_paths: bool | None = None) -> list[Sequence]:
+    """Every TUM RGB-D sequence in `root` (or `root` itself); list entries as in read_eth3d."""
+    return [read_tum_sequence(p, allow_outside_paths) for p in
             find_sequences(root, ("rgb.txt", "rgb/"))]
