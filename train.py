@@ -114,6 +114,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     r = ap.add_argument_group("run")
     r.add_argument("--workdir", default=None, help="run folder (default: runs/<dataset>-<time>)")
     r.add_argument("--resume", action="store_true", help="continue the run in --workdir exactly")
+    r.add_argument("--retest", action="store_true",
+                   help="with --resume of a finished run (nothing left to train): run its test split again "
+                        "(default: keep test.json)")
     r.add_argument("--init", default=None, help="start from a jaxglue checkpoint (e.g. converted SuperGlue weights)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     h = ap.add_argument_group("multi-host (one process per host; see docs/training.md 'Training on several hosts')")
@@ -168,7 +171,8 @@ def main(argv=None) -> int:
                            val_pairs=args.val_pairs, seed=args.seed, sigma_lr_multiplier=args.sigma_lr_multiplier,
                            save_every_minutes=args.save_every_minutes, save_every_steps=args.save_every_steps)
         workdir = Path(args.workdir or f"runs/{args.dataset.replace(',', '+')}-{datetime.now():%Y%m%d-%H%M%S}")
-        train(mcfg, dcfg, tcfg, workdir, resume=args.resume, init_from=args.init, progress=not args.no_progress)
+        train(mcfg, dcfg, tcfg, workdir, resume=args.resume, init_from=args.init, progress=not args.no_progress,
+              retest=args.retest)
     except (TrainingError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

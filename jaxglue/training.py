@@ -383,8 +383,11 @@ def _log_epoch(workdir: Path | None, log, params: MatcherParams, v: dict, meta: 
 
 
 def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Path, resume: bool = False,
-          init_from: str | None = None, progress: bool = True, log=print) -> dict:
-    """Train; returns a summary (best validation loss, steps, times). Raises TrainingError."""
+          init_from: str | None = None, progress: bool = True, log=print, retest: bool = False) -> dict:
+    """Train; returns a summary (best validation loss, steps, times). Raises TrainingError.
+
+    A resumed run with nothing left to train (its epochs done, early-stopped, or its step /
+    time budget spent) keeps the test split it already has in test.json unless `retest`."""
     workdir = Path(workdir).absolute()  # orbax needs absolute paths
     init_params = None
     if init_from:
@@ -416,6 +419,10 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
         raise TrainingError(f"only {len(splits['train'])} training pairs: fewer than --batch-size {tcfg.batch_size}")
     reason = "epochs"
     step = int(to_host(state.step))
+    first_step = step
+    early_stopped = resume and meta["bad_epochs"] >= tcfg.patience   # a finished run: no more epochs
+    if early_stopped:
+        reason = f"early stop ({tcfg.patience} epochs without validation improvement)"
     last_save = {"t": time.perf_counter(), "step": step}
 
     def save_due() -> bool:
@@ -432,7 +439,7 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
     with _graceful_stop(log, workdir) as stop:
         from tqdm import tqdm
 
-        while meta["epoch"] < tcfg.epochs:
+        while meta["epoch"] < tcfg.epochs and not early_stopped:
             epoch = meta["epoch"]
             it = iterate_batches(splits["train"].example, len(splits["train"]), tcfg.batch_size, dcfg.keypoints,
                                  shuffle=True, seed=tcfg.seed * 100003 + epoch,
@@ -498,7 +505,13 @@ def train(mcfg: MatcherConfig, dcfg: DataConfig, tcfg: TrainConfig, workdir: Pat
         viz.plot_curves(read_log(workdir / "log.jsonl") if (workdir / "log.jsonl").is_file() else [],
                         workdir / "curves.png", mcfg.match_threshold)
     test = None
-    if reason == "interrupt" and len(splits["test"]):
+    have_test = (workdir / "test.json").is_file()
+    if step == first_step and have_test and not retest:
+        # a resumed run with nothing left to train: its best model and test split are unchanged
+        test = json.loads((workdir / "test.json").read_text())
+        log(f"the run is finished ({reason}) and has nothing left to train; its test split is in "
+            f"{workdir / 'test.json'} (--retest runs it again)")
+    elif reason == "interrupt" and len(splits["test"]):
         # a scheduler's SIGTERM leaves seconds, not the minutes a test split takes; the test
         # split of a stopped run would also describe a model that is still training
         log("test split skipped (interrupted); it runs when the run finishes, e.g. after --resume")

@@ -275,7 +275,9 @@ def test_sigkill_sigterm_and_double_ctrl_c_at_random_moments_then_exact_resume(t
     final = subprocess.run(_cli(cache, wd, steps, "--resume"), capture_output=True, text=True, cwd=REPO,
                            env=env, timeout=600)
     assert final.returncode == 0, final.stdout + final.stderr
-    assert "test split (" in final.stdout + final.stderr  # the finished run evaluates its test split
+    # the run evaluates its test split when it finishes: in this call, or in an earlier one
+    # that reached max steps (then this resume keeps that test.json)
+    assert "test split (" in final.stdout + final.stderr or "has nothing left to train" in final.stdout, final.stdout
     assert json.loads((wd / "latest" / "jaxglue.json").read_text())["extra"]["step"] == steps, outcomes
     for a, b in zip(leaves(jaxglue.load(tmp_path / "straight" / "latest")), leaves(jaxglue.load(wd / "latest"))):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)

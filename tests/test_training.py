@@ -277,3 +277,25 @@ def test_chunked_gradient_equals_whole_batch_gradient(cache):
             # float32 summation order only; some leaves (key biases) have an exactly-zero gradient
             scale = max(float(np.abs(b).max()), 1e-3 * top)
             assert float(np.abs(a - b).max()) <= 1e-4 * scale
+
+
+def test_resuming_a_finished_run_keeps_its_test_split_unless_asked(tmp_path, cache):
+    """A run with nothing left to train (here: its step budget spent) is not evaluated on the
+    test split again at every --resume; retest=True (train.py --retest) does it."""
+    import os
+
+    wd = tmp_path / "fin"
+    run(tmp_path, cache, "fin", 2)
+    assert (wd / "test.json").is_file()
+    first = (wd / "test.json").read_text()
+    os.utime(wd / "test.json", (0, 0))
+    lines = []
+    tcfg = TrainConfig(batch_size=2, max_steps=2, val_pairs=4)
+    summary = train(MODEL, data_cfg(cache), tcfg, wd, resume=True, progress=False, log=lines.append)
+    assert any("has nothing left to train" in x and "--retest" in x for x in lines), lines
+    assert not any(x.startswith("test split (") for x in lines), lines
+    assert (wd / "test.json").stat().st_mtime == 0 and summary["test"] == json.loads(first)
+    lines.clear()
+    train(MODEL, data_cfg(cache), tcfg, wd, resume=True, progress=False, log=lines.append, retest=True)
+    assert any(x.startswith("test split (") for x in lines) and (wd / "test.json").stat().st_mtime > 0
+    assert json.loads((wd / "test.json").read_text()) == json.loads(first)   # same model, same numbers
