@@ -195,6 +195,9 @@ def prior_probes() -> list[Probe]:
         Probe("prior", "homography -H (the same map as H)", same_as_positive, "ok", check=bool),
         Probe("prior", "size_A = (0, 160)", lambda: priors.prior_from_homography(KA, KB, H, (0, 160), SIZE), "error",
               "size_A"),
+        Probe("prior", "+inf depth (a driver's 'no return') at every keypoint", d(depth_A=np.full(SIZE, np.inf,
+                                                                                            np.float32)), "ok",
+              check=lambda p: not np.asarray(p.valid_A).any()),
     ]
 
 
@@ -295,12 +298,41 @@ def checkpoint_probes(tmp: Path) -> list[Probe]:
         os.replace(c, tmp / f".renamed.old-{2 ** 22 + 99}")
         return jaxglue.load(c)
 
+    def damaged(name, damage):
+        def run():
+            c = jaxglue.save(PARAMS, tmp / name)
+            damage(c / "variables")
+            return jaxglue.load(c)
+        return run
+
+    def cut_biggest(v):
+        f = max((p for p in v.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
     P += [
         Probe("checkpoint", "flipped bytes in the array files", flipped, "error", "path"),
+        Probe("checkpoint", "variables/ deleted", damaged("novars", lambda v: __import__("shutil").rmtree(v)), "error",
+              "damaged"),
+        Probe("checkpoint", "variables/_METADATA deleted", damaged("nometa", lambda v: (v / "_METADATA").unlink()),
+              "error", "damaged"),
+        Probe("checkpoint", "an array file cut to half", damaged("cut", cut_biggest), "error", "damaged"),
+        Probe("checkpoint", "--resume of a run folder with format_version 99", lambda: future_run(tmp), "error",
+              "format_version 99"),
         Probe("checkpoint", "load after a kill between the two renames", killed_between_renames, "ok",
               check=lambda p: isinstance(p, jaxglue.MatcherParams)),
     ]
     return P
+
+
+def future_run(tmp: Path):
+    from jaxglue.train_state import check_workdir, configs_json
+    from jaxglue.training import CONFIG_CLASSES
+
+    cfgs = json.loads(json.dumps(configs_json(PARAMS.config, DataConfig(), TrainConfig())))
+    d = tmp / "futurerun"
+    d.mkdir(exist_ok=True)
+    (d / "config.json").write_text(json.dumps({**cfgs, "format_version": 99}))
+    return check_workdir(d, cfgs, True, CONFIG_CLASSES)
 
 
 def config_probes() -> list[Probe]:
@@ -315,7 +347,9 @@ def config_probes() -> list[Probe]:
                                ("max_pairs", 0, "--max-pairs"), ("test_frames", "tum=9:3", "--test-frames"))] + \
            [Probe("config", f"EvalConfig({k}={v!r})", lambda k=k, v=v: EvalConfig(**{k: v}), "error", flag)
             for k, v, flag in (("threshold", 1.5, "--threshold"), ("guided_radii", (-3.0,), "--guided-radius"),
-                               ("viz", -1, "--viz"))] + \
+                               ("viz", -1, "--viz"), ("protocol", "oracle", "--protocol"))] + \
+           [Probe("config", f"DataConfig({k}={v!r})", lambda k=k, v=v: DataConfig(**{k: v}), "error", k)
+            for k, v in (("nms_radius", -1.0), ("depth_tolerance", 1.5), ("fill_random", "yes"))] + \
            [Probe("config", f"MatcherConfig({k}={v!r})", lambda k=k, v=v: jaxglue.MatcherConfig(**{k: v}), "error", k)
             for k, v in (("layers", 0), ("heads", 3), ("attention", "soft"), ("sinkhorn_iterations", 0),
                          ("match_threshold", 1.0), ("sigma_init", 0.0))]
@@ -362,7 +396,23 @@ def reader_probes(tmp: Path) -> list[Probe]:
         (root / "associated.txt").write_text("# none\n")
         return read_eth3d(root)
 
-    P += [Probe("readers", "a depth map of another resolution", depth_size, "error", "depth map is 32x24"),
+    def cut_image():
+        root = write_tum_like(tmp / "cut")
+        s = read_eth3d(root)[0]
+        b = s.frames[2].image.read_bytes()
+        s.frames[2].image.write_bytes(b[: len(b) // 2])
+        return s.image(2)
+
+    def outside_path():
+        root = write_tum_like(tmp / "outside")
+        text = (root / "associated.txt").read_text()
+        first = text.splitlines()[0].split()
+        (root / "associated.txt").write_text(text.replace(first[1], "../../etc/passwd", 1))
+        return read_eth3d(root, allow_outside_paths=False)
+
+    P += [Probe("readers", "an image cut to half its bytes", cut_image, "error", "truncated"),
+          Probe("readers", "associated.txt naming ../../etc/passwd", outside_path, "error", "leaves the dataset folder"),
+          Probe("readers", "a depth map of another resolution", depth_size, "error", "depth map is 32x24"),
           Probe("readers", "an empty dataset folder", empty, "error", "empty"),
           Probe("readers", "a sequence without frames", no_frames, "error", "noframes"),
           Probe("readers", "a missing dataset folder", lambda: read_eth3d(tmp / "missing"), "error", "missing")]
