@@ -44,6 +44,7 @@ from jaxglue.metrics import MatchCounts, match_counts
 from jaxglue.model import MatcherConfig, MatcherParams, extract_matches, forward, init_variables, sigmas
 from jaxglue.parallel import any_process, barrier, device_mesh, gather, process_slice, shard, to_host
 from jaxglue.precision import describe_compute_dtype
+# the run folder's I/O lives in train_state; TrainState / TrainingError stay importable from here
 from jaxglue.train_state import (TrainingError, TrainState, append_log_row, check_workdir, configs_json,  # noqa: F401
                                  has_state, load_state, read_log, save_state)
 
@@ -106,7 +107,6 @@ class TrainConfig:
              "--save-every-steps", "an int >= 0 (0 = off)")
 
 
-# the types and run-folder helpers live in train_state; TrainState / TrainingError are part of this API
 CONFIG_CLASSES = {"data": DataConfig, "train": TrainConfig}   # check_workdir fills fields a saved config predates
 
 
