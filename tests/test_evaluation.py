@@ -316,9 +316,11 @@ def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
     assert json.loads((run / "config.json").read_text())["data"]["epipolar_labels"] is True
     assert jaxglue.load(run / "best", compute_dtype=None).config.compute_dtype == "bfloat16"  # as trained
     assert jaxglue.load(run / "best").config.compute_dtype == "auto"  # what inference runs with
-    # the bf16-trained weights also run in float32: one row per requested dtype
+    # the bf16-trained weights also run in float32: one row per requested dtype. The project
+    # protocol: with 64 raw keypoints (standard) no tiny pair reaches the 50 GT matches mining asks
     r = cli("evaluate.py", "--ckpt", str(run), "--out", str(out), "--viz", "1", "--no-progress",
-            "--prior-noise", "dataset,1/2", "--compute-dtype", "bfloat16", "float32", "--pose-repeats", "2")
+            "--prior-noise", "dataset,1/2", "--compute-dtype", "bfloat16", "float32", "--pose-repeats", "2",
+            "--protocol", "project")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| method |" in r.stdout and "mutual NN" in r.stdout
     res = json.loads((out / "results.json").read_text())
