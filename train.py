@@ -50,8 +50,15 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="synthetic | eth3d | tum | interiornet | hpatches | homography, or several joined by commas")
     d.add_argument("--data-root", default=None, help="dataset folder(s), comma-separated, one per non-synthetic dataset")
     d.add_argument("--cache-dir", default=DataConfig.cache_dir, help="generated data, features and pair lists")
-    d.add_argument("--keypoints", type=int, default=DataConfig.keypoints, help="keypoints per image (random fill when fewer)")
+    d.add_argument("--keypoints", type=int, default=DataConfig.keypoints,
+                   help="keypoints per image (the detector's strongest; random fill-in when fewer and --fill)")
     d.add_argument("--extractor", choices=("sift", "orb"), default=DataConfig.extractor)
+    d.add_argument("--nms-radius", type=float, default=DataConfig.nms_radius,
+                   help="greedy NMS radius in px over the detections; 0 = the detector's raw top-N as users pass "
+                        "them (duplicate positions with other orientations kept; the standard protocol's keypoints)")
+    d.add_argument("--fill", action=argparse.BooleanOptionalAction, default=DataConfig.fill_random,
+                   help="fill images with fewer detections up to --keypoints with random points (--no-fill: pad "
+                        "with masked rows instead, as jaxglue.match does)")
     d.add_argument("--max-pairs", type=int, default=None, help="pairs per sequence (default: the paper's per dataset)")
     d.add_argument("--max-eval-pairs", type=int, default=None,
                    help="pairs per sequence in the validation and test splits (default: as --max-pairs)")
@@ -159,6 +166,7 @@ def main(argv=None) -> int:
                              sigma_init=args.sigma_init, compute_dtype=args.compute_dtype)
         dcfg = DataConfig(dataset=args.dataset, data_root=args.data_root, cache_dir=args.cache_dir,
                           keypoints=args.keypoints, extractor=args.extractor, max_pairs=args.max_pairs,
+                          nms_radius=args.nms_radius, fill_random=args.fill,
                           max_eval_pairs=args.max_eval_pairs,
                           synthetic_sequences=args.synthetic_sequences, synthetic_duration_s=args.synthetic_duration,
                           synthetic_texture_dir=args.texture_dir, prior_noise_deg=args.prior_noise_deg,

@@ -1,0 +1,90 @@
+"""Every matcher the tracker can run, behind one call: ``matcher(feat_A, feat_B, prior, size)``.
+
+A matcher takes the keyframe's and the new frame's :class:`~jaxglue.features.Features`, the
+motion prior for the pair (a :class:`~jaxglue.prior.Prior` or None when the motion estimate is
+missing, e.g. an IMU gap) and the image size (H, W), and returns ``matches0 [N_A]`` int (-1 =
+unmatched). Names (``MATCHERS``):
+
+* ``jaxglue``: :func:`jaxglue.match` with the prior (``prior=None`` when it is missing).
+* ``jaxglue-noprior``: the same model, always ``prior=None``.
+* ``mnn``: mutual nearest neighbour in descriptor space.
+* ``flann``: FLANN 2-NN with Lowe's ratio test at 0.7 (not one-to-one).
+* ``guided7`` / ``guided15``: nearest descriptor within 7 / 15 px of the prior's prediction
+  (ratio 0.9); without a prior they have nothing to search around and match nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from jaxglue import baselines
+from jaxglue.api import match as jaxglue_match
+from jaxglue.features import Features
+from jaxglue.model import MatcherParams
+from jaxglue.prior import Prior
+
+MATCHERS = ("jaxglue", "jaxglue-noprior", "mnn", "flann", "guided7", "guided15")
+NEEDS_MODEL = ("jaxglue", "jaxglue-noprior")
+
+
+@dataclasses.dataclass(frozen=True)
+class JaxglueMatcher:
+    """The learned matcher; ``use_prior=False`` is ``prior=None`` on every pair."""
+
+    params: MatcherParams
+    use_prior: bool = True
+    threshold: float | None = None   # None: the model's match_threshold
+    name: str = "jaxglue"
+
+    @property
+    def uses_prior(self) -> bool:
+        return self.use_prior
+
+    def __call__(self, fa: Features, fb: Features, prior: Prior | None, size: tuple[int, int]) -> np.ndarray:
+        res = jaxglue_match(self.params, (fa.kpts, fb.kpts), (fa.desc, fb.desc),
+                            prior if self.use_prior else None, image_size=size, threshold=self.threshold)
+        return np.asarray(res.matches0, np.int64)
+
+
+@dataclasses.dataclass(frozen=True)
+class DescriptorMatcher:
+    """Mutual NN (``kind="mnn"``) or the FLANN ratio test (``kind="flann"``)."""
+
+    kind: str
+    name: str = ""
+    uses_prior = False
+
+    def __call__(self, fa: Features, fb: Features, prior: Prior | None, size: tuple[int, int]) -> np.ndarray:
+        if self.kind == "mnn":
+            return baselines.mutual_nearest_neighbour(fa.desc, fb.desc)
+        return baselines.flann_ratio_match(fa.desc, fb.desc, ratio=0.7)
+
+
+@dataclasses.dataclass(frozen=True)
+class GuidedMatcher:
+    """Nearest descriptor within ``radius_px`` of the prior's prediction of each keypoint."""
+
+    radius_px: float
+    name: str = ""
+    uses_prior = True
+
+    def __call__(self, fa: Features, fb: Features, prior: Prior | None, size: tuple[int, int]) -> np.ndarray:
+        if prior is None:  # nothing to search around: the frame is left to the tracker's loss rule
+            return np.full(len(fa.kpts), -1, np.int64)
+        return baselines.guided_match(fa.desc, fb.desc, fb.kpts, np.asarray(prior.pred_AB),
+                                      np.asarray(prior.valid_A), self.radius_px)
+
+
+def make_matcher(name: str, params: MatcherParams | None = None, threshold: float | None = None):
+    """The matcher called `name` (one of ``MATCHERS``); the two jaxglue ones need `params`."""
+    if name not in MATCHERS:
+        raise ValueError(f"matcher: unknown {name!r}; choose from {', '.join(MATCHERS)}")
+    if name in NEEDS_MODEL:
+        if params is None:
+            raise ValueError(f"matcher {name!r}: needs model params (jaxglue.load(...))")
+        return JaxglueMatcher(params, use_prior=name == "jaxglue", threshold=threshold, name=name)
+    if name in ("mnn", "flann"):
+        return DescriptorMatcher(name, name=name)
+    return GuidedMatcher(float(name.removeprefix("guided")), name=name)

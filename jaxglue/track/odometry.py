@@ -1,0 +1,293 @@
+"""The tracking loop: keyframe-based RGB-D visual odometry on any matcher.
+
+For each new frame (every ``step``-th frame of the sequence):
+
+1. features of the new image (``jaxglue.features.extract``; cached per frame in a
+   :class:`FeatureStore`, so several matchers share one extraction),
+2. the motion prior: the motion model predicts the new pose, and ``jaxglue.prior_from_depth``
+   warps the keyframe's keypoints with the keyframe's depth under the predicted
+   keyframe-to-new motion (no prior in an IMU gap),
+3. matching keyframe -> new frame with the chosen matcher,
+4. PnP-RANSAC (OpenCV ``solvePnPRansac``, started at the prediction) on the keyframe's
+   back-projected keypoints, then a motion-only Levenberg-Marquardt refinement on the inliers
+   (``refine``),
+5. a new keyframe when the inliers fall below ``keyframe_min_inliers`` or the median image
+   motion of the inliers exceeds ``keyframe_max_parallax_px``.
+
+A frame is *lost* when PnP fails or keeps fewer than ``min_inliers`` inliers (a blank image, a
+matcher that finds nothing): its pose is the motion model's prediction from the previous pose,
+the record says why, and the frame becomes the keyframe when it has enough keypoints with depth
+(re-initialisation), so tracking continues.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Callable, NamedTuple
+
+import cv2
+import numpy as np
+
+from jaxglue.data.common import DataError, Sequence
+from jaxglue.features import FeatureConfig, Features, extract
+from jaxglue.prior import prior_from_depth
+from jaxglue.track.motion import ImuModel, make_motion
+
+MIN_DEPTH_M, MAX_DEPTH_M = 0.1, 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerConfig:
+    """Everything that decides a tracking run (written to the run folder's config.json)."""
+
+    extractor: str = "sift"
+    keypoints: int = 512
+    nms_radius: float = 0.0            # px; 0 = the detector's raw top-N, as users pass them
+    motion: str = "imu"                # "imu" (GT increment + IMU-model error) | "constant-velocity"
+    imu: ImuModel = ImuModel()
+    step: int = 1                      # track every step-th frame
+    min_inliers: int = 15              # fewer PnP inliers = lost
+    ransac_px: float = 3.0
+    ransac_iterations: int = 200
+    refine: bool = True                # motion-only LM on the inliers
+    keyframe_min_inliers: int = 100
+    keyframe_max_parallax_px: float = 40.0
+
+    def __post_init__(self):
+        if self.motion not in ("imu", "constant-velocity"):
+            raise ValueError(f"TrackerConfig.motion: expected 'imu' or 'constant-velocity', got {self.motion!r}")
+        for name, lo in (("keypoints", 1), ("step", 1), ("min_inliers", 4), ("ransac_iterations", 1),
+                         ("keyframe_min_inliers", 4)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"TrackerConfig.{name}: expected an int >= {lo}, got {v!r}")
+        for name in ("ransac_px", "keyframe_max_parallax_px", "nms_radius"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (name == "ransac_px" and v == 0):
+                raise ValueError(f"TrackerConfig.{name}: expected a finite number >= 0 (> 0 for ransac_px), got {v!r}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @property
+    def features(self) -> FeatureConfig:
+        return FeatureConfig(extractor=self.extractor, max_keypoints=self.keypoints, nms_radius=float(self.nms_radius))
+
+
+class FeatureStore:
+    """Features of each frame of one sequence, extracted once (with the time it took)."""
+
+    def __init__(self, seq: Sequence, cfg: FeatureConfig):
+        self.seq, self.cfg = seq, cfg
+        self._feats: dict[int, tuple[Features, float]] = {}
+
+    def get(self, k: int) -> tuple[Features, float]:
+        """(features of frame k, extraction ms)."""
+        if k not in self._feats:
+            img = self.seq.image(k)
+            t0 = time.perf_counter()
+            f = extract(img, self.cfg)
+            self._feats[k] = (f, 1e3 * (time.perf_counter() - t0))
+        return self._feats[k]
+
+
+class FrameRecord(NamedTuple):
+    """What happened at one tracked frame (a row of the run folder's frames.csv)."""
+
+    frame: int              # index in the sequence
+    timestamp: float
+    keyframe: int           # the keyframe it was matched against (-1 for the first frame)
+    keypoints: int
+    with_prior: bool
+    matches: int
+    inliers: int
+    lost: bool
+    new_keyframe: bool
+    ms_features: float
+    ms_prior: float
+    ms_match: float
+    ms_pnp: float
+    note: str
+
+    @property
+    def ms_total(self) -> float:
+        return self.ms_features + self.ms_prior + self.ms_match + self.ms_pnp
+
+
+@dataclasses.dataclass
+class TrackResult:
+    """A tracked sequence: frames [F], times t [F] s, estimated poses [F, 4, 4], GT poses."""
+
+    matcher: str
+    frames: np.ndarray
+    t: np.ndarray
+    poses: np.ndarray
+    gt: np.ndarray
+    records: list[FrameRecord]
+    # the tracked frame with the fewest inliers: {"frame", "keyframe", "kpts_kf", "kpts", "matches0",
+    # "inlier0"} (matches0 / inlier0 over the keyframe's keypoints), for the picture of the run
+    worst: dict | None = None
+
+    @property
+    def losses(self) -> int:
+        return sum(r.lost for r in self.records)
+
+
+class _Keyframe(NamedTuple):
+    k: int
+    pose: np.ndarray
+    feats: Features
+    xyz: np.ndarray      # [N, 3] back-projected keypoints in the keyframe camera (NaN: no depth)
+    depth: np.ndarray    # [H, W] metres, for the prior's warp
+
+
+def _backproject(feats: Features, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """[N, 3] camera points of the keypoints at their nearest depth pixel (NaN without depth)."""
+    H, W = depth.shape
+    u = np.clip(np.rint(feats.kpts[:, 0]).astype(int), 0, W - 1)
+    v = np.clip(np.rint(feats.kpts[:, 1]).astype(int), 0, H - 1)
+    z = depth[v, u].astype(np.float64)
+    ok = np.isfinite(z) & (z > MIN_DEPTH_M) & (z < MAX_DEPTH_M)
+    x = (feats.kpts[:, 0] - K[0, 2]) / K[0, 0] * z
+    y = (feats.kpts[:, 1] - K[1, 2]) / K[1, 1] * z
+    xyz = np.stack([x, y, z], 1)
+    xyz[~ok] = np.nan
+    return xyz
+
+
+def _pnp(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_guess: np.ndarray, cfg: TrackerConfig
+         ) -> tuple[np.ndarray | None, np.ndarray]:
+    """(T_kf_to_new [4, 4] or None, inlier indices) from 3D keyframe points and 2D observations."""
+    if len(X) < 6:
+        return None, np.zeros(0, int)
+    rvec = cv2.Rodrigues(np.ascontiguousarray(T_guess[:3, :3]))[0]
+    tvec = T_guess[:3, 3].reshape(3, 1).copy()
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(X, uv, K, None, rvec, tvec, useExtrinsicGuess=True,
+                                             iterationsCount=cfg.ransac_iterations, reprojectionError=cfg.ransac_px,
+                                             confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or inl is None:
+        return None, np.zeros(0, int)
+    inl = inl.ravel()
+    if cfg.refine and len(inl) >= 6:
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], K, None, rvec, tvec)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return T, inl
+
+
+def _parallax(kf: _Keyframe, feats: Features, ia_inl: np.ndarray, m0: np.ndarray) -> float:
+    """Median image motion (px) of the inlier matches between the keyframe and the new frame."""
+    if len(ia_inl) == 0:
+        return 0.0
+    return float(np.median(np.linalg.norm(feats.kpts[m0[ia_inl]] - kf.feats.kpts[ia_inl], axis=1)))
+
+
+def _depth_or_none(seq: Sequence, k: int) -> np.ndarray | None:
+    if seq.frames[k].depth is None:
+        return None
+    try:
+        return seq.depth(k)
+    except DataError:
+        return None
+
+
+def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig(), *,
+          frames: range | None = None, store: FeatureStore | None = None,
+          imu_gaps: set[int] | frozenset[int] = frozenset(), progress: bool = False,
+          name: str | None = None) -> TrackResult:
+    """Track `frames` of `seq` (default: all, every ``cfg.step``-th) with `matcher`.
+
+    Args:
+      seq: an RGB-D sequence with GT poses (``jaxglue.data`` readers); the first tracked frame
+        starts at its GT pose, every later pose is estimated.
+      matcher: a :mod:`jaxglue.track.matchers` matcher (``make_matcher(name, params)``).
+      store: a :class:`FeatureStore` to share features between runs on the same sequence.
+      imu_gaps: sequence frame indices whose motion prior is dropped (the matcher gets None;
+        the PnP start is the constant-velocity prediction).
+    Returns:
+      :class:`TrackResult`.
+    """
+    frames = list(frames if frames is not None else range(0, len(seq), cfg.step))
+    if len(frames) < 2:
+        raise ValueError(f"frames: need at least 2 frames to track, got {len(frames)}")
+    if any(not 0 <= k < len(seq) for k in frames):
+        raise ValueError(f"frames: indices must lie in [0, {len(seq)}) for sequence {seq.name}")
+    gt = [seq.frames[k].pose for k in frames]
+    if any(p is None for p in gt):
+        raise ValueError(f"sequence {seq.name}: every tracked frame needs a GT pose (for the start and the metrics)")
+    store = store or FeatureStore(seq, cfg.features)
+    if store.cfg != cfg.features:
+        raise ValueError(f"store: features of {store.cfg}, but the tracker config asks for {cfg.features}")
+    motion = make_motion(cfg.motion, seq, cfg.imu)
+    fallback = make_motion("constant-velocity", seq)
+    K = np.asarray(seq.K, np.float64)
+    H, W = seq.image_size
+    name = name or getattr(matcher, "name", type(matcher).__name__)
+
+    f0, ms0 = store.get(frames[0])
+    depth0 = _depth_or_none(seq, frames[0])
+    if depth0 is None:
+        raise ValueError(f"sequence {seq.name}: the first tracked frame ({frames[0]}) has no usable depth")
+    kf = _Keyframe(frames[0], np.asarray(gt[0], np.float64), f0, _backproject(f0, depth0, K), depth0)
+    poses, times = [kf.pose], [seq.frames[frames[0]].timestamp]
+    records = [FrameRecord(frames[0], times[0], -1, len(f0.kpts), False, 0, 0, False, True, ms0, 0, 0, 0, "start at GT")]
+    worst = None
+    it = frames[1:]
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(it, desc=f"track {seq.name} [{name}]", unit="frame", leave=False)
+    for k_prev, k in zip(frames[:-1], it):
+        t_new = seq.frames[k].timestamp
+        feats, ms_feat = store.get(k)
+        gap = k in imu_gaps
+        model = fallback if gap else motion
+        pred = model.predict(poses, times, t_new, k_prev, k)
+        T_guess = np.linalg.inv(pred) @ kf.pose          # keyframe camera -> new camera
+        note, prior, ms_prior, ms_match, ms_pnp = "", None, 0.0, 0.0, 0.0
+        m0 = np.full(len(kf.feats.kpts), -1, np.int64)
+        if len(feats.kpts) == 0 or len(kf.feats.kpts) == 0:
+            note = "no keypoints in the new frame"
+        else:
+            t0 = time.perf_counter()
+            if not gap and getattr(matcher, "uses_prior", True):   # a descriptor matcher skips the warp
+                prior = prior_from_depth(kf.feats.kpts, feats.kpts, kf.depth, None, K, K, T_guess,
+                                         size_A=(H, W), size_B=(H, W), depth_mode="nearest")
+            t1 = time.perf_counter()
+            m0 = np.asarray(matcher(kf.feats, feats, prior, (H, W)))
+            t2 = time.perf_counter()
+            ms_prior, ms_match = 1e3 * (t1 - t0), 1e3 * (t2 - t1)
+        ia = np.flatnonzero((m0 >= 0) & np.all(np.isfinite(kf.xyz), 1))
+        T, inl = None, np.zeros(0, int)
+        if len(ia):
+            t0 = time.perf_counter()
+            T, inl = _pnp(kf.xyz[ia], feats.kpts[m0[ia]].astype(np.float64), K, T_guess, cfg)
+            ms_pnp = 1e3 * (time.perf_counter() - t0)
+        lost = T is None or len(inl) < cfg.min_inliers
+        if lost:
+            note = note or (f"PnP failed ({len(ia)} matches with depth)" if T is None
+                            else f"{len(inl)} inliers < {cfg.min_inliers}")
+            note += "; pose = motion prediction from the previous pose"
+            pose = pred
+        else:
+            pose = kf.pose @ np.linalg.inv(T)
+        if worst is None or len(inl) < worst["n"]:
+            inlier0 = np.zeros(len(m0), bool)
+            inlier0[ia[inl]] = True
+            worst = {"n": len(inl), "frame": k, "keyframe": kf.k, "kpts_kf": kf.feats.kpts, "kpts": feats.kpts,
+                     "matches0": m0, "inlier0": inlier0}
+        kf_used, new_kf = kf.k, False
+        if lost or len(inl) < cfg.keyframe_min_inliers or _parallax(kf, feats, ia[inl], m0) > cfg.keyframe_max_parallax_px:
+            depth = _depth_or_none(seq, k)
+            if depth is not None and len(feats.kpts):
+                xyz = _backproject(feats, depth, K)
+                if np.isfinite(xyz[:, 0]).sum() >= cfg.min_inliers:
+                    kf, new_kf = _Keyframe(k, pose, feats, xyz, depth), True
+            if lost and not new_kf:
+                note += "; keyframe kept (too few keypoints with depth)"
+        poses.append(pose)
+        times.append(t_new)
+        records.append(FrameRecord(k, t_new, kf_used, len(feats.kpts), prior is not None, int((m0 >= 0).sum()), int(len(inl)), lost,
+                                   new_kf, ms_feat, ms_prior, ms_match, ms_pnp, note))
+    return TrackResult(name, np.asarray(frames), np.asarray(times), np.stack(poses), np.stack(gt), records, worst)

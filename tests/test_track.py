@@ -1,0 +1,213 @@
+"""jaxglue.track: trajectories and their metrics (against evo), motion models, and the tracker
+on a generated sequence with a known trajectory, a blank frame, an IMU gap and real TUM frames."""
+
+from __future__ import annotations
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from jaxglue.data import read_eth3d
+from jaxglue.data import synthetic as S
+from jaxglue.data.tum_format import read_tum as read_tum_dataset
+from jaxglue.track import (ConstantVelocity, ImuIncrement, ImuModel, TrackerConfig, align_rigid, ate_rmse, make_matcher,
+                           read_tum, rpe_rmse, track, trajectory_errors, write_tum)
+from jaxglue.track.__main__ import main as track_main
+from jaxglue.track.trajectory import evo_available, evo_errors, rotmat_to_quat_xyzw
+
+
+def _random_poses(rng, n, step_deg=2.0, step_m=0.03):
+    """A smooth random camera-to-world trajectory [n, 4, 4]."""
+    poses = [np.eye(4)]
+    for _ in range(n - 1):
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(np.deg2rad(step_deg) * rng.normal(size=(3, 1)))[0]
+        T[:3, 3] = step_m * rng.normal(size=3)
+        poses.append(poses[-1] @ T)
+    return np.stack(poses)
+
+
+def _noisy(rng, poses, deg=0.5, m=0.01):
+    out = []
+    for P in poses:
+        E = np.eye(4)
+        E[:3, :3] = cv2.Rodrigues(np.deg2rad(deg) * rng.normal(size=(3, 1)))[0]
+        E[:3, 3] = m * rng.normal(size=3)
+        out.append(P @ E)
+    return np.stack(out)
+
+
+def test_quaternion_and_tum_file_roundtrip(tmp_path, rng):
+    poses = _random_poses(rng, 40, step_deg=40)      # large rotations: every Shepperd branch
+    t = 1e9 + np.arange(40) / 30.0
+    for P in poses:
+        q = rotmat_to_quat_xyzw(P[:3, :3])
+        assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
+    t2, p2 = read_tum(write_tum(tmp_path / "traj.txt", t, poses))
+    np.testing.assert_allclose(t2, t, atol=2e-6)
+    np.testing.assert_allclose(p2, poses, atol=1e-7)
+
+
+def test_alignment_recovers_a_known_rigid_transform(rng):
+    gt = _random_poses(rng, 50)
+    S_true = np.eye(4)
+    S_true[:3, :3] = cv2.Rodrigues(np.array([[0.3], [-1.0], [2.0]]))[0]
+    S_true[:3, 3] = [1.0, -2.0, 0.5]
+    est = np.linalg.inv(S_true) @ gt                  # the same trajectory in another world frame
+    np.testing.assert_allclose(align_rigid(est[:, :3, 3], gt[:, :3, 3]), S_true, atol=1e-9)
+    assert ate_rmse(est, gt) < 1e-9
+    rt, rr = rpe_rmse(est, gt, 5)                      # relative motions do not see the world frame
+    assert rt < 1e-9 and rr < 1e-5
+
+
+def test_rpe_of_a_constant_per_frame_error_is_analytic(rng):
+    gt = _random_poses(rng, 30)
+    E = np.eye(4)
+    E[:3, 3] = [0.01, 0.0, 0.0]                        # every step 1 cm too far along the camera's x
+    est = [gt[0]]
+    for i in range(1, 30):
+        est.append(est[-1] @ (np.linalg.inv(gt[i - 1]) @ gt[i]) @ E)
+    rt, rr = rpe_rmse(np.stack(est), gt, 1)
+    assert abs(rt - 0.01) < 1e-9 and rr < 1e-5
+
+
+@pytest.mark.skipif(not evo_available(), reason="evo is not installed (pip install 'jaxglue[track]')")
+def test_own_ate_and_rpe_agree_with_evo(rng):
+    gt = _random_poses(rng, 120)
+    t = np.arange(120) / 10.0
+    est = _noisy(rng, gt)
+    S_ = np.eye(4)
+    S_[:3, :3] = cv2.Rodrigues(np.array([[0.2], [0.1], [-0.4]]))[0]
+    S_[:3, 3] = [0.3, 0.1, -0.2]
+    est = S_ @ est                                      # an unaligned estimate
+    ours, theirs = trajectory_errors(t, est, gt), evo_errors(t, est, gt)
+    assert ours.delta_frames == theirs.delta_frames == 10
+    assert ours.ate_m > 0.005
+    np.testing.assert_allclose([ours.ate_m, ours.rpe_m, ours.rpe_deg], [theirs.ate_m, theirs.rpe_m, theirs.rpe_deg],
+                               rtol=1e-6)
+
+
+def test_constant_velocity_repeats_the_last_motion(rng):
+    poses = _random_poses(rng, 2, step_deg=5, step_m=0.1)
+    step = np.linalg.inv(poses[0]) @ poses[1]
+    pred = ConstantVelocity().predict(list(poses), [0.0, 0.1], 0.2, 1, 2)
+    np.testing.assert_allclose(pred, poses[1] @ step, atol=1e-12)
+    half = ConstantVelocity().predict(list(poses), [0.0, 0.1], 0.15, 1, 2)   # half the time step
+    rel = np.linalg.inv(poses[1]) @ half            # rotation by half the angle, half the translation
+    np.testing.assert_allclose(cv2.Rodrigues(np.ascontiguousarray(rel[:3, :3]))[0],
+                               0.5 * cv2.Rodrigues(np.ascontiguousarray(step[:3, :3]))[0], atol=1e-12)
+    np.testing.assert_allclose(rel[:3, 3], 0.5 * step[:3, 3], atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def syn_dir(tmp_path_factory):
+    # 1 s of the synthetic world at 30 Hz, ideal images: the trajectory is known exactly
+    cfg = S.SyntheticConfig(sequences=1, duration_s=1.0, imu_noise=None, photometric=None, seed=3)
+    return S.generate(tmp_path_factory.mktemp("track-syn"), cfg)[0]
+
+
+@pytest.fixture(scope="module")
+def syn(syn_dir):
+    return read_eth3d(syn_dir)[0]
+
+
+def test_imu_increment_is_gt_without_error_and_biased_by_the_stated_gyro_bias(syn):
+    exact = ImuIncrement(syn, ImuModel(gyro_noise_density=0, accel_noise_density=0, gyro_bias_dps=0,
+                                       velocity_error_mps=0))
+    P = [f.pose for f in syn.frames]
+    t = [f.timestamp for f in syn.frames]
+    pred = exact.predict([P[4]], [t[4]], t[7], 4, 7)
+    np.testing.assert_allclose(pred, P[7], atol=1e-9)
+    biased = ImuIncrement(syn, ImuModel(gyro_noise_density=0, accel_noise_density=0, gyro_bias_dps=3.0,
+                                        velocity_error_mps=0.05))
+    pred = biased.predict([P[4]], [t[4]], t[7], 4, 7)
+    E = np.linalg.inv(P[7]) @ pred
+    dt = t[7] - t[4]
+    angle = np.degrees(np.linalg.norm(cv2.Rodrigues(np.ascontiguousarray(E[:3, :3]))[0]))
+    assert abs(angle - 3.0 * dt) < 1e-6                              # bias x time
+    assert abs(np.linalg.norm(E[:3, 3]) - 0.05 * dt) < 1e-3 * dt      # velocity error x time
+    # the white-noise part is drawn from the preintegration covariance: it grows with the interval
+    noisy = ImuIncrement(syn, ImuModel())
+    c1, c2 = noisy.increment_covariance(t[0], t[3]), noisy.increment_covariance(t[0], t[15])
+    assert np.all(np.diag(c2)[:3] > np.diag(c1)[:3]) and np.all(np.diag(c1) >= 0)
+
+
+def test_tracker_recovers_the_generated_trajectory(syn):
+    res = track(syn, make_matcher("mnn"), TrackerConfig(step=2))
+    assert res.losses == 0 and len(res.t) == 15
+    assert ate_rmse(res.poses, res.gt) < 0.01                        # metres, over 1 s of motion
+    rt, rr = rpe_rmse(res.poses, res.gt, 3)
+    assert rt < 0.01 and rr < 0.5
+    assert min(r.inliers for r in res.records[1:]) >= 50
+    assert all(r.keyframe >= 0 for r in res.records[1:])
+
+
+def test_tracker_with_the_shipped_model_and_its_prior(syn):
+    import jaxglue
+
+    params = jaxglue.load("pretrained")
+    res = track(syn, make_matcher("jaxglue", params), TrackerConfig(step=3))
+    assert res.losses == 0 and ate_rmse(res.poses, res.gt) < 0.02
+    assert all(r.with_prior for r in res.records[1:])
+    none = track(syn, make_matcher("jaxglue-noprior", params), TrackerConfig(step=3))
+    assert not any(r.with_prior for r in none.records[1:])
+
+
+def test_a_blank_frame_is_lost_and_an_imu_gap_is_survived(syn_dir, tmp_path):
+    d = tmp_path / "seq"
+    shutil.copytree(syn_dir, d)
+    seq = read_eth3d(d)[0]
+    blank = 12
+    img = cv2.imread(str(seq.frames[blank].image))
+    cv2.imwrite(str(seq.frames[blank].image), np.zeros_like(img))
+    gaps = {8, 9, 10}
+    res = track(seq, make_matcher("guided15"), TrackerConfig(step=2), imu_gaps=gaps)
+    by_frame = {r.frame: r for r in res.records}
+    assert by_frame[blank].lost and "no keypoints" in by_frame[blank].note
+    assert not by_frame[blank].new_keyframe                          # nothing to re-initialise from
+    # guided search has nothing to search around in the gap: lost, but it says so and goes on
+    assert all(not by_frame[k].with_prior for k in (8, 10))
+    assert all(by_frame[k].lost for k in (8, 10))
+    later = [r for r in res.records if r.frame > blank]
+    assert later and not any(r.lost for r in later)
+    assert np.all(np.isfinite(res.poses))
+    # a descriptor matcher does not need the prior: the gap costs it nothing
+    res = track(seq, make_matcher("mnn"), TrackerConfig(step=2), imu_gaps=gaps)
+    assert [r.frame for r in res.records if r.lost] == [blank]
+
+
+def test_cli_writes_a_run_folder_and_refuses_a_foreign_one(syn_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = track_main(["--dataset", "eth3d", "--data-root", str(syn_dir), "--step", "3", "--matchers", "mnn,guided7",
+                     "--out", str(out), "--no-progress"])
+    assert rc == 0
+    for f in ("config.json", "groundtruth.txt", "summary.json", "summary.md", "trajectories.png", "inliers.png",
+              "mnn/trajectory.txt", "mnn/frames.csv", "guided7/worst.png"):
+        assert (out / f).is_file(), f
+    t_est, p_est = read_tum(out / "mnn" / "trajectory.txt")
+    t_gt, p_gt = read_tum(out / "groundtruth.txt")
+    assert len(t_est) == len(t_gt) == 10 and ate_rmse(p_est, p_gt) < 0.01
+    assert "| mnn |" in capsys.readouterr().out
+    # again into its own folder: fine; into a folder that is not a run folder: refused, untouched
+    assert track_main(["--dataset", "eth3d", "--data-root", str(syn_dir), "--step", "5", "--matchers", "mnn",
+                       "--out", str(out), "--no-progress"]) == 0
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    assert track_main(["--dataset", "eth3d", "--data-root", str(syn_dir), "--matchers", "mnn", "--out", str(foreign),
+                       "--no-progress"]) == 2
+    assert "refusing" in capsys.readouterr().err
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+    assert track_main(["--dataset", "eth3d", "--data-root", str(syn_dir), "--matchers", "sift-nn",
+                       "--out", str(tmp_path / "x")]) == 2
+    assert track_main(["--dataset", "eth3d", "--data-root", str(syn_dir), "--frames", "20:10",
+                       "--out", str(tmp_path / "y")]) == 2
+
+
+def test_tracker_on_real_tum_frames(shared_data):
+    seq = read_tum_dataset(shared_data / "tum_fr1_rpy")[0]
+    res = track(seq, make_matcher("mnn"), TrackerConfig(step=3))
+    assert res.losses == 0
+    assert ate_rmse(res.poses, res.gt) < 0.03        # measured 0.013 m over these 3 s
