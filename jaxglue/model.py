@@ -37,6 +37,7 @@ from jaxglue.sinkhorn import NEG, log_optimal_transport, optimal_transport_scali
 Array = jax.Array
 NORMS = ("layer", "none")
 KEYPOINT_SCORES = ("ignored", "detector")
+DESCRIPTOR_NORMS = ("l2", "none")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +45,10 @@ class MatcherConfig:
     """Every model knob, with the paper's defaults (2 layers, 1 head, probabilistic prior)."""
 
     descriptor_dim: int = 128          # C: input descriptor size (SIFT 128, SuperPoint 256)
+    # "l2": the model divides every descriptor by its L2 norm first, as the features it was
+    # trained on are (jaxglue.features, SuperPoint), so cv2.SIFT's raw descriptors (norm ~512)
+    # and unit ones give the same matches; "none": descriptors are used as given
+    descriptor_norm: str = "l2"
     model_dim: int = 256               # D: a linear input projection is added when C != D
     layers: int = 2                    # L: each layer is one self step and one cross step
     heads: int = 1                     # 1 for the prior modes (paper); 4 for SuperGlue
@@ -82,6 +87,7 @@ class MatcherConfig:
                 raise ValueError(f"MatcherConfig.{field}: expected {what}, got {getattr(self, field)!r}")
 
         need(self.descriptor_dim > 0, "descriptor_dim", "a positive int")
+        need(self.descriptor_norm in DESCRIPTOR_NORMS, "descriptor_norm", f"one of {DESCRIPTOR_NORMS}")
         need(self.model_dim > 0, "model_dim", "a positive int")
         need(self.layers >= 1, "layers", "at least 1")
         need(self.heads >= 1 and self.model_dim % self.heads == 0, "heads",
@@ -144,12 +150,14 @@ LEGACY_FIELDS = {
     "sinkhorn_mode": "log",          # the only Sinkhorn before the scaling-domain one
     "compute_dtype": "float32",
     "sinkhorn_unroll": 1,            # changes the loop, not the result
+    # every earlier model was trained on unit descriptors: normalising is what they expect
+    "descriptor_norm": "l2",
 }
 _FIELD_TYPES = {"descriptor_dim": int, "model_dim": int, "layers": int, "heads": int, "attention": str,
                 "keypoint_encoder": bool, "keypoint_encoder_layers": tuple, "keypoint_scores": str,
                 "mlp_norm": str, "sinkhorn_iterations": int, "sinkhorn_mode": str, "match_threshold": float,
                 "sinkhorn_unroll": int, "sigma_init": float, "direct_sigma": float, "bin_score_init": float,
-                "compute_dtype": str}
+                "compute_dtype": str, "descriptor_norm": str}
 
 
 @flax.struct.dataclass
@@ -249,6 +257,8 @@ class Matcher(nn.Module):
         # "auto" becomes this machine's product dtype here, at trace time
         cfg = dataclasses.replace(self.config, compute_dtype=resolve_compute_dtype(self.config.compute_dtype))
         f0, f1 = batch.desc0, batch.desc1
+        if cfg.descriptor_norm == "l2":   # padded rows are 0 and stay 0
+            f0, f1 = (f * jax.lax.rsqrt(jnp.maximum(jnp.sum(f * f, -1, keepdims=True), 1e-24)) for f in (f0, f1))
         if cfg.descriptor_dim != cfg.model_dim:
             proj = dense(cfg.model_dim, "input_proj", cfg.compute_dtype)
             f0, f1 = proj(f0), proj(f1)

@@ -399,5 +399,38 @@ def test_fast_sinkhorn_agrees_with_log_domain_model(rng):
     real = b[:-1, :-1] > np.log(1e-6)
     assert np.abs(a - b)[:-1, :-1][real].max() < 1e-4
     assert max(np.abs(a - b)[-1].max(), np.abs(a - b)[:, -1].max()) < 3e-4
-    assert np.abs(np.exp(a) - np.exp(b)).max() < 1e-5
+    pa, pb = np.exp(a), np.exp(b)
+    # the dustbin-dustbin corner holds the unmatched mass (hundreds): compared relatively
+    assert abs(pa[-1, -1] - pb[-1, -1]) < 1e-5 * pb[-1, -1]
+    pa[-1, -1] = pb[-1, -1] = 0.0
+    assert np.abs(pa - pb).max() < 1e-5
     np.testing.assert_array_equal(out["scaling"].matches0, out["log"].matches0)
+
+
+def test_raw_and_unit_descriptors_give_the_same_matches(shared_data):
+    """cv2.SIFT returns descriptors of norm ~512; the shipped model (descriptor_norm "l2")
+    normalises them as in training, so raw and L2-normalised inputs give the same matches."""
+    import cv2
+
+    from jaxglue.data.tum_format import read_tum
+
+    seq = read_tum(shared_data / "tum_fr1_rpy")[0]
+    sift = cv2.SIFT_create(512)
+    kd = [sift.detectAndCompute(seq.image(i), None) for i in (0, 4)]
+    kpts = [np.float32([k.pt for k in kps]) for kps, _ in kd]
+    raw = [d.astype(np.float32) for _, d in kd]
+    assert 300 < np.median(np.linalg.norm(raw[0], axis=1)) < 700
+    unit = [d / np.linalg.norm(d, axis=1, keepdims=True) for d in raw]
+    p = jaxglue.load("pretrained")
+    assert p.config.descriptor_norm == "l2"
+    a = jaxglue.match(p, kpts, raw, image_size=seq.image_size)
+    b = jaxglue.match(p, kpts, unit, image_size=seq.image_size)
+    assert (a.matches0 >= 0).sum() > 50
+    np.testing.assert_array_equal(a.matches0, b.matches0)
+    np.testing.assert_allclose(a.matching_scores0, b.matching_scores0, atol=1e-4)
+    # "none" uses descriptors as given: raw ones then change the answer
+    q = model.MatcherParams(p.variables, dataclasses.replace(p.config, descriptor_norm="none"))
+    c = jaxglue.match(q, kpts, raw, image_size=seq.image_size)
+    assert not np.array_equal(a.matches0, c.matches0)
+    with pytest.raises(ValueError, match="descriptor_norm"):
+        jaxglue.MatcherConfig(descriptor_norm="unit")

@@ -107,7 +107,11 @@ def _run(args) -> int:
                         step=args.step, min_inliers=args.min_inliers, keyframe_min_inliers=args.keyframe_min_inliers,
                         refine=not args.no_refine)
     start, end = parse_frames(args.frames, len(seq))
-    frames = range(start, end, cfg.step)
+    frames = [k for k in range(start, end, cfg.step) if seq.frames[k].pose is not None]
+    skipped = len(range(start, end, cfg.step)) - len(frames)
+    if skipped:
+        print(f"{seq.name}: {skipped} frame(s) without a GT pose are not tracked (the start and the metrics need "
+              f"GT; so does motion 'imu')")
     gaps: set[int] = set()
     for g in args.imu_gap:
         a, b = parse_frames(g, len(seq))
@@ -125,7 +129,7 @@ def _run(args) -> int:
         print(f"{n}: {len(r.t)} frames, {r.losses} lost, mean inliers "
               f"{np.mean([x.inliers for x in r.records[1:]]):.0f}", flush=True)
     config = {"tool": "python -m jaxglue.track", "sequence": seq.name, "data_root": str(root),
-              "frames": f"{start}:{end} step {cfg.step}", "imu_gaps": sorted(gaps), "tracker": cfg.to_dict(),
+              "frames": f"{start}:{end} step {cfg.step}", "frames_without_gt_skipped": skipped, "imu_gaps": sorted(gaps), "tracker": cfg.to_dict(),
               "matchers": names, "model": args.ckpt if params is not None else None,
               "cpu": cpu_info().describe(), "argv": sys.argv}
     rows = write_run(out, seq, results, config, use_evo=False if args.no_evo else None,

@@ -88,10 +88,9 @@ class ImuIncrement:
     name = "imu"
 
     def __init__(self, seq: Sequence, model: ImuModel = ImuModel()):
-        gt = [f.pose for f in seq.frames]
-        if seq.gt_t is None or any(p is None for p in gt):
-            raise ValueError(f"motion 'imu': sequence {seq.name} needs a GT pose for every tracked frame "
-                             f"(the increment is GT plus IMU-model noise); use motion='constant-velocity'")
+        if seq.gt_t is None:
+            raise ValueError(f"motion 'imu': sequence {seq.name} has no GT trajectory (the increment is GT plus "
+                             f"IMU-model noise); use motion='constant-velocity'")
         self.seq, self.model = seq, model
         self.synth = synthesize_imu(seq, rate=model.rate_hz)   # exact samples; noise enters via the covariance
         self.rng = np.random.default_rng(model.seed)
@@ -103,6 +102,10 @@ class ImuIncrement:
     def increment_covariance(self, t_a: float, t_b: float) -> np.ndarray:
         """9x9 preintegration covariance over [t_a, t_b] ([dphi, dv, dp] blocks, rad^2 / m^2)."""
         d = self.synth.imu
+        # the synthesised samples stop 20 ms inside the GT span (finite differences): clip to them
+        t_a, t_b = max(t_a, float(d.t[0])), min(t_b, float(d.t[-1]))
+        if t_b <= t_a:
+            return np.zeros((9, 9))
         win = imu.imu_window(d.t, d.gyro, d.accel, t_a, t_b)
         _, cov = imu.preintegrate_with_covariance(win.t.astype(np.float32), win.gyro.astype(np.float32),
                                                   win.accel.astype(np.float32), self.noise, mask=win.mask)
@@ -112,6 +115,9 @@ class ImuIncrement:
     def predict(self, poses: list[np.ndarray], times: list[float], t_new: float, k_prev: int, k_new: int
                 ) -> np.ndarray:
         fr = self.seq.frames
+        if fr[k_prev].pose is None or fr[k_new].pose is None:
+            raise ValueError(f"motion 'imu': frames {k_prev} and {k_new} of {self.seq.name} need GT poses (the "
+                             f"increment is GT plus IMU-model noise)")
         rel = np.linalg.inv(fr[k_prev].pose) @ fr[k_new].pose    # new camera in the previous one (GT)
         dt = t_new - times[-1]
         cov = self.increment_covariance(times[-1], t_new)
