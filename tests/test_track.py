@@ -211,3 +211,13 @@ def test_tracker_on_real_tum_frames(shared_data):
     res = track(seq, make_matcher("mnn"), TrackerConfig(step=3))
     assert res.losses == 0
     assert ate_rmse(res.poses, res.gt) < 0.03        # measured 0.013 m over these 3 s
+
+
+@pytest.mark.skipif(not evo_available(), reason="evo is not installed (pip install 'jaxglue[track]')")
+def test_evo_accepts_slightly_non_orthogonal_rotations(rng):
+    """GT rotations built from float32 quaternions are orthonormal to ~1e-7 only, and a chain of compositions drifts further; evo refuses
+    such matrices, so they are projected onto SO(3) first."""
+    gt = _random_poses(rng, 40)
+    gt[:, :3, :3] += 2e-6 * rng.normal(size=(40, 3, 3))   # evo refuses > 1e-6
+    e = evo_errors(np.arange(40) / 10.0, _noisy(rng, gt), gt)
+    assert np.isfinite([e.ate_m, e.rpe_m, e.rpe_deg]).all()

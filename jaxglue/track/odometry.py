@@ -34,6 +34,7 @@ from jaxglue.data.common import DataError, Sequence
 from jaxglue.features import FeatureConfig, Features, extract
 from jaxglue.prior import prior_from_depth
 from jaxglue.track.motion import ImuModel, make_motion
+from jaxglue.track.trajectory import orthonormalized
 
 MIN_DEPTH_M, MAX_DEPTH_M = 0.1, 10.0
 
@@ -272,6 +273,7 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
             pose = pred
         else:
             pose = kf.pose @ np.linalg.inv(T)
+        pose = orthonormalized(pose[None])[0]   # keep long composition chains on SE(3)
         if worst is None or len(inl) < worst["n"]:
             inlier0 = np.zeros(len(m0), bool)
             inlier0[ia[inl]] = True

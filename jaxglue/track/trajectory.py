@@ -42,6 +42,18 @@ def rotmat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     return -q if q[3] < 0 else q
 
 
+def orthonormalized(poses: np.ndarray) -> np.ndarray:
+    """Poses [F, 4, 4] with each rotation projected onto SO(3) (SVD). Readers that build
+    rotations from quaternions in float32, and long chains of compositions, leave ~1e-7 of
+    non-orthogonality, which evo's SO(3) check refuses."""
+    out = np.array(poses, np.float64)
+    U, _, Vt = np.linalg.svd(out[:, :3, :3])
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[:, :, 2] *= d[:, None]
+    out[:, :3, :3] = U @ Vt
+    return out
+
+
 def write_tum(path: str | Path, t: np.ndarray, poses: np.ndarray) -> Path:
     """Write camera-to-world poses [F, 4, 4] at times t [F] as a TUM trajectory file."""
     t, poses = np.asarray(t, np.float64), np.asarray(poses, np.float64)
@@ -159,15 +171,16 @@ def evo_errors(t: np.ndarray, est: np.ndarray, gt: np.ndarray, seconds: float = 
     from evo.core.trajectory import PoseTrajectory3D
 
     t = np.asarray(t, np.float64)
-    ref = PoseTrajectory3D(poses_se3=[np.asarray(p, np.float64) for p in gt], timestamps=t)
-    e = PoseTrajectory3D(poses_se3=[np.asarray(p, np.float64) for p in est], timestamps=t)
+    gt, est = orthonormalized(gt), orthonormalized(est)
+    ref = PoseTrajectory3D(poses_se3=list(gt), timestamps=t)
+    e = PoseTrajectory3D(poses_se3=list(est), timestamps=t)
     e.align(ref, correct_scale=False)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((ref, e))
     d = delta_for_seconds(t, seconds)
     out = []
     if len(t) > d:
-        e_raw = PoseTrajectory3D(poses_se3=[np.asarray(p, np.float64) for p in est], timestamps=t)
+        e_raw = PoseTrajectory3D(poses_se3=list(est), timestamps=t)
         for rel in (metrics.PoseRelation.translation_part, metrics.PoseRelation.rotation_angle_deg):
             rpe = metrics.RPE(rel, delta=d, delta_unit=metrics.Unit.frames, all_pairs=True)
             rpe.process_data((ref, e_raw))
