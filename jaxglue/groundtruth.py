@@ -47,11 +47,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxglue import checks
+from jaxglue.padding import bucket_size, pad_rows
 from jaxglue.estimation import rotation_error_deg
 from jaxglue.geometry import (backproject, project, sample_depth, se3_apply, se3_inverse, warp_points_homography,
                               warp_points_with_depth)
 
 UNMATCHED, IGNORE = -1, -2
+_PAD_PX = -1.0e4   # position of padding keypoints: far outside every image, finite distances
 
 
 class GroundTruth(NamedTuple):
@@ -121,11 +123,17 @@ def _second_smallest(x, axis):
 
 @partial(jax.jit, static_argnames=("depth_mode", "epipolar", "occluded_unmatched"))
 def _gt_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th, neg_th, max_rel, depth_mode,
-              epipolar=False, z_near=0.3, z_far=100.0, occluded_unmatched=True):
+              epipolar=False, z_near=0.3, z_far=100.0, occluded_unmatched=True, mask0=None, mask1=None):
+    """mask0 [N], mask1 [M]: False for padding rows (bucketed keypoint counts, one compilation
+    per bucket); a padding keypoint has no depth, no warp and no ray, so it never labels or
+    blocks a real one."""
     H1, W1 = depth1.shape
     H0, W0 = depth0.shape
+    mask0 = jnp.ones(kpts0.shape[0], bool) if mask0 is None else mask0
+    mask1 = jnp.ones(kpts1.shape[0], bool) if mask1 is None else mask1
     z0, has0 = sample_depth(depth0, kpts0, depth_mode)
     z1, has1 = sample_depth(depth1, kpts1, depth_mode)
+    has0, has1 = has0 & mask0, has1 & mask1
     T_10 = se3_inverse(T_01)
 
     def warp_into(kp, z, has, Ka, Kb, T, depth_b, Hb, Wb):
@@ -137,8 +145,10 @@ def _gt_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th, neg_th, max_re
         occluded = ok & inside & hasb & ~consistent
         return w, ok, visible, occluded, ok & inside & ~occluded
 
-    w01, ok0, vis0, occ0, land0 = warp_into(kpts0, z0, has0, K0, K1, T_01, depth1, H1, W1)
-    w10, ok1, vis1, occ1, land1 = warp_into(kpts1, z1, has1, K1, K0, T_10, depth0, H0, W0)
+    w01, ok0, vis0, occ0, land0 = (x & mask0 if x.dtype == bool else x
+                                   for x in warp_into(kpts0, z0, has0, K0, K1, T_01, depth1, H1, W1))
+    w10, ok1, vis1, occ1, land1 = (x & mask1 if x.dtype == bool else x
+                                   for x in warp_into(kpts1, z1, has1, K1, K0, T_10, depth0, H0, W0))
     d0 = _pairwise(w01, kpts1)           # [N, M] in image 1
     d1 = _pairwise(kpts0, w10)           # [N, M] in image 0
     inf = jnp.asarray(jnp.inf, d0.dtype)
@@ -156,7 +166,7 @@ def _gt_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th, neg_th, max_re
     a10, b10, seg1 = _ray_segments(kpts1, K1, K0, T_10, z_near, z_far)
     e0 = _segment_dist(a01, b01, kpts1)                                    # [N, M] in image 1
     e1 = _segment_dist(a10, b10, kpts0).T                                  # [N, M] in image 0
-    ray0, ray1 = ~has0 & seg0, ~has1 & seg1                                # keypoints that use a segment
+    ray0, ray1 = ~has0 & seg0 & mask0, ~has1 & seg1 & mask1                # keypoints that use a segment
     t0 = jnp.where((has0 & land0)[:, None], d0, jnp.where(ray0[:, None], e0, inf))
     t1 = jnp.where((has1 & land1)[None, :], d1, jnp.where(ray1[None, :], e1, inf))
     uses_ray = ray0[:, None] | ray1[None, :]
@@ -219,10 +229,16 @@ def gt_from_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_01, pos_th: float = 3.
     if len(k0) == 0 or len(k1) == 0:
         return _empty(len(k0), len(k1))
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    m0, m1, dist = _gt_depth(f(k0), f(k1), f(d0), f(d1), f(K0), f(K1), f(T_01), pos_th, neg_th,
+    n0, n1 = len(k0), len(k1)
+    # pad to keypoint buckets: raw detector output has a different count per image, and one
+    # compilation per (N, M) exhausted XLA's code memory mining 1000 pairs
+    N, M = bucket_size(n0), bucket_size(n1)
+    p0, p1 = pad_rows(k0, N, _PAD_PX), pad_rows(k1, M, _PAD_PX)
+    mask0, mask1 = np.arange(N) < n0, np.arange(M) < n1
+    m0, m1, dist = _gt_depth(f(p0), f(p1), f(d0), f(d1), f(K0), f(K1), f(T_01), pos_th, neg_th,
                              max_rel_depth_error, depth_mode, bool(epipolar), float(near), float(far),
-                             bool(occluded_unmatched))
-    return GroundTruth(np.asarray(m0), np.asarray(m1), np.asarray(dist))
+                             bool(occluded_unmatched), jnp.asarray(mask0), jnp.asarray(mask1))
+    return GroundTruth(np.asarray(m0)[:n0], np.asarray(m1)[:n1], np.asarray(dist)[:n0, :n1])
 
 
 @jax.jit

@@ -480,3 +480,28 @@ def test_two_processes_sharing_a_cache_render_and_mine_the_same_data(tmp_path):
     assert hidden == [], hidden
     seq = read_eth3d(cache / "synthetic" / "synthetic_011_000")[0]  # complete and readable
     assert len(seq) == 6 and all(f.image.is_file() for f in seq.frames)
+
+
+@pytest.mark.parametrize("epipolar", [False, True])
+def test_gt_padding_to_buckets_changes_no_label_and_compiles_once_per_bucket(seq, epipolar):
+    """gt_from_depth pads keypoints to buckets (raw detector output differs in count per image):
+    the labels equal the unpadded computation, and counts within a bucket share one program."""
+    fa, fb = (F.extract(seq.image(k), F.FeatureConfig(nms_radius=0.0)) for k in (0, 6))
+    da, db = seq.depth(0), seq.depth(6)
+    # holes in the depth so that the epipolar labels (rays of depthless keypoints) take part
+    da[:120, :200] = 0.0
+    T = g.relative_pose_from_world(seq.frames[0].pose, seq.frames[6].pose)
+    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    for n0, n1 in ((300, 290), (301, 257)):      # both in the 512 bucket
+        ka, kb = fa.kpts[:n0], fb.kpts[:n1]
+        got = GT.gt_from_depth(ka, kb, da, db, seq.K, seq.K, T, epipolar=epipolar)
+        ref = GT._gt_depth(f(ka), f(kb), f(da), f(db), f(seq.K), f(seq.K), f(T), 3.0, 5.0, 0.05, "nearest",
+                           epipolar, 0.3, 100.0, True)      # unpadded, no masks
+        np.testing.assert_array_equal(got.matches0, np.asarray(ref[0]))
+        np.testing.assert_array_equal(got.matches1, np.asarray(ref[1]))
+        np.testing.assert_array_equal(got.dist, np.asarray(ref[2]))
+        assert (got.matches0 >= 0).sum() > 30
+    before = GT._gt_depth._cache_size()
+    for n0, n1 in ((280, 270), (310, 299), (333, 300)):
+        GT.gt_from_depth(fa.kpts[:n0], fb.kpts[:n1], da, db, seq.K, seq.K, T, epipolar=epipolar)
+    assert GT._gt_depth._cache_size() == before
