@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threshold", type=float, default=None, help="jaxglue match threshold (default: the model's)")
     p.add_argument("--extractor", choices=("sift", "orb"), default=d.extractor)
     p.add_argument("--keypoints", type=int, default=d.keypoints)
+    p.add_argument("--nms-radius", type=float, default=d.nms_radius,
+                   help="px; 0 = the detector's raw top-N (what the standard protocol scores); the shipped SIFT "
+                        "model was trained on 4")
     p.add_argument("--motion", choices=("imu", "constant-velocity"), default=d.motion,
                    help="the tracker's motion prediction: imu = GT increment + IMU-model error (below); "
                         "constant-velocity = the last estimated motion again")
@@ -101,7 +104,8 @@ def _run(args) -> int:
     bad = [m for m in names if m not in MATCHERS]
     if bad or not names:
         raise ValueError(f"--matchers: unknown {bad or names}; choose from {', '.join(MATCHERS)}")
-    cfg = TrackerConfig(extractor=args.extractor, keypoints=args.keypoints, motion=args.motion,
+    cfg = TrackerConfig(extractor=args.extractor, keypoints=args.keypoints, nms_radius=args.nms_radius,
+                        motion=args.motion,
                         imu=ImuModel(gyro_bias_dps=args.gyro_bias_dps, velocity_error_mps=args.velocity_error,
                                      seed=args.seed),
                         step=args.step, min_inliers=args.min_inliers, keyframe_min_inliers=args.keyframe_min_inliers,
