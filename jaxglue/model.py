@@ -209,6 +209,16 @@ class MLP(nn.Module):
         return x
 
 
+def unit_descriptors(desc: Array) -> Array:
+    """[..., C] descriptors divided by their L2 norm; zero rows (padding) stay zero.
+
+    Scaled by the largest |component| first, so that descriptors whose squares overflow
+    float32 (|d| > ~1e19) still come out as unit vectors instead of zeros."""
+    peak = jnp.max(jnp.abs(desc), -1, keepdims=True)
+    d = desc / jnp.maximum(peak, jnp.finfo(desc.dtype).tiny)
+    return d * jax.lax.rsqrt(jnp.maximum(jnp.sum(d * d, -1, keepdims=True), jnp.finfo(desc.dtype).tiny))
+
+
 def normalize_for_encoder(kpts: Array, size: Array) -> Array:
     """SuperGlue's keypoint normalisation: (p - [W/2, H/2]) / (0.7 max(W, H)).
 
@@ -257,8 +267,8 @@ class Matcher(nn.Module):
         # "auto" becomes this machine's product dtype here, at trace time
         cfg = dataclasses.replace(self.config, compute_dtype=resolve_compute_dtype(self.config.compute_dtype))
         f0, f1 = batch.desc0, batch.desc1
-        if cfg.descriptor_norm == "l2":   # padded rows are 0 and stay 0
-            f0, f1 = (f * jax.lax.rsqrt(jnp.maximum(jnp.sum(f * f, -1, keepdims=True), 1e-24)) for f in (f0, f1))
+        if cfg.descriptor_norm == "l2":
+            f0, f1 = unit_descriptors(f0), unit_descriptors(f1)
         if cfg.descriptor_dim != cfg.model_dim:
             proj = dense(cfg.model_dim, "input_proj", cfg.compute_dtype)
             f0, f1 = proj(f0), proj(f1)

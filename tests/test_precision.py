@@ -170,7 +170,9 @@ def structured_pair(rng, n=96, C=64):
 
 def test_bf16_model_agrees_with_float32_model(rng):
     """Same weights, bf16 products: close, not equal (float32 stays the bit-exact default)."""
-    cfg = MatcherConfig(descriptor_dim=64, model_dim=64, layers=2, sinkhorn_iterations=50, compute_dtype="float32")
+    # descriptors as given: an untrained model matches the structured pair only at their scale
+    cfg = MatcherConfig(descriptor_dim=64, model_dim=64, layers=2, sinkhorn_iterations=50, compute_dtype="float32",
+                        descriptor_norm="none")
     p32 = jaxglue.init(cfg, 0)
     p16 = p32.with_compute_dtype("bfloat16")
     kpts, desc, prior, size = structured_pair(rng)

@@ -4,6 +4,8 @@ match / match_batch, and property-based fuzzing of match and the prior builders.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -129,11 +131,21 @@ def test_bad_values_are_errors_naming_the_argument(params):
         jaxglue.match(params, (kA, kB), (dA, dB), pr._replace(valid_B=np.ones(len(kB))), image_size=SIZE)
 
 
-def test_nan_inside_the_model_is_an_error_not_no_matches(params):
+@pytest.fixture(scope="module")
+def raw_params():
+    """A model that uses descriptors as given (descriptor_norm="none"), so huge ones overflow."""
+    return jaxglue.init(dataclasses.replace(SMALL, descriptor_norm="none"), 0)
+
+
+def test_nan_inside_the_model_is_an_error_not_no_matches(params, raw_params):
     rng = np.random.default_rng(4)
     kA, kB, dA, dB = make_pair(rng, scale=1e19)  # finite, but their products overflow float32
     with pytest.raises(ValueError, match=r"log assignment is not finite.*max \|descriptor\| = 3.3e\+19 \(far beyond.*normalise"):
-        jaxglue.match(params, (kA, kB), (dA, dB), None, image_size=SIZE)
+        jaxglue.match(raw_params, (kA, kB), (dA, dB), None, image_size=SIZE)
+    # a model that normalises (the default) turns the same descriptors into unit vectors first
+    a = jaxglue.match(params, (kA, kB), (dA, dB), None, image_size=SIZE)
+    b = jaxglue.match(params, (kA, kB), (dA / 1e19, dB / 1e19), None, image_size=SIZE)
+    np.testing.assert_array_equal(a.matches0, b.matches0)
 
 
 def _batch(params, rng, B=2):
@@ -142,7 +154,7 @@ def _batch(params, rng, B=2):
     return jax.tree.map(lambda *x: np.concatenate(x), *padded)
 
 
-def test_match_batch_validates_values_like_match(params):
+def test_match_batch_validates_values_like_match(params, raw_params):
     rng = np.random.default_rng(5)
     batch = _batch(params, rng)
     out = jaxglue.match_batch(params, batch)
@@ -161,7 +173,7 @@ def test_match_batch_validates_values_like_match(params):
         jaxglue.match_batch(params, batch._replace(prior=batch.prior._replace(pred_BA=pred)))
     big = batch._replace(desc0=batch.desc0 * np.float32(1e19), desc1=batch.desc1 * np.float32(1e19))
     with pytest.raises(ValueError, match="match_batch: the model's log assignment is not finite"):
-        jaxglue.match_batch(params, big)
+        jaxglue.match_batch(raw_params, big)
 
 
 # ----------------------------------------------------------------------------- fuzzing

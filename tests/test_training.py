@@ -147,7 +147,7 @@ TWO_DEVICES = textwrap.dedent("""
     (l1, w1), (l2, w2) = out
     assert abs(l1 - l2) <= 2 * np.spacing(np.float32(l1)), (l1, l2)  # float32 rounding: 2 ulps
     err = max(float(np.abs(a - b).max()) for a, b in zip(w1, w2))
-    assert err < 1e-7, err
+    assert err < 2.5e-7, err  # two float32 ulps at 1: the two reductions round differently
     from jaxglue.training import TrainingError, train
     try:
         train(mcfg, DataConfig(cache_dir={cache!r}), TrainConfig(batch_size=3), {wd!r}, progress=False)
