@@ -60,6 +60,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     m.add_argument("--prior-noise", default="dataset,0.5/1,1/2,2/4",
                    help="prior qualities: 'dataset' (the pair's own IMU / perturbed-GT / noisy-H prior) and "
                         "ROT_DEG/TRANS_CM errors added to the GT pose; the first one is the main table's")
+    m.add_argument("--prior-covariance", action="store_true",
+                   help="at the ROT/TRANS levels the prior also states the error's covariance (per-keypoint widths, "
+                        "for models trained with train.py --prior-covariance); 'dataset' stays a point prior")
     m.add_argument("--pose-estimator", default="ransac",
                    help="essential-matrix estimator: ransac (SuperGlue's protocol: OpenCV RANSAC, no refit) or "
                         "usac_accurate (OpenCV GC-RANSAC with local optimisation; faster, more accurate)")
@@ -88,7 +91,8 @@ def main(argv=None) -> int:
         cfg = EvalConfig(threshold=args.threshold, guided_radii=tuple(args.guided_radius),
                          prior_noise=tuple(parse_noise_levels(args.prior_noise)), gt_support_px=args.gt_support_px,
                          pose_estimator=args.pose_estimator, pose_repeats=args.pose_repeats, viz=args.viz,
-                         without_prior=args.without_prior, protocol=args.protocol, seed=args.seed)
+                         without_prior=args.without_prior, protocol=args.protocol, seed=args.seed,
+                         prior_covariance=args.prior_covariance)
         if args.limit is not None and args.limit < 1:
             raise ValueError(f"--limit: expected at least 1 pair, got {args.limit}")
         if not args.ckpt and not args.dataset:

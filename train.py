@@ -70,6 +70,16 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="training prior = GT pose + U(0, this) degrees of rotation error (new draw every epoch)")
     d.add_argument("--prior-noise-cm", type=float, default=DataConfig.prior_noise_cm,
                    help="... + U(0, this) cm of translation error; 0 and 0 = the pairs' own (IMU / perturbed) priors")
+    d.add_argument("--prior-error", choices=("uniform", "loguniform"), default=DataConfig.prior_error,
+                   help="uniform: the errors above; loguniform: a Gaussian error of RMS logU(--prior-noise-min-deg, "
+                        "--prior-noise-deg) degrees and (cm/deg of the two maxima) x logU(0.5, 2) translation")
+    d.add_argument("--prior-noise-min-deg", type=float, default=DataConfig.prior_noise_min_deg,
+                   help="smallest RMS rotation error of --prior-error loguniform")
+    d.add_argument("--prior-covariance", action="store_true",
+                   help="priors also state the drawn error's covariance (per-keypoint widths; needs --prior-error "
+                        "loguniform): the model learns to trust a precise prior and discount a poor one")
+    d.add_argument("--covariance-misstated", type=float, default=DataConfig.covariance_misstated,
+                   help="share of --prior-covariance pairs that state a covariance off by x1/16..x4 in variance")
     d.add_argument("--prior-dropout", type=float, default=DataConfig.prior_dropout,
                    help="share of training/validation pairs given without any prior (= prior=None), a new draw "
                         "every epoch, so the model also matches when the IMU drops out (e.g. 0.25)")
@@ -170,7 +180,10 @@ def main(argv=None) -> int:
                           max_eval_pairs=args.max_eval_pairs,
                           synthetic_sequences=args.synthetic_sequences, synthetic_duration_s=args.synthetic_duration,
                           synthetic_texture_dir=args.texture_dir, prior_noise_deg=args.prior_noise_deg,
-                          prior_noise_cm=args.prior_noise_cm, prior_dropout=args.prior_dropout, test_frames=args.test_frames,
+                          prior_noise_cm=args.prior_noise_cm, prior_error=args.prior_error,
+                          prior_noise_min_deg=args.prior_noise_min_deg, prior_covariance=args.prior_covariance,
+                          covariance_misstated=args.covariance_misstated,
+                          prior_dropout=args.prior_dropout, test_frames=args.test_frames,
                           guard_frames=args.guard_frames, refine_gt=args.refine_gt,
                           epipolar_labels=args.epipolar_labels, seed=args.seed)
         budget = args.max_minutes if args.max_minutes is not None else (10.0 if args.dataset == "synthetic" else None)

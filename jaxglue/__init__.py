@@ -8,6 +8,8 @@ The functional core, in pipeline order:
   the keypoint warp. Convention: ``T_AB`` maps camera-A points into camera B.
 * :mod:`jaxglue.prior` - the spatial distribution prior: a :class:`Prior` carries where each
   keypoint is predicted in the other image; the model derives the squared distances.
+* :mod:`jaxglue.uncertainty` - the motion's covariance propagated to a 2x2 width per keypoint
+  (``prior_from_depth(..., pose_cov=...)``): a precise prior is a sharp bias, a poor one wide.
 * :mod:`jaxglue.attention`, :mod:`jaxglue.sinkhorn` - attention with the log-prior and the
   log-space optimal transport; :mod:`jaxglue.model` composes them into the Flax matcher.
 * :mod:`jaxglue.losses` - matching and projection losses.
@@ -23,7 +25,7 @@ Entry points: ``jaxglue.init(config, key)``, ``jaxglue.load(path)`` (a model or 
 ``jaxglue.match(params, kpts, desc, prior, image_size=...)``.
 """
 
-from jaxglue import attention, checks, geometry, imu, losses, precision, prior, sinkhorn
+from jaxglue import attention, checks, geometry, imu, losses, precision, prior, sinkhorn, uncertainty
 from jaxglue.api import BUCKETS, MatchResult, init, match, match_batch
 from jaxglue.checkpoint import load, save
 from jaxglue.convert import from_superglue
@@ -31,14 +33,15 @@ from jaxglue.imu import Preintegrated, preintegrate, preintegrate_with_covarianc
 from jaxglue.model import Matcher, MatcherConfig, MatcherParams, PairBatch
 from jaxglue.prior import (Prior, prior_from_depth, prior_from_epipolar, prior_from_homography,
                            prior_from_keypoint_depth, prior_from_warps)
+from jaxglue.uncertainty import pose_covariance
 from jaxglue.version import __version__
 
 __all__ = [
-    "attention", "checks", "geometry", "imu", "losses", "precision", "prior", "sinkhorn",
+    "attention", "checks", "geometry", "imu", "losses", "precision", "prior", "sinkhorn", "uncertainty",
     "BUCKETS", "MatchResult", "init", "match", "match_batch", "load", "save", "from_superglue",
     "Matcher", "MatcherConfig", "MatcherParams", "PairBatch",
     "Preintegrated", "preintegrate", "preintegrate_with_covariance",
     "Prior", "prior_from_depth", "prior_from_epipolar", "prior_from_homography", "prior_from_keypoint_depth",
-    "prior_from_warps",
+    "prior_from_warps", "pose_covariance",
     "__version__",
 ]

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxglue import checks
+from jaxglue import checks, uncertainty
 from jaxglue.geometry import (fundamental_matrix, sample_depth, se3_inverse,
                               warp_points_homography, warp_points_with_depth)
 from jaxglue.padding import bucket_size, pad_rows
@@ -249,7 +249,7 @@ def _check_kpts(name: str, kpts, dims, key: str) -> Array:
 
 
 def _concrete(*xs) -> bool:
-    return all(x is None or checks.is_concrete(x) for x in xs)
+    return all(checks.is_concrete(x) for x in jax.tree.leaves(xs))
 
 
 def _as_arrays(dtype, *xs) -> tuple:
@@ -290,27 +290,54 @@ def _clean(pred: Array, valid: Array) -> tuple[Array, Array]:
     return jnp.where(valid[..., None], pred, 0.0), valid
 
 
-def _warp_both(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB):
+def _warp_both(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB, width=None):
+    """Predictions both ways; `width` (see :func:`_width`) adds the per-keypoint covariance
+    metrics of :mod:`jaxglue.uncertainty`, None gives a point prior."""
     pred_AB, _, valid_A = warp_points_with_depth(kpts_A, z_A, K_A, K_B, T_AB)
     pred_AB, valid_A = _clean(pred_AB, valid_A & (z_A > 0))
+    metric_AB = metric_BA = None
+    if width is not None:
+        pose_cov, depth_std_rel, keypoint_std_px, size_A, size_B = width
+        metric_AB = uncertainty.covariance_metric(uncertainty.predicted_covariance(
+            kpts_A, z_A, K_A, K_B, T_AB, pose_cov, depth_std_rel, keypoint_std_px), size_B)
     if z_B is None:
         pred_BA, valid_B = jnp.zeros_like(kpts_B), jnp.zeros(kpts_B.shape[0], bool)
+        if width is not None:
+            metric_BA = jnp.broadcast_to(jnp.eye(2, dtype=kpts_B.dtype), (kpts_B.shape[0], 2, 2))
     else:
         pred_BA, _, valid_B = warp_points_with_depth(kpts_B, z_B, K_B, K_A, se3_inverse(T_AB))
         pred_BA, valid_B = _clean(pred_BA, valid_B & (z_B > 0))
-    return pred_AB, valid_A, pred_BA, valid_B, None, None
+        if width is not None:
+            metric_BA = uncertainty.covariance_metric(uncertainty.predicted_covariance(
+                kpts_B, z_B, K_B, K_A, T_AB, pose_cov, depth_std_rel, keypoint_std_px, inverse=True), size_A)
+    return pred_AB, valid_A, pred_BA, valid_B, metric_AB, metric_BA
 
 
 @partial(jax.jit, static_argnames=("depth_mode",))
-def _depth_core(kpts_A, kpts_B, depth_A, depth_B, K_A, K_B, T_AB, depth_mode):
+def _depth_core(kpts_A, kpts_B, depth_A, depth_B, K_A, K_B, T_AB, width, depth_mode):
     z_A, _ = sample_depth(depth_A, kpts_A, depth_mode)
     z_B = None if depth_B is None else sample_depth(depth_B, kpts_B, depth_mode)[0]
-    return _warp_both(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB)
+    return _warp_both(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB, width)
 
 
 @jax.jit
-def _keypoint_depth_core(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB):
-    return _warp_both(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB)
+def _keypoint_depth_core(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB, width):
+    return _warp_both(kpts_A, z_A, kpts_B, z_B, K_A, K_B, T_AB, width)
+
+
+def _width(pose_cov, depth_std_rel, keypoint_std_px, size_A, size_B, dtype):
+    """The covariance arguments checked and packed for the cores: None without `pose_cov`, else
+    (pose_cov, depth_std_rel, keypoint_std_px, size_A, size_B) as arrays (the sizes normalise
+    the metrics)."""
+    if pose_cov is None:
+        return None
+    uncertainty.check_pose_covariance("pose_cov", pose_cov)
+    for name, v, strict in (("depth_std_rel", depth_std_rel, False), ("keypoint_std_px", keypoint_std_px, True)):
+        if checks.is_concrete(v):
+            f = float(np.asarray(v))
+            if not np.isfinite(f) or f < 0 or (strict and f == 0):
+                raise ValueError(f"{name}: expected a finite number {'> 0' if strict else '>= 0'}, got {v!r}")
+    return _as_arrays(dtype, pose_cov, depth_std_rel, keypoint_std_px, size_A, size_B)
 
 
 @jax.jit
@@ -351,7 +378,8 @@ def prior_from_warps(kpts_A: Array, kpts_B: Array, kpts_AB: Array, valid_A: Arra
 
 def prior_from_depth(kpts_A: Array, kpts_B: Array, depth_A: Array, depth_B: Array | None,
                      K_A: Array, K_B: Array, T_AB: Array, size_A=None, size_B=None,
-                     depth_mode: str = "bilinear") -> Prior:
+                     depth_mode: str = "bilinear", pose_cov: Array | None = None,
+                     depth_std_rel: float = 0.01, keypoint_std_px: float = 1.0) -> Prior:
     """The paper's prior: warp keypoints with depth and the estimated motion T_AB.
 
     Args:
@@ -362,6 +390,12 @@ def prior_from_depth(kpts_A: Array, kpts_B: Array, depth_A: Array, depth_B: Arra
         :func:`jaxglue.imu.relative_pose`).
       size_A, size_B: (H, W) of the images the keypoints live in; default: the depth shapes.
       depth_mode: "bilinear" or "nearest", see :func:`jaxglue.geometry.sample_depth`.
+      pose_cov: None (a point prior: the model's learned width applies) or the [6, 6]
+        covariance of T_AB's error over (rotation vector rad, translation m), the error
+        applied as (exp(dtheta) R, t + dt): every row then carries its own 2x2 width
+        (``metric_AB`` / ``metric_BA``), see :mod:`jaxglue.uncertainty`.
+      depth_std_rel: with pose_cov, the depth's std as a fraction of the depth.
+      keypoint_std_px: with pose_cov, the keypoints' localisation std (pixels, > 0).
 
     Returns:
       Prior with invalid-depth / behind-camera rows uninformative.
@@ -391,14 +425,17 @@ def prior_from_depth(kpts_A: Array, kpts_B: Array, depth_A: Array, depth_B: Arra
                              f"depth must be registered to the image at its resolution (K applies to both)")
     if depth_mode not in ("bilinear", "nearest"):
         raise ValueError(f"depth_mode: expected 'bilinear' or 'nearest', got {depth_mode!r}")
+    width = _width(pose_cov, depth_std_rel, keypoint_std_px, size_A, size_B, dtype)
     depth_A, depth_B, K_A, K_B, T_AB = _as_arrays(dtype, depth_A, depth_B, K_A, K_B, T_AB)
-    out = _run_bucketed(_depth_core, (kpts_A,), (kpts_B,), (depth_A, depth_B, K_A, K_B, T_AB),
+    out = _run_bucketed(_depth_core, (kpts_A,), (kpts_B,), (depth_A, depth_B, K_A, K_B, T_AB, width),
                         depth_mode=depth_mode)
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 
 def prior_from_keypoint_depth(kpts_A: Array, z_A: Array, kpts_B: Array, z_B: Array | None,
-                              K_A: Array, K_B: Array, T_AB: Array, size_A, size_B) -> Prior:
+                              K_A: Array, K_B: Array, T_AB: Array, size_A, size_B,
+                              pose_cov: Array | None = None, depth_std_rel: float = 0.01,
+                              keypoint_std_px: float = 1.0) -> Prior:
     """The paper's prior from depth known at the keypoints (SLAM map points, stereo, or a
     depth map sampled once): warp with z and the estimated motion T_AB.
 
@@ -408,6 +445,8 @@ def prior_from_keypoint_depth(kpts_A: Array, z_A: Array, kpts_B: Array, z_B: Arr
         uninformative); z_B = None when only A's depths are known.
       K_A, K_B: [3, 3].  T_AB: [4, 4] estimated motion, X_B = R X_A + t.
       size_A, size_B: (H, W) of the images.
+      pose_cov, depth_std_rel, keypoint_std_px: the per-keypoint width, as in
+        :func:`prior_from_depth`.
 
     Returns:
       Prior (the same as :func:`prior_from_depth` with the depth maps sampled at the keypoints).
@@ -429,7 +468,8 @@ def prior_from_keypoint_depth(kpts_A: Array, z_A: Array, kpts_B: Array, z_B: Arr
     checks.check_pose("T_AB", T_AB)
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
-    out = _run_bucketed(_keypoint_depth_core, (kpts_A, z_A), (kpts_B, z_B), (K_A, K_B, T_AB))
+    width = _width(pose_cov, depth_std_rel, keypoint_std_px, size_A, size_B, dtype)
+    out = _run_bucketed(_keypoint_depth_core, (kpts_A, z_A), (kpts_B, z_B), (K_A, K_B, T_AB, width))
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 
@@ -484,14 +524,21 @@ def no_motion_prior(kpts_A, kpts_B, size_A, size_B) -> Prior:
                  np.asarray(size_A, np.float32), np.asarray(size_B, np.float32))
 
 
+def with_identity_metric(prior: Prior) -> Prior:
+    """A point prior (NumPy) with identity metric rows: the same distances, but the fields of an
+    epipolar or covariance prior, so that the two stack into one batch."""
+    if prior.metric_AB is not None:
+        return prior
+    eye = np.eye(2, dtype=np.float32)
+    return prior._replace(metric_AB=np.broadcast_to(eye, (*np.shape(prior.pred_AB), 2)),
+                          metric_BA=np.broadcast_to(eye, (*np.shape(prior.pred_BA), 2)))
+
+
 def pad_prior(prior: Prior, NA: int, NB: int, with_metric: bool = False) -> Prior:
     """One pair's prior (NumPy) padded to NA / NB keypoints: padded rows are uninformative.
-    `with_metric`: a point prior gets identity metrics (the same distances), so that it stacks
-    with epipolar priors."""
-    if with_metric and prior.metric_AB is None:
-        eye = np.eye(2, dtype=np.float32)
-        prior = prior._replace(metric_AB=np.broadcast_to(eye, (*np.shape(prior.pred_AB), 2)),
-                               metric_BA=np.broadcast_to(eye, (*np.shape(prior.pred_BA), 2)))
+    `with_metric`: a point prior gets identity metrics (:func:`with_identity_metric`)."""
+    if with_metric:
+        prior = with_identity_metric(prior)
     f32 = lambda x, n: pad_rows(np.asarray(x, np.float32), n)  # noqa: E731
     metric = lambda m, n: None if m is None else pad_rows(np.asarray(m, np.float32), n, np.eye(2))  # noqa: E731
     return Prior(f32(prior.kpts_A, NA), f32(prior.kpts_B, NB), f32(prior.pred_AB, NA),

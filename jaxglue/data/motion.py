@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from jaxglue import geometry, imu
@@ -90,6 +92,58 @@ def pose_with_error(T_AB: np.ndarray, rot_deg: float, trans_m: float, rng: np.ra
     out[:3, :3] = dR @ out[:3, :3]
     out[:3, 3] = out[:3, 3] + trans_m * unit()
     return out
+
+
+@dataclasses.dataclass(frozen=True)
+class PriorError:
+    """How training perturbs the GT pose into a prior, and what covariance it states.
+
+    mode "uniform": an error of exactly U(0, max_deg) degrees about a random axis and
+      U(0, max_m) metres in a random direction (:func:`pose_with_error`).
+    mode "loguniform": a zero-mean Gaussian error whose RMS rotation e is log-uniform in
+      [min_deg, max_deg] and whose RMS translation is e * (max_m / max_deg) * logU(0.5, 2) --
+      a precise IMU as often as a poor one, and translation not tied to rotation.
+    covariance: with "loguniform", the prior also states the error's covariance (per-axis
+      std = RMS / sqrt(3), :func:`jaxglue.uncertainty.pose_covariance`); a `misstated` share of
+      pairs states it scaled by a factor logU(1/16, 4) in variance (std x 0.25 .. 2), so the
+      model stays robust to an over- (or under-) confident IMU.
+    """
+
+    max_deg: float
+    max_m: float
+    mode: str = "uniform"
+    min_deg: float = 0.05
+    covariance: bool = False
+    misstated: float = 0.2
+
+    def __post_init__(self):
+        if self.mode not in ("uniform", "loguniform"):
+            raise ValueError(f"PriorError.mode: expected 'uniform' or 'loguniform', got {self.mode!r}")
+        if self.covariance and self.mode != "loguniform":
+            raise ValueError("PriorError.covariance: needs mode 'loguniform' (a Gaussian error has a covariance)")
+        if self.mode == "loguniform" and not 0 < self.min_deg <= self.max_deg:
+            raise ValueError(f"PriorError.min_deg: expected 0 < min_deg <= max_deg = {self.max_deg}, got {self.min_deg}")
+        if not 0.0 <= self.misstated <= 1.0:
+            raise ValueError(f"PriorError.misstated: expected a share in [0, 1], got {self.misstated!r}")
+
+    def draw(self, T_AB: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray | None]:
+        """(T_AB with a drawn error [4, 4], the stated [6, 6] covariance or None)."""
+        if self.mode == "uniform":
+            return pose_with_error(T_AB, rng.uniform(0, self.max_deg), rng.uniform(0, self.max_m), rng), None
+        e_deg = float(np.exp(rng.uniform(np.log(self.min_deg), np.log(self.max_deg))))
+        ratio = self.max_m / self.max_deg if self.max_deg > 0 else 0.0
+        e_m = e_deg * ratio * float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
+        s_rot, s_t = np.radians(e_deg) / np.sqrt(3.0), e_m / np.sqrt(3.0)
+        dtheta, dt = rng.normal(0, s_rot, 3), rng.normal(0, s_t, 3)
+        out = np.array(T_AB, np.float64)
+        out[:3, :3] = np.asarray(geometry.so3_exp(dtheta.astype(np.float32)), np.float64) @ out[:3, :3]
+        out[:3, 3] = out[:3, 3] + dt
+        if not self.covariance:
+            return out, None
+        var = np.array([s_rot ** 2] * 3 + [s_t ** 2] * 3)
+        if rng.random() < self.misstated:
+            var = var * float(np.exp(rng.uniform(np.log(1 / 16), np.log(4.0))))
+        return out, np.diag(var).astype(np.float32)
 
 
 def synthesize_imu(seq: Sequence, rate: float = 200.0, gravity=(0.0, 0.0, -9.81),

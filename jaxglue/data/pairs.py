@@ -40,7 +40,7 @@ from jaxglue.data import motion
 from jaxglue.data.common import DataError, Sequence
 from jaxglue.features import FeatureConfig, Features, extract
 from jaxglue.padding import pad_rows
-from jaxglue.prior import Prior, pad_prior, prior_from_keypoint_depth, stack_priors
+from jaxglue.prior import Prior, pad_prior, prior_from_keypoint_depth, stack_priors, with_identity_metric
 
 
 @dataclasses.dataclass(frozen=True)
@@ -376,9 +376,18 @@ class PairDataset:
         r = self.records[k]
         if draw is None or self.prior_noise is None:
             return r.T_prior
+        return self.prior_draw(k, draw)[0]
+
+    def prior_draw(self, k: int, draw: int | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """(T_AB, stated pose covariance [6, 6] or None) of pair k's prior in draw `draw`."""
+        r = self.records[k]
+        if draw is None or self.prior_noise is None:
+            return r.T_prior, None
         rng = np.random.default_rng([self.pair_cfg.seed, int(draw), k])
-        max_deg, max_m = self.prior_noise
-        return motion.pose_with_error(r.T_gt, rng.uniform(0, max_deg), rng.uniform(0, max_m), rng)
+        err = self.prior_noise
+        if not isinstance(err, motion.PriorError):     # (max deg, max m): the uniform error
+            err = motion.PriorError(*err)
+        return err.draw(r.T_gt, rng)
 
     def drops_prior(self, k: int, draw: int | None) -> bool:
         """Whether pair k comes without a prior in draw `draw` (see ``prior_dropout``)."""
@@ -393,8 +402,9 @@ class PairDataset:
                      / f"{r.i:06d}_{r.j:06d}.npz")
         size = seq.image_size
         f32 = np.float32
+        T, cov = self.prior_draw(k, draw)
         pr = prior_from_keypoint_depth(fa.kpts, za, fb.kpts, zb, seq.K.astype(f32), seq.K.astype(f32),
-                                       self.prior_pose(k, draw).astype(f32), size, size)
+                                       T.astype(f32), size, size, pose_cov=cov)
         if self.drops_prior(k, draw):
             pr = pr.without_predictions().numpy()
         return pad_example(fa, fb, pr, gt, size, size, n)
@@ -422,7 +432,12 @@ class PairDataset:
 def collate(examples: list[Example]) -> TrainingBatch:
     """Examples of one padded size -> a TrainingBatch (a leading [B] on every array)."""
     pair = jax.tree.map(lambda *xs: np.stack(xs), *[e.pair for e in examples])
-    return TrainingBatch(pair._replace(prior=stack_priors([e.prior for e in examples])),
+    priors = [e.prior for e in examples]
+    if any(p.metric_AB is not None for p in priors):
+        # covariance (or epipolar) rows beside point priors: identity metrics are the same
+        # distances, and every prior of a batch then has the same fields
+        priors = [with_identity_metric(p) for p in priors]
+    return TrainingBatch(pair._replace(prior=stack_priors(priors)),
                          np.stack([e.gt_matches0 for e in examples]).astype(np.int32),
                          np.stack([e.gt_matches1 for e in examples]).astype(np.int32),
                          np.stack([e.dist for e in examples]))

@@ -18,6 +18,7 @@ from typing import Protocol
 
 import numpy as np
 
+from jaxglue.data import motion
 from jaxglue.data import synthetic as syn
 from jaxglue.data.common import DataError, estimate_gravity
 from jaxglue.data.homography import HomographyDataset, random_pairs_from_folder, read_hpatches
@@ -59,6 +60,14 @@ class DataConfig:
     # per epoch (validation: one fixed draw); 0 and 0 = the pairs' own priors
     prior_noise_deg: float = 2.0
     prior_noise_cm: float = 4.0
+    # "uniform" (above) or "loguniform": a Gaussian error of RMS logU(prior_noise_min_deg,
+    # prior_noise_deg) degrees (motion.PriorError); prior_covariance: the prior also states that
+    # error's covariance (per-keypoint widths, jaxglue.uncertainty), a covariance_misstated share
+    # of pairs a wrong one
+    prior_error: str = "uniform"
+    prior_noise_min_deg: float = 0.05
+    prior_covariance: bool = False
+    covariance_misstated: float = 0.2
     # share of training / validation pairs without any prior (as prior=None), a new draw per
     # epoch: teaches the model to match when the IMU drops out
     prior_dropout: float = 0.0
@@ -123,13 +132,25 @@ class DataConfig:
         if self.guard_frames < 0:
             raise ValueError(f"DataConfig.guard_frames: expected >= 0, got {self.guard_frames}")
         parse_test_frames(self.test_frames)
+        if self.prior_error not in ("uniform", "loguniform"):
+            raise ValueError(f"DataConfig.prior_error (--prior-error): expected 'uniform' or 'loguniform', "
+                             f"got {self.prior_error!r}")
+        if self.prior_covariance and self.prior_error != "loguniform":
+            raise ValueError("DataConfig.prior_covariance (--prior-covariance): needs --prior-error loguniform")
+        if self.prior_error == "loguniform" and not 0 < self.prior_noise_min_deg <= self.prior_noise_deg:
+            raise ValueError(f"DataConfig.prior_noise_min_deg (--prior-noise-min-deg): expected 0 < min <= "
+                             f"--prior-noise-deg = {self.prior_noise_deg}, got {self.prior_noise_min_deg!r}")
+        if not 0.0 <= self.covariance_misstated <= 1.0:
+            raise ValueError(f"DataConfig.covariance_misstated (--covariance-misstated): expected a share in "
+                             f"[0, 1], got {self.covariance_misstated!r}")
 
     @property
-    def prior_noise(self) -> tuple[float, float] | None:
-        """(max rotation deg, max translation m) of the training prior error, or None."""
+    def prior_noise(self) -> "motion.PriorError | None":
+        """The training prior's error model, or None (the pairs' own priors)."""
         if self.prior_noise_deg == 0 and self.prior_noise_cm == 0:
             return None
-        return self.prior_noise_deg, self.prior_noise_cm / 100.0
+        return motion.PriorError(self.prior_noise_deg, self.prior_noise_cm / 100.0, self.prior_error,
+                                 self.prior_noise_min_deg, self.prior_covariance, self.covariance_misstated)
 
 
 def parse_test_frames(text: str | None) -> dict[str, tuple[int, int]]:

@@ -65,6 +65,9 @@ class EvalConfig:
     auc_thresholds: tuple[float, ...] = (5.0, 10.0, 20.0)
     homography_acc_px: tuple[float, ...] = (1.0, 3.0, 5.0)
     prior_noise: tuple[NoiseLevel, ...] = (NoiseLevel("dataset"),)
+    # at the ROT/TRANS levels the prior also states the error's covariance (the isotropic one of
+    # that RMS size, jaxglue.uncertainty.pose_covariance_for_error): per-keypoint widths
+    prior_covariance: bool = False
     gt_support_px: float = 1.5             # a gap's GT is "supported" below this proxy error
     viz: int = 0                           # pictures per method
     without_prior: bool = True             # also run every prior model with prior=None (own row)

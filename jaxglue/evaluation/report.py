@@ -158,7 +158,9 @@ def markdown_table(res: dict, cfg: EvalConfig) -> str:
     kp = res.get("keypoints")
     notes = [f"{res['pairs']} pairs ({len(res['failed_pairs'])} failed to load); {cfg.rules.describe()}",
              f"prior of the main table: {cfg.prior_noise[0].name} ('dataset' = the pair's own IMU / perturbed-GT / "
-             f"noisy-H prior; else the GT pose with that error)",
+             f"noisy-H prior; else the GT pose with that error"
+             + ("; the pose levels state their error's covariance: per-keypoint widths)" if cfg.prior_covariance
+                else "; point priors, no covariance)"),
              "epi. P / correct per pair (label-free, every predicted match): symmetric epipolar error under the GT pose "
              "< 5e-4 in normalised coordinates (SuperGlue's); homography pairs (geo. P): within 3 px under the GT H",
              f"CPU: {res.get('cpu') or cpu_info().describe()}"]

@@ -23,6 +23,7 @@ from jaxglue.evaluation.report import summarise
 from jaxglue.metrics import MatchCounts, epipolar_correct, homography_correct
 from jaxglue.model import MatcherParams
 from jaxglue.prior import Prior, prior_from_homography, prior_from_keypoint_depth
+from jaxglue.uncertainty import pose_covariance_for_error
 from jaxglue.protocol import Protocol
 
 
@@ -78,24 +79,28 @@ def baseline_methods(cfg: EvalConfig) -> list[Method]:
 
 # ----------------------------------------------------------------------------- priors
 
-def pair_prior(pair: EvalPair, level: NoiseLevel, rng: np.random.Generator) -> Prior:
+def pair_prior(pair: EvalPair, level: NoiseLevel, rng: np.random.Generator, covariance: bool = False) -> Prior:
     """The prior of `pair` at a noise level (see :class:`NoiseLevel`); its ``pred_AB`` /
-    ``valid_A`` are what the guided-search baselines search around."""
+    ``valid_A`` are what the guided-search baselines search around. `covariance`: a pose level
+    also states its error's covariance (``EvalConfig.prior_covariance``)."""
     k0, k1 = pair.feats0.kpts, pair.feats1.kpts
     if pair.kind == "homography":
         H = pair.H_prior if level.name == "dataset" else _homography_with_error(pair, level, rng)
         return prior_from_homography(k0, k1, H, pair.size0, pair.size1)
-    T = pair.T_prior if level.name == "dataset" else pose_with_error(pair.T_gt, level.rot_deg,
-                                                                      level.trans_cm / 100, rng)
-    return prior_from_pose(pair, T)
+    if level.name == "dataset":
+        return prior_from_pose(pair, pair.T_prior)
+    T = pose_with_error(pair.T_gt, level.rot_deg, level.trans_cm / 100, rng)
+    cov = pose_covariance_for_error(level.rot_deg, level.trans_cm / 100) if covariance else None
+    return prior_from_pose(pair, T, cov)
 
 
-def prior_from_pose(pair: EvalPair, T: np.ndarray) -> Prior:
+def prior_from_pose(pair: EvalPair, T: np.ndarray, pose_cov: np.ndarray | None = None) -> Prior:
     """The prior of an RGB-D pair built from the motion estimate T [4, 4] (camera 0 into 1) and
-    the keypoints' depths, as :func:`pair_prior` builds it at every noise level."""
+    the keypoints' depths, as :func:`pair_prior` builds it at every noise level; `pose_cov`
+    [6, 6] adds per-keypoint widths (:func:`jaxglue.prior.prior_from_keypoint_depth`)."""
     f32 = partial(np.asarray, dtype=np.float32)
     return prior_from_keypoint_depth(pair.feats0.kpts, f32(pair.z0), pair.feats1.kpts, f32(pair.z1), f32(pair.K0),
-                                     f32(pair.K1), f32(T), pair.size0, pair.size1)
+                                     f32(pair.K1), f32(T), pair.size0, pair.size1, pose_cov=pose_cov)
 
 
 def _homography_with_error(pair: EvalPair, level: NoiseLevel, rng) -> np.ndarray:
@@ -189,7 +194,7 @@ def pose_repeats(pair: EvalPair, m: Method, cfg: EvalConfig, k: int, out: dict, 
     curves = []
     for r in range(1, cfg.pose_repeats):
         if m.uses_prior:
-            m0, s0 = _as_arrays(*m.run(pair, pair_prior(pair, cfg.prior_noise[0], _level_seed(cfg, k, 0, r))))
+            m0, s0 = _as_arrays(*m.run(pair, pair_prior(pair, cfg.prior_noise[0], _level_seed(cfg, k, 0, r), cfg.prior_covariance)))
         seed = [cfg.seed, k, r]
         res = pose_result(pair, _thresholded(m, cfg, m0, s0), cfg, order_seed=seed)
         out["repeats"].append([res["err_R"], res["err"]])
@@ -228,7 +233,7 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
                "random_keypoints": int(pair.feats0.random.sum() + pair.feats1.random.sum()),
                "gt_matches": int(np.sum(pair.gt_matches0 >= 0)), "methods": {}}
         t0 = time.perf_counter()
-        priors = [pair_prior(pair, lv, _level_seed(cfg, k, li)) for li, lv in enumerate(cfg.prior_noise)]
+        priors = [pair_prior(pair, lv, _level_seed(cfg, k, li), cfg.prior_covariance) for li, lv in enumerate(cfg.prior_noise)]
         rec["prior_ms"] = 1e3 * (time.perf_counter() - t0) / len(priors)
         if pair.kind == "pose":
             rec["gt_proxy_px"], rec["gt_proxy_raw_px"] = gt_error_proxy(pair, cfg)

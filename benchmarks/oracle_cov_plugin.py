@@ -1,0 +1,55 @@
+"""eval_oracle plugin: jaxglue with a per-keypoint prior width from the oracle's stated noise.
+
+The oracle (../shared/tools/eval_oracle, read-only) perturbs the GT pose as
+T = (Exp(w) R, t + dt), w ~ N(0, sigma_r^2 I3), dt ~ N(0, sigma_t^2 I3), and hands the plugin
+``sigma_r_deg`` / ``sigma_t_m``: exactly the covariance convention of jaxglue.uncertainty.
+This plugin states that covariance (``prior_from_depth(..., pose_cov=...)``), everything else
+as the oracle's own ``jaxglue_plugin.match_depth`` (undistortion, score and descriptor
+normalisation, ``JAXGLUE_CKPT`` / ``JAXGLUE_THRESHOLD``), whose helpers it reuses:
+
+    python ../shared/tools/eval_oracle/eval_oracle.py ... \
+        --plugin-path ../shared/tools/eval_oracle --plugin-path benchmarks \
+        --matcher jaxglue=jaxglue_plugin:match_depth \
+        --matcher jaxglue_cov=oracle_cov_plugin:match_depth_cov
+
+``JAXGLUE_COV_SCALE`` (default 1) multiplies the stated variance: a mis-stated covariance.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+import jaxglue_plugin as oracle  # the oracle's own plugin (on --plugin-path)
+
+
+def match_depth_cov(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior):
+    import jaxglue
+    from jaxglue.uncertainty import pose_covariance
+
+    n0, n1 = len(kpts0), len(kpts1)
+    if n0 == 0 or n1 == 0:
+        return np.full(n0, -1, np.int64)
+    params = oracle.get_params("float32")
+    size0 = (int(image_size0[0]), int(image_size0[1]))
+    size1 = (int(image_size1[0]), int(image_size1[1]))
+    k0, k1 = np.asarray(kpts0, np.float32), np.asarray(kpts1, np.float32)
+    d0, d1 = prior["depth0"], prior["depth1"]
+    if np.any(prior.get("dist0", 0)):
+        k0 = oracle._undistort_points(k0, prior["K0"], prior["dist0"])
+        d0 = oracle._undistort_depth(d0, prior["K0"], prior["dist0"])
+    if np.any(prior.get("dist1", 0)):
+        k1 = oracle._undistort_points(k1, prior["K1"], prior["dist1"])
+        d1 = oracle._undistort_depth(d1, prior["K1"], prior["dist1"])
+    cov = pose_covariance(float(prior["sigma_r_deg"]), float(prior["sigma_t_m"]))
+    cov = cov * float(os.environ.get("JAXGLUE_COV_SCALE", "1"))
+    pr = jaxglue.prior_from_depth(k0, k1, np.asarray(d0, np.float32), np.asarray(d1, np.float32),
+                                  np.asarray(prior["K0"], np.float32), np.asarray(prior["K1"], np.float32),
+                                  np.asarray(prior["T_AB_noisy"], np.float32), size0, size1,
+                                  depth_mode="nearest", pose_cov=cov)
+    s0 = oracle.normalise_scores(prior.get("scores0"), n0)
+    s1 = oracle.normalise_scores(prior.get("scores1"), n1)
+    r = jaxglue.match(params, (k0, k1), (oracle.normalise_descriptors(desc0), oracle.normalise_descriptors(desc1)),
+                      pr, image_size=(size0, size1), scores=(s0, s1))
+    return np.asarray(r.matches0, np.int64)
