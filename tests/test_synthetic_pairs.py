@@ -18,6 +18,7 @@ from jaxglue.data import synthetic as S
 from jaxglue.data.pairs import (PairConfig, PairDataset, frame_splits, projection_dist, save_gt,
                                 load_gt, split_sequences)
 from jaxglue.geometry import overlap_score
+from jaxglue.data.splits import DataConfig
 from jaxglue.losses import projection_positives
 
 # ideal images (no camera effects): the photometric-consistency test below needs them
@@ -505,3 +506,34 @@ def test_gt_padding_to_buckets_changes_no_label_and_compiles_once_per_bucket(seq
     for n0, n1 in ((280, 270), (310, 299), (333, 300)):
         GT.gt_from_depth(fa.kpts[:n0], fb.kpts[:n1], da, db, seq.K, seq.K, T, epipolar=epipolar)
     assert GT._gt_depth._cache_size() == before
+
+
+def test_covariance_prior_draws_batch_with_metric_rows(seq, tmp_path):
+    """--prior-covariance: every training example carries metric rows (dropped priors too),
+    so batches stack; a draw's stated covariance is what the rows encode; no draw = point prior."""
+    from jaxglue import uncertainty
+    from jaxglue.data.pairs import iterate_batches as iter_batches
+    cfg = PairConfig(max_pairs=4)
+    feat = F.FeatureConfig(max_keypoints=128, fill_random=True)
+    err = motion.PriorError(4.0, 0.08, "loguniform", 0.05, covariance=True, misstated=0.0)
+    ds = PairDataset([seq], "synthetic", feat, cfg, tmp_path, prior_noise=err, prior_dropout=0.5)
+    b = next(iter_batches(ds.example, len(ds), 4, 128, draw=2))     # as training draws them
+    assert b.pairs.prior.metric_AB.shape == (4, 128, 2, 2)
+    T, cov = ds.prior_draw(0, 2)
+    assert cov.shape == (6, 6)
+    _, pr, _, _, _ = ds.example(0, 128, draw=2)
+    if pr.valid_A.any():   # (a dropped draw has no informative row)
+        r = ds.records[0]
+        (fa, za), _ = ds.features.get(ds.seqs[r.seq], r.i), ds.features.get(ds.seqs[r.seq], r.j)
+        ref = uncertainty.covariance_metric(uncertainty.predicted_covariance(
+            fa.kpts, za, seq.K.astype(np.float32), seq.K.astype(np.float32), T.astype(np.float32), cov),
+            seq.image_size)
+        n = len(fa.kpts)
+        ok = np.asarray(pr.valid_A[:n])
+        np.testing.assert_allclose(pr.metric_AB[:n][ok], np.asarray(ref)[ok], rtol=1e-4, atol=1e-6)
+    assert ds.prior_draw(0, None)[1] is None and ds.example(0, 128)[1].metric_AB is None
+    with pytest.raises(ValueError, match="prior_covariance"):
+        DataConfig(prior_covariance=True)
+    with pytest.raises(ValueError, match="prior_noise_min_deg"):
+        DataConfig(prior_error="loguniform", prior_noise_min_deg=0.0)
+    assert DataConfig(prior_error="loguniform", prior_covariance=True).prior_noise.covariance
