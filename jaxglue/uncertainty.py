@@ -89,8 +89,8 @@ def warp_jacobians(kpts_A: Array, z_A: Array, K_A: Array, K_B: Array, T_AB: Arra
 
     zero = jnp.zeros(6, kpts_A.dtype)
     z_safe = jnp.where(z_A > 0, z_A, 1.0)
-    J_pose = jax.vmap(jax.jacfwd(warp, argnums=0), (None, 0, 0))(zero, kpts_A, z_safe)
-    J_z = jax.vmap(jax.jacfwd(warp, argnums=2), (None, 0, 0))(zero, kpts_A, z_safe)
+    # one forward-mode pass for both Jacobians (7 tangents), not two warps
+    J_pose, J_z = jax.vmap(jax.jacfwd(warp, argnums=(0, 2)), (None, 0, 0))(zero, kpts_A, z_safe)
     return J_pose, J_z
 
 
