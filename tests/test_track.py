@@ -134,6 +134,51 @@ def test_imu_increment_is_gt_without_error_and_biased_by_the_stated_gyro_bias(sy
     assert np.all(np.diag(c2)[:3] > np.diag(c1)[:3]) and np.all(np.diag(c1) >= 0)
 
 
+def test_keyframe_pose_covariance_agrees_with_monte_carlo(rng):
+    """The increment's [phi, p] error carried to T_AB = N^-1 T_PA, against sampled poses."""
+    from jaxglue.track import keyframe_pose_covariance
+
+    N, T_PA = _random_poses(rng, 2, step_deg=8.0, step_m=0.2)[1], _random_poses(rng, 2, step_deg=8.0, step_m=0.3)[1]
+    T_AB = np.linalg.inv(N) @ T_PA
+    L = rng.normal(size=(6, 6)) * np.r_[[np.radians(0.5)] * 3, [0.01] * 3][:, None]
+    C = L @ L.T
+    pred = keyframe_pose_covariance(N, T_AB, C)
+    e = rng.multivariate_normal(np.zeros(6), C, size=20000)
+    d = np.empty_like(e)
+    for i, (phi, p) in enumerate(zip(e[:, :3], e[:, 3:])):
+        Np = np.eye(4)
+        Np[:3, :3], Np[:3, 3] = N[:3, :3] @ cv2.Rodrigues(phi.reshape(3, 1))[0], N[:3, 3] + p
+        Tp = np.linalg.inv(Np) @ T_PA
+        d[i, :3] = cv2.Rodrigues(np.ascontiguousarray(Tp[:3, :3] @ T_AB[:3, :3].T))[0].ravel()   # Exp(dtheta) R
+        d[i, 3:] = Tp[:3, 3] - T_AB[:3, 3]
+    np.testing.assert_allclose(np.cov(d.T), pred, atol=0.05 * np.abs(pred).max())
+    np.testing.assert_allclose(pred, pred.T)
+
+
+def test_imu_motion_states_a_covariance_that_the_prior_carries(syn):
+    import jaxglue
+
+    P = [f.pose for f in syn.frames]
+    t = [f.timestamp for f in syn.frames]
+    imu_motion = ImuIncrement(syn, ImuModel())
+    _, C = imu_motion.predict_with_covariance([P[4]], [t[4]], t[7], 4, 7)
+    dt = t[7] - t[4]
+    assert C.shape == (6, 6) and np.all(np.linalg.eigvalsh(C) > 0)
+    assert np.diag(C)[0] >= (np.radians(ImuModel.gyro_bias_dps) * dt) ** 2 / 3   # bias share at least
+    assert ConstantVelocity().predict_with_covariance([P[4]], [t[4]], t[7], 4, 7)[1] is None
+    params = jaxglue.load("pretrained")
+    seen = []
+
+    def spy(fa, fb, prior, size):
+        seen.append(prior)
+        return make_matcher("jaxglue", params)(fa, fb, prior, size)
+
+    spy.uses_prior = True
+    res = track(syn, spy, TrackerConfig(step=3, prior_covariance=True))
+    assert res.losses == 0 and ate_rmse(res.poses, res.gt) < 0.02
+    assert all(p is not None and p.metric_AB is not None for p in seen)
+
+
 def test_tracker_recovers_the_generated_trajectory(syn):
     res = track(syn, make_matcher("mnn"), TrackerConfig(step=2))
     assert res.losses == 0 and len(res.t) == 15

@@ -16,11 +16,11 @@ Modules: :mod:`.matchers` (one interface for jaxglue, mutual NN, FLANN, guided s
 """
 
 from jaxglue.track.matchers import MATCHERS, make_matcher
-from jaxglue.track.motion import ConstantVelocity, ImuIncrement, ImuModel
+from jaxglue.track.motion import ConstantVelocity, ImuIncrement, ImuModel, keyframe_pose_covariance
 from jaxglue.track.odometry import FeatureStore, FrameRecord, TrackerConfig, TrackResult, track
 from jaxglue.track.trajectory import (TrajectoryErrors, align_rigid, ate_rmse, evo_errors, read_tum, rpe_rmse,
                                       trajectory_errors, write_tum)
 
-__all__ = ["MATCHERS", "make_matcher", "ConstantVelocity", "ImuIncrement", "ImuModel", "FeatureStore",
+__all__ = ["MATCHERS", "make_matcher", "ConstantVelocity", "ImuIncrement", "ImuModel", "keyframe_pose_covariance", "FeatureStore",
            "FrameRecord", "TrackerConfig", "TrackResult", "track", "TrajectoryErrors", "align_rigid", "ate_rmse",
            "evo_errors", "read_tum", "rpe_rmse", "trajectory_errors", "write_tum"]

@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gyro-bias-dps", type=float, default=ImuModel.gyro_bias_dps, help="residual gyro bias, deg/s")
     p.add_argument("--velocity-error", type=float, default=ImuModel.velocity_error_mps,
                    help="velocity error of the IMU increment, m/s")
+    p.add_argument("--prior-covariance", action="store_true",
+                   help="state the IMU increment's covariance to the prior (per-keypoint widths; for models "
+                        "trained with --prior-covariance); motion 'imu' only")
     p.add_argument("--imu-gap", action="append", default=[], metavar="START:END",
                    help="frames without a motion prior (an IMU drop-out); repeatable")
     p.add_argument("--min-inliers", type=int, default=d.min_inliers, help="fewer PnP inliers = lost")
@@ -109,7 +112,10 @@ def _run(args) -> int:
                         imu=ImuModel(gyro_bias_dps=args.gyro_bias_dps, velocity_error_mps=args.velocity_error,
                                      seed=args.seed),
                         step=args.step, min_inliers=args.min_inliers, keyframe_min_inliers=args.keyframe_min_inliers,
-                        refine=not args.no_refine)
+                        refine=not args.no_refine, prior_covariance=args.prior_covariance)
+    if args.prior_covariance and args.motion != "imu":
+        raise ValueError("--prior-covariance: only motion 'imu' states a covariance (constant-velocity gives "
+                         "point priors)")
     start, end = parse_frames(args.frames, len(seq))
     frames = [k for k in range(start, end, cfg.step) if seq.frames[k].pose is not None]
     skipped = len(range(start, end, cfg.step)) - len(frames)

@@ -14,6 +14,11 @@ tracker's estimates:
   increment is applied to the tracker's *estimated* previous pose, so drift feeds back into the
   prior exactly as in a VIO front end.
 
+:class:`ImuIncrement` also states the covariance of its error (``predict_with_covariance``), and
+:func:`keyframe_pose_covariance` carries it to the keyframe -> new-frame motion that the prior
+warps with, in :mod:`jaxglue.uncertainty`'s convention; the tracker passes it to
+``prior_from_depth(pose_cov=...)`` when ``TrackerConfig.prior_covariance`` is set.
+
 Poses are camera-to-world [4, 4] float64 (X_w = R X_c + t), the OpenCV camera frame.
 """
 
@@ -35,6 +40,37 @@ def _exp(phi: np.ndarray) -> np.ndarray:
 
 def _log(R: np.ndarray) -> np.ndarray:
     return cv2.Rodrigues(np.ascontiguousarray(R, np.float64))[0].ravel()
+
+
+def _hat(v: np.ndarray) -> np.ndarray:
+    x, y, z = np.asarray(v, np.float64)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def keyframe_pose_covariance(increment: np.ndarray, T_AB: np.ndarray, cov_increment: np.ndarray) -> np.ndarray:
+    """Covariance [6, 6] of the keyframe -> new-frame motion from the increment's error.
+
+    The new pose is ``pose_prev @ N`` with the increment N = (R_n, t_n) [4, 4] perturbed as
+    (R_n Exp(phi), t_n + p), e = [phi, p] ~ N(0, cov_increment) (rad, m; the right
+    perturbation of :class:`ImuIncrement`). Then T_AB = N^-1 T_prev,A becomes exactly
+    (Exp(-phi) R_AB, Exp(-phi)(t_AB - R_n^T p)), i.e. to first order, in
+    :func:`jaxglue.uncertainty.perturb_pose`'s convention (Exp(dtheta) R, t + dt)::
+
+        dtheta = -phi,    dt = [t_AB]x phi - R_n^T p
+
+    Args:
+      increment: [4, 4] N, the new camera in the previous one.
+      T_AB: [4, 4] keyframe camera -> new camera (X_B = R X_A + t).
+      cov_increment: [6, 6] over [phi, p].
+    Returns:
+      [6, 6] over (rotation vector rad, translation m) of T_AB.
+    """
+    J = np.zeros((6, 6))
+    J[:3, :3] = -np.eye(3)
+    J[3:, :3] = _hat(np.asarray(T_AB, np.float64)[:3, 3])
+    J[3:, 3:] = -np.asarray(increment, np.float64)[:3, :3].T
+    C = J @ np.asarray(cov_increment, np.float64) @ J.T
+    return 0.5 * (C + C.T)
 
 
 def scale_motion(T: np.ndarray, s: float) -> np.ndarray:
@@ -70,6 +106,10 @@ class ConstantVelocity:
     """Predict the new pose by repeating the last estimated motion (identity at the start)."""
 
     name = "constant-velocity"
+
+    def predict_with_covariance(self, poses, times, t_new, k_prev, k_new) -> tuple[np.ndarray, None]:
+        """(predicted pose, None): a constant-velocity guess states no covariance."""
+        return self.predict(poses, times, t_new, k_prev, k_new), None
 
     def predict(self, poses: list[np.ndarray], times: list[float], t_new: float, k_prev: int, k_new: int
                 ) -> np.ndarray:
@@ -112,8 +152,25 @@ class ImuIncrement:
         cov = np.asarray(cov, np.float64)
         return 0.5 * (cov + cov.T)
 
+    def error_covariance(self, cov9: np.ndarray, dt: float) -> np.ndarray:
+        """[6, 6] covariance over [phi, p] of the increment's error (rad, m): the white-noise
+        blocks of the preintegration covariance plus the residual gyro bias and velocity error,
+        each of the stated size in a direction the tracker does not know (variance size^2 / 3
+        per axis)."""
+        idx = np.r_[0:3, 6:9]
+        C = np.asarray(cov9, np.float64)[np.ix_(idx, idx)].copy()
+        C[:3, :3] += (np.deg2rad(self.model.gyro_bias_dps) * dt) ** 2 / 3 * np.eye(3)
+        C[3:, 3:] += (self.model.velocity_error_mps * dt) ** 2 / 3 * np.eye(3)
+        return C
+
     def predict(self, poses: list[np.ndarray], times: list[float], t_new: float, k_prev: int, k_new: int
                 ) -> np.ndarray:
+        return self.predict_with_covariance(poses, times, t_new, k_prev, k_new)[0]
+
+    def predict_with_covariance(self, poses: list[np.ndarray], times: list[float], t_new: float, k_prev: int,
+                                k_new: int) -> tuple[np.ndarray, np.ndarray]:
+        """(predicted camera-to-world pose [4, 4], its error covariance [6, 6] over [phi, p] of
+        the increment, see :meth:`error_covariance`)."""
         fr = self.seq.frames
         if fr[k_prev].pose is None or fr[k_new].pose is None:
             raise ValueError(f"motion 'imu': frames {k_prev} and {k_new} of {self.seq.name} need GT poses (the "
@@ -129,7 +186,7 @@ class ImuIncrement:
         noisy = np.eye(4)
         noisy[:3, :3] = rel[:3, :3] @ _exp(dphi)   # right perturbation, as the covariance's error state
         noisy[:3, 3] = rel[:3, 3] + dp
-        return poses[-1] @ noisy
+        return poses[-1] @ noisy, self.error_covariance(cov, dt)
 
 
 def make_motion(name: str, seq: Sequence, model: ImuModel = ImuModel()):

@@ -33,7 +33,8 @@ import numpy as np
 from jaxglue.data.common import DataError, Sequence
 from jaxglue.features import FeatureConfig, Features, extract
 from jaxglue.prior import prior_from_depth
-from jaxglue.track.motion import ImuModel, make_motion
+from jaxglue.track.motion import ImuModel, keyframe_pose_covariance, make_motion
+from jaxglue.uncertainty import pose_covariance
 from jaxglue.track.trajectory import orthonormalized
 
 MIN_DEPTH_M, MAX_DEPTH_M = 0.1, 10.0
@@ -55,6 +56,13 @@ class TrackerConfig:
     refine: bool = True                # motion-only LM on the inliers
     keyframe_min_inliers: int = 100
     keyframe_max_parallax_px: float = 40.0
+    # state the motion model's covariance to the prior (per-keypoint widths, jaxglue.uncertainty);
+    # for models trained with --prior-covariance. Only motion "imu" states one.
+    prior_covariance: bool = False
+    # error of the tracker's own keyframe -> previous-frame estimate (PnP), per axis, added to
+    # the stated covariance when the previous frame is not the keyframe
+    odometry_std_deg: float = 0.05
+    odometry_std_m: float = 0.002
 
     def __post_init__(self):
         if self.motion not in ("imu", "constant-velocity"):
@@ -64,7 +72,7 @@ class TrackerConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"TrackerConfig.{name}: expected an int >= {lo}, got {v!r}")
-        for name in ("ransac_px", "keyframe_max_parallax_px", "nms_radius"):
+        for name in ("ransac_px", "keyframe_max_parallax_px", "nms_radius", "odometry_std_deg", "odometry_std_m"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (name == "ransac_px" and v == 0):
                 raise ValueError(f"TrackerConfig.{name}: expected a finite number >= 0 (> 0 for ransac_px), got {v!r}")
@@ -244,8 +252,13 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
         feats, ms_feat = store.get(k)
         gap = k in imu_gaps
         model = fallback if gap else motion
-        pred = model.predict(poses, times, t_new, k_prev, k)
+        pred, cov_inc = model.predict_with_covariance(poses, times, t_new, k_prev, k)
         T_guess = np.linalg.inv(pred) @ kf.pose          # keyframe camera -> new camera
+        pose_cov = None
+        if cfg.prior_covariance and cov_inc is not None:
+            pose_cov = keyframe_pose_covariance(np.linalg.inv(poses[-1]) @ pred, T_guess, cov_inc)
+            if k_prev != kf.k:
+                pose_cov = pose_cov + pose_covariance(cfg.odometry_std_deg, cfg.odometry_std_m)
         note, prior, ms_prior, ms_match, ms_pnp = "", None, 0.0, 0.0, 0.0
         m0 = np.full(len(kf.feats.kpts), -1, np.int64)
         if len(feats.kpts) == 0 or len(kf.feats.kpts) == 0:
@@ -254,7 +267,7 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
             t0 = time.perf_counter()
             if not gap and getattr(matcher, "uses_prior", True):   # a descriptor matcher skips the warp
                 prior = prior_from_depth(kf.feats.kpts, feats.kpts, kf.depth, None, K, K, T_guess,
-                                         size_A=(H, W), size_B=(H, W), depth_mode="nearest")
+                                         size_A=(H, W), size_B=(H, W), depth_mode="nearest", pose_cov=pose_cov)
             t1 = time.perf_counter()
             m0 = np.asarray(matcher(kf.feats, feats, prior, (H, W)))
             t2 = time.perf_counter()
