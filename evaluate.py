@@ -44,6 +44,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     d.add_argument("--limit", type=int, default=None, help="evaluate at most this many pairs (evenly spaced)")
     d.add_argument("--test-frames", default=None,
                    help="test frames of one-sequence datasets, NAME=START:END (default: the checkpoint's, else the last 20 %%)")
+    d.add_argument("--resize", default=None, metavar="WxH",
+                   help="evaluate on the frames as a camera of WxH pixels sees them (scaled to cover, centre-"
+                        "cropped, K adjusted), e.g. 1280x720 or 320x240: an unseen resolution")
     d.add_argument("--refine-gt", action=argparse.BooleanOptionalAction, default=None,
                    help="refine each pair's GT pose (default: as the checkpoint was trained)")
     m = ap.add_argument_group("metrics")
@@ -100,7 +103,7 @@ def main(argv=None) -> int:
         out = Path(args.out or f"runs/eval-{datetime.now():%Y%m%d-%H%M%S}")
         overrides = {"dataset": args.dataset, "data_root": args.data_root, "cache_dir": args.cache_dir,
                      "keypoints": args.keypoints, "max_pairs": args.max_pairs_per_sequence,
-                     "test_frames": args.test_frames, "refine_gt": args.refine_gt}
+                     "test_frames": args.test_frames, "refine_gt": args.refine_gt, "resize": args.resize}
         res, paths = evaluate_checkpoints(args.ckpt, overrides, args.split, args.limit, cfg, out,
                                           progress=not args.no_progress, compute_dtypes=args.compute_dtype)
     except (EvaluationError, ValueError) as e:

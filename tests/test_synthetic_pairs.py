@@ -537,3 +537,44 @@ def test_covariance_prior_draws_batch_with_metric_rows(seq, tmp_path):
     with pytest.raises(ValueError, match="prior_noise_min_deg"):
         DataConfig(prior_error="loguniform", prior_noise_min_deg=0.0)
     assert DataConfig(prior_error="loguniform", prior_covariance=True).prior_noise.covariance
+
+
+@pytest.mark.parametrize("size", [(1280, 720), (320, 240), (500, 480)])
+def test_resized_sequence_keeps_rays_depth_and_the_gt_warp(seq, size):
+    """A resized camera (scale to cover, centre crop): every output pixel's ray under K' is the
+    ray of its source position under K, its depth is the source's nearest depth, the image is
+    the source resampled there, and a GT correspondence maps with the same formula."""
+    from jaxglue.data.common import ResizedSequence, parse_size, resized
+
+    r = resized(seq, *size)
+    W2, H2 = size
+    assert isinstance(r, ResizedSequence) and r.image_size == (H2, W2) and r.name == f"{seq.name}@{W2}x{H2}"
+    img, d = r.image(3), r.depth(3)
+    assert img.shape == (H2, W2) and d.shape == (H2, W2) and img.dtype == np.uint8
+    (sx, sy), (x0, y0) = r.scale, r.offset
+    assert abs(sx - sy) < 0.01                                   # square pixels kept
+    uv = np.stack(np.meshgrid(np.arange(0, W2, 37.0), np.arange(0, H2, 29.0)), -1).reshape(-1, 2)
+    src = np.stack([(uv[:, 0] + x0 + 0.5) / sx - 0.5, (uv[:, 1] + y0 + 0.5) / sy - 0.5], 1)
+    ray = lambda K, p: np.c_[(p[:, 0] - K[0, 2]) / K[0, 0], (p[:, 1] - K[1, 2]) / K[1, 1]]
+    np.testing.assert_allclose(ray(r.K, uv), ray(seq.K, src), atol=1e-9)
+    d0 = seq.depth(3)
+    n = np.clip(np.rint(src), 0, [seq.image_size[1] - 1, seq.image_size[0] - 1]).astype(int)
+    inside = np.all(np.abs(src - n) <= 0.5 + 1e-6, 1)
+    np.testing.assert_array_equal(d[uv[inside, 1].astype(int), uv[inside, 0].astype(int)], d0[n[inside, 1], n[inside, 0]])
+    if sx > 1:   # bilinear upsampling: the source image sampled at the source position
+        ref = cv2.remap(seq.image(3).astype(np.float32), src[:, 0].astype(np.float32)[None],
+                        src[:, 1].astype(np.float32)[None], cv2.INTER_LINEAR)[0]
+        assert np.abs(img[uv[:, 1].astype(int), uv[:, 0].astype(int)] - ref).mean() < 2.0
+    # a GT warp A -> B in native pixels maps to the resized ones by u' = s (u + 1/2) - 1/2 - offset
+    T = np.linalg.inv(seq.frames[5].pose) @ seq.frames[3].pose
+    z = d0[n[:, 1], n[:, 0]].astype(np.float64)
+    warp = lambda K, p: (lambda X: (X[:, :2] / X[:, 2:]) * [K[0, 0], K[1, 1]] + K[:2, 2])(
+        (np.c_[ray(K, p), np.ones(len(p))] * z[:, None]) @ T[:3, :3].T + T[:3, 3])
+    uB, uB2 = warp(seq.K, src), warp(r.K, uv)
+    np.testing.assert_allclose(uB2, np.c_[sx * (uB[:, 0] + 0.5) - 0.5 - x0, sy * (uB[:, 1] + 0.5) - 0.5 - y0], atol=1e-6)
+    with pytest.raises(ValueError, match="already resized"):
+        resized(r, 320, 240)
+    with pytest.raises(ValueError, match="--resize"):
+        parse_size("1280")
+    with pytest.raises(ValueError, match="resize"):
+        DataConfig(resize="12x9")

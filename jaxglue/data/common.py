@@ -110,6 +110,71 @@ class Sequence:
         return cv2.remap(img, maps[0], maps[1], interp)
 
 
+def parse_size(text: str, name: str = "--resize") -> tuple[int, int]:
+    """'WIDTHxHEIGHT' (e.g. '1280x720') -> (width, height), both >= 16."""
+    w, sep, h = str(text).lower().partition("x")
+    try:
+        size = (int(w), int(h))
+    except ValueError:
+        size = None
+    if not sep or size is None or min(size) < 16:
+        raise ValueError(f"{name}: expected WIDTHxHEIGHT in pixels (e.g. 1280x720, each >= 16), got {text!r}")
+    return size
+
+
+@dataclasses.dataclass
+class ResizedSequence(Sequence):
+    """A sequence as a camera of another resolution sees it (see :func:`resized`)."""
+
+    source: Sequence | None = None
+    scale: tuple[float, float] = (1.0, 1.0)     # (sx, sy) of the scaled image before the crop
+    offset: tuple[int, int] = (0, 0)           # (x0, y0): top-left of the crop in the scaled image
+
+    def image(self, i: int, gray: bool = True) -> np.ndarray:
+        img = self.source.image(i, gray)
+        H, W = self.source.image_size
+        sw, sh = int(round(W * self.scale[0])), int(round(H * self.scale[1]))
+        # area averaging when shrinking, so the detector sees an anti-aliased image as a real sensor gives
+        img = cv2.resize(img, (sw, sh), interpolation=cv2.INTER_AREA if sw < W else cv2.INTER_LINEAR)
+        (x0, y0), (h, w) = self.offset, self.image_size
+        return np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w])
+
+    def depth(self, i: int) -> np.ndarray:
+        d = self.source.depth(i)
+        (x0, y0), (h, w) = self.offset, self.image_size
+        sx, sy = self.scale
+        # nearest source pixel of each output pixel centre (never blend depth across edges)
+        mx = ((np.arange(w, dtype=np.float32) + x0 + 0.5) / sx - 0.5)[None].repeat(h, 0)
+        my = ((np.arange(h, dtype=np.float32) + y0 + 0.5) / sy - 0.5)[:, None].repeat(w, 1)
+        return cv2.remap(d, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def resized(seq: Sequence, width: int, height: int) -> ResizedSequence:
+    """`seq` seen by a camera of `width` x `height` pixels with the same optics: each
+    (undistorted) image is scaled by s = max(width / W, height / H), which keeps pixels
+    square, and centre-cropped to the new size; depth maps likewise (nearest pixel); K
+    follows (fx' = sx fx, cx' = sx (cx + 1/2) - 1/2 - x0, pixel centres at integers). The
+    name gains ``@WIDTHxHEIGHT``, so caches keep the resolutions apart. Poses, timestamps and
+    IMU are unchanged."""
+    if isinstance(seq, ResizedSequence):
+        raise ValueError(f"sequence {seq.name}: already resized")
+    for n, v in (("width", width), ("height", height)):
+        if not isinstance(v, (int, np.integer)) or v < 16:
+            raise ValueError(f"{n}: expected an int >= 16 pixels, got {v!r}")
+    H, W = seq.image_size
+    s = max(width / W, height / H)
+    sw, sh = int(round(W * s)), int(round(H * s))
+    sx, sy = sw / W, sh / H
+    x0, y0 = (sw - width) // 2, (sh - height) // 2
+    K = np.asarray(seq.K, np.float64).copy()
+    K[0, 0], K[0, 1], K[0, 2] = sx * K[0, 0], sx * K[0, 1], sx * (K[0, 2] + 0.5) - 0.5 - x0
+    K[1, 1], K[1, 2] = sy * K[1, 1], sy * (K[1, 2] + 0.5) - 0.5 - y0
+    base = {f.name: getattr(seq, f.name) for f in dataclasses.fields(Sequence)}
+    base.update(name=f"{seq.name}@{width}x{height}", K=K, image_size=(int(height), int(width)), dist=None,
+                notes=list(seq.notes) + [f"resized from {W}x{H} to {width}x{height} (scale {s:.4g}, centre crop)"])
+    return ResizedSequence(**base, source=seq, scale=(sx, sy), offset=(x0, y0))
+
+
 _MAPS: dict = {}
 
 

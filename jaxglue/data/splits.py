@@ -20,7 +20,7 @@ import numpy as np
 
 from jaxglue.data import motion
 from jaxglue.data import synthetic as syn
-from jaxglue.data.common import DataError, estimate_gravity
+from jaxglue.data.common import DataError, estimate_gravity, parse_size, resized
 from jaxglue.data.homography import HomographyDataset, random_pairs_from_folder, read_hpatches
 from jaxglue.data.interiornet import read_interiornet
 from jaxglue.data.pairs import PairConfig, PairDataset, frame_splits, split_sequences
@@ -88,6 +88,9 @@ class DataConfig:
     # whether an occluded keypoint is UNMATCHED (True) or, near a keypoint, IGNOREd
     depth_tolerance: float = 0.05
     occluded_unmatched: bool = True
+    # "WIDTHxHEIGHT": every RGB-D sequence as a camera of that resolution sees it (scaled,
+    # centre-cropped, K adjusted; common.resized), e.g. to test a model on an unseen resolution
+    resize: str | None = None
     seed: int = 0
 
     def __post_init__(self):
@@ -96,6 +99,8 @@ class DataConfig:
         if not isinstance(self.dataset, str) or bad:
             raise ValueError(f"DataConfig.dataset (--dataset): unknown dataset {bad[0] if bad else self.dataset!r}; "
                              f"expected one of {', '.join(DATASETS)}, or several joined by commas")
+        if self.resize is not None:
+            parse_size(self.resize, "DataConfig.resize (--resize)")
         if self.extractor not in ("sift", "orb"):
             raise ValueError(f"DataConfig.extractor (--extractor): expected 'sift' or 'orb', got {self.extractor!r}")
         for field, flag, lo in (("keypoints", "--keypoints", 1), ("synthetic_sequences", "--synthetic-sequences", 1),
@@ -272,6 +277,8 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
             for s in seqs:
                 if s.imu is not None and s.gravity_world is None and s.gt_t is not None:
                     s.gravity_world = estimate_gravity(s)
+        if dcfg.resize is not None:
+            seqs = [resized(s, *parse_size(dcfg.resize)) for s in seqs]
         test_frames = parse_test_frames(dcfg.test_frames)
         by_frames = len(seqs) < 3 or name in test_frames
         sp = split_sequences([s.name for s in seqs]) if not by_frames else None
