@@ -6,7 +6,8 @@ For each new frame (every ``step``-th frame of the sequence):
    :class:`FeatureStore`, so several matchers share one extraction),
 2. the motion prior: the motion model predicts the new pose, and ``jaxglue.prior_from_depth``
    warps the keyframe's keypoints with the keyframe's depth under the predicted
-   keyframe-to-new motion (no prior in an IMU gap),
+   keyframe-to-new motion, and the new frame's keypoints back with its own depth (no prior in
+   an IMU gap); with ``prior_covariance`` the prior also states the motion's covariance,
 3. matching keyframe -> new frame with the chosen matcher,
 4. PnP-RANSAC (OpenCV ``solvePnPRansac``, started at the prediction) on the keyframe's
    back-projected keypoints, then a motion-only Levenberg-Marquardt refinement on the inliers
@@ -260,13 +261,20 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
             if k_prev != kf.k:
                 pose_cov = pose_cov + pose_covariance(cfg.odometry_std_deg, cfg.odometry_std_m)
         note, prior, ms_prior, ms_match, ms_pnp = "", None, 0.0, 0.0, 0.0
+        depth_new = None
         m0 = np.full(len(kf.feats.kpts), -1, np.int64)
         if len(feats.kpts) == 0 or len(kf.feats.kpts) == 0:
             note = "no keypoints in the new frame"
         else:
+            uses_prior = not gap and getattr(matcher, "uses_prior", True)   # a descriptor matcher skips the warp
+            if uses_prior:
+                # both directions, as the model was trained: the new RGB-D frame's depth warps
+                # its keypoints back into the keyframe (without it only A -> B carries a prior);
+                # loaded outside the timing, as a camera delivers it with the image
+                depth_new = _depth_or_none(seq, k)
             t0 = time.perf_counter()
-            if not gap and getattr(matcher, "uses_prior", True):   # a descriptor matcher skips the warp
-                prior = prior_from_depth(kf.feats.kpts, feats.kpts, kf.depth, None, K, K, T_guess,
+            if uses_prior:
+                prior = prior_from_depth(kf.feats.kpts, feats.kpts, kf.depth, depth_new, K, K, T_guess,
                                          size_A=(H, W), size_B=(H, W), depth_mode="nearest", pose_cov=pose_cov)
             t1 = time.perf_counter()
             m0 = np.asarray(matcher(kf.feats, feats, prior, (H, W)))
@@ -294,7 +302,7 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
                      "matches0": m0, "inlier0": inlier0}
         kf_used, new_kf = kf.k, False
         if lost or len(inl) < cfg.keyframe_min_inliers or _parallax(kf, feats, ia[inl], m0) > cfg.keyframe_max_parallax_px:
-            depth = _depth_or_none(seq, k)
+            depth = depth_new if depth_new is not None else _depth_or_none(seq, k)
             if depth is not None and len(feats.kpts):
                 xyz = _backproject(feats, depth, K)
                 if np.isfinite(xyz[:, 0]).sum() >= cfg.min_inliers:
