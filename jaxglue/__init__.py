@@ -29,7 +29,7 @@ from jaxglue import attention, checks, geometry, imu, losses, precision, prior, 
 from jaxglue.api import BUCKETS, MatchResult, init, match, match_batch
 from jaxglue.checkpoint import load, save
 from jaxglue.convert import from_superglue
-from jaxglue.imu import Preintegrated, preintegrate, preintegrate_with_covariance
+from jaxglue.imu import Preintegrated, preintegrate, preintegrate_with_covariance, relative_pose_covariance
 from jaxglue.model import Matcher, MatcherConfig, MatcherParams, PairBatch
 from jaxglue.prior import (Prior, prior_from_depth, prior_from_epipolar, prior_from_homography,
                            prior_from_keypoint_depth, prior_from_warps)
@@ -40,7 +40,7 @@ __all__ = [
     "attention", "checks", "geometry", "imu", "losses", "precision", "prior", "sinkhorn", "uncertainty",
     "BUCKETS", "MatchResult", "init", "match", "match_batch", "load", "save", "from_superglue",
     "Matcher", "MatcherConfig", "MatcherParams", "PairBatch",
-    "Preintegrated", "preintegrate", "preintegrate_with_covariance",
+    "Preintegrated", "preintegrate", "preintegrate_with_covariance", "relative_pose_covariance",
     "Prior", "prior_from_depth", "prior_from_epipolar", "prior_from_homography", "prior_from_keypoint_depth",
     "prior_from_warps", "pose_covariance",
     "__version__",

@@ -354,6 +354,47 @@ def relative_pose(pre: Preintegrated, v_body: Array, g_body: Array, T_cam_to_imu
     return se3_inverse(camB_to_camA)
 
 
+def relative_pose_covariance(pre: Preintegrated, cov: Array, v_body: Array, g_body: Array,
+                             T_cam_to_imu: Array, velocity_cov: Array | None = None) -> Array:
+    """Covariance [6, 6] of the camera motion :func:`relative_pose` predicts, for the prior.
+
+    Carries the preintegration error (``cov`` [9, 9] of :func:`preintegrate_with_covariance`:
+    dR Exp(dphi), dv + ddv, dp + ddp) and, optionally, the error of the velocity the
+    increment starts from (``velocity_cov`` [3, 3], (m/s)^2 in the IMU frame at t_A) through
+    the pose, to first order (one ``jax.jacfwd``). The result is in the convention of
+    :mod:`jaxglue.uncertainty` and of ``prior_from_depth(pose_cov=...)``: T_AB's error as
+    (Exp(dtheta) R, t + dt), over (rotation vector rad, translation m). Bias errors are not
+    included; add them to ``cov`` (rotation block: (bias std x dt)^2) if the biases are uncertain.
+
+    Args: pre, v_body, g_body, T_cam_to_imu as in :func:`relative_pose`.
+    """
+    checks.check_shape("cov", cov, (9, 9))
+    if velocity_cov is not None:
+        checks.check_shape("velocity_cov", velocity_cov, (3, 3))
+    checks.check_finite("cov", cov)
+    if velocity_cov is not None:
+        checks.check_finite("velocity_cov", velocity_cov)
+    dtype = pre.dR.dtype
+    vcov = jnp.zeros((3, 3), dtype) if velocity_cov is None else jnp.asarray(velocity_cov, dtype)
+    return _relative_pose_covariance(pre, jnp.asarray(cov, dtype), jnp.asarray(v_body, dtype),
+                                     jnp.asarray(g_body, dtype), jnp.asarray(T_cam_to_imu, dtype), vcov)
+
+
+@jax.jit
+def _relative_pose_covariance(pre, cov, v_body, g_body, T_cam_to_imu, vcov):
+    T0 = relative_pose(pre, v_body, g_body, T_cam_to_imu)
+
+    def err(e):  # e = [dphi, ddv, ddp, dv_body] -> (dtheta, dt) of T_AB
+        p = Preintegrated(pre.dR @ so3_exp(e[:3]), pre.dv + e[3:6], pre.dp + e[6:9], pre.dt)
+        T = relative_pose(p, v_body + e[9:], g_body, T_cam_to_imu)
+        return jnp.concatenate([so3_log(T[:3, :3] @ T0[:3, :3].T), T[:3, 3] - T0[:3, 3]])
+
+    J = jax.jacfwd(err)(jnp.zeros(12, cov.dtype))
+    C = jnp.zeros((12, 12), cov.dtype).at[:9, :9].set(cov).at[9:, 9:].set(vcov)
+    out = J @ C @ J.T
+    return 0.5 * (out + out.T)
+
+
 def imu_window(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t_start: float, t_end: float,
                size: int | None = None) -> ImuWindow:
     """Cut the IMU samples of one frame pair out of a sequence, with exact endpoints.

@@ -309,6 +309,45 @@ def test_covariance_matches_monte_carlo(method, x64):
     np.testing.assert_allclose(cov_mc / np.outer(sd, sd), cov / np.outer(sd, sd), atol=0.05)
 
 
+def test_relative_pose_covariance_matches_monte_carlo(rng, x64):
+    """The camera-motion covariance for the prior: preintegration and start-velocity errors
+    sampled, pushed through relative_pose exactly, against the first-order propagation."""
+    t0, t1 = 0.3, 0.5
+    t = np.linspace(t0, t1, 41)
+    w, f = (np.asarray(x) for x in traj_imu(t))
+    noise = imu.ImuNoise(gyroscope_noise_density=2e-3, accelerometer_noise_density=2e-2)
+    pre, cov = imu.preintegrate_with_covariance(t - t0, w, f, noise)
+    R, v, _ = traj_state(np.array([t0, t1]))
+    R0 = np.asarray(R[0])
+    v_b, g_b = R0.T @ np.asarray(v[0]), R0.T @ G_W
+    T_c2i = np.asarray(g.se3(g.so3_exp(random_rotation_vectors(rng, 1)[0]), rng.normal(size=3) * 0.1))
+    vcov = np.diag([0.02, 0.01, 0.03]) ** 2
+    C = np.asarray(imu.relative_pose_covariance(pre, cov, v_b, g_b, T_c2i, velocity_cov=vcov))
+    T0 = np.asarray(imu.relative_pose(pre, v_b, g_b, T_c2i))
+    full = np.zeros((12, 12))
+    full[:9, :9], full[9:, 9:] = np.asarray(cov), vcov
+    e = jnp.asarray(rng.multivariate_normal(np.zeros(12), full, size=8000))
+
+    def sample(ei):
+        p = imu.Preintegrated(pre.dR @ g.so3_exp(ei[:3]), pre.dv + ei[3:6], pre.dp + ei[6:9], pre.dt)
+        T = imu.relative_pose(p, v_b + ei[9:], g_b, T_c2i)
+        return jnp.concatenate([g.so3_log(T[:3, :3] @ T0[:3, :3].T), T[:3, 3] - T0[:3, 3]])
+
+    d = np.asarray(jax.jit(jax.vmap(sample))(e))
+    cov_mc = np.cov(d.T)
+    sd = np.sqrt(np.diag(C))
+    np.testing.assert_allclose(np.diag(cov_mc), np.diag(C), rtol=0.08)   # 8000 samples: ~1.6 % std
+    np.testing.assert_allclose(cov_mc / np.outer(sd, sd), C / np.outer(sd, sd), atol=0.05)
+    # the start velocity's error enters the translation as dt^2 x its variance, the rotation not at all
+    C0 = np.asarray(imu.relative_pose_covariance(pre, cov, v_b, g_b, T_c2i))
+    np.testing.assert_allclose(np.trace(C - C0), float(pre.dt) ** 2 * np.trace(vcov), rtol=1e-6)
+    np.testing.assert_allclose(C[:3, :3], C0[:3, :3], atol=1e-15)
+    with pytest.raises(ValueError, match="cov"):
+        imu.relative_pose_covariance(pre, np.full((9, 9), np.nan), v_b, g_b, T_c2i)
+    with pytest.raises(ValueError, match="velocity_cov"):
+        imu.relative_pose_covariance(pre, cov, v_b, g_b, T_c2i, velocity_cov=np.eye(2))
+
+
 def test_gradients_and_bias_jacobians_finite(x64):
     t = np.linspace(0, 0.1, 21)
     w, f = (np.asarray(x) for x in traj_imu(t + 0.3))
