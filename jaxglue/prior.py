@@ -347,10 +347,26 @@ def _homography_core(kpts_A, kpts_B, H_AB):
     return pred_AB, valid_A, pred_BA, valid_B, None, None
 
 
+def _band_metric(metric: Array, std: Array, rot_only: Array) -> Array:
+    """Line metrics [N, 2, 2] scaled to a band of std `std` [N] (normalised units): |M d|^2 =
+    c (n.d)^2 / std^2, c = uncertainty.METRIC_SCALE, as a point metric encodes a covariance.
+    The rotation-only fallback (a point prediction) keeps its identity metric."""
+    scale = jnp.sqrt(uncertainty.METRIC_SCALE) / jnp.maximum(std, 1e-6)
+    return jnp.where(rot_only, metric, metric * scale[:, None, None])
+
+
 @partial(jax.jit, static_argnames=("min_baseline",))
-def _epipolar_core(kpts_A, kpts_B, K_A, K_B, T_AB, size_A, size_B, min_baseline):
+def _epipolar_core(kpts_A, kpts_B, K_A, K_B, T_AB, size_A, size_B, width, min_baseline):
     pred_AB, metric_AB, valid_A = epipolar_lines(kpts_A, K_A, K_B, T_AB, size_B, min_baseline)
     pred_BA, metric_BA, valid_B = epipolar_lines(kpts_B, K_B, K_A, se3_inverse(T_AB), size_A, min_baseline)
+    if width is not None:
+        pose_cov, keypoint_std_px = width
+        rot_only = jnp.linalg.norm(T_AB[:3, 3]) <= min_baseline
+        std_AB = uncertainty.epipolar_line_std(kpts_A, K_A, K_B, T_AB, pose_cov, size_B, keypoint_std_px)
+        std_BA = uncertainty.epipolar_line_std(kpts_B, K_B, K_A, T_AB, pose_cov, size_A, keypoint_std_px,
+                                               inverse=True)
+        metric_AB = _band_metric(metric_AB, std_AB, rot_only)
+        metric_BA = _band_metric(metric_BA, std_BA, rot_only)
     return pred_AB, valid_A, pred_BA, valid_B, metric_AB, metric_BA
 
 
@@ -494,12 +510,17 @@ def prior_from_homography(kpts_A: Array, kpts_B: Array, H_AB: Array, size_A, siz
 
 
 def prior_from_epipolar(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_AB: Array,
-                        size_A, size_B, min_baseline: float = 1e-6) -> Prior:
+                        size_A, size_B, min_baseline: float = 1e-6, pose_cov: Array | None = None,
+                        keypoint_std_px: float = 1.0) -> Prior:
     """Depth-free prior: distances to epipolar lines under the estimated motion T_AB.
 
     kpts_A: [N_A, 2], kpts_B: [N_B, 2] pixels; K_A, K_B: [3, 3]; T_AB: [4, 4]; sizes (H, W).
     See :func:`epipolar_lines` (including the zero-baseline fallback). The prior carries a
     line metric per row (``metric_AB`` / ``metric_BA``).
+    pose_cov: optional [6, 6] covariance of T_AB's error (:mod:`jaxglue.uncertainty`): each
+      line then becomes a band whose width follows the uncertainty
+      (:func:`jaxglue.uncertainty.epipolar_line_std`, with ``keypoint_std_px``); without it a
+      line has the fixed width a point prior has (2 % of the image side).
     """
     dims: dict = {}
     kpts_A = _check_kpts("kpts_A", kpts_A, dims, "N_A")
@@ -510,7 +531,9 @@ def prior_from_epipolar(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
     dtype = kpts_A.dtype
-    shared = _as_arrays(dtype, K_A, K_B, T_AB, size_A, size_B)
+    width = _width(pose_cov, 0.0, keypoint_std_px, size_A, size_B, dtype)
+    width = None if width is None else (width[0], width[2])
+    shared = _as_arrays(dtype, K_A, K_B, T_AB, size_A, size_B) + (width,)
     out = _run_bucketed(_epipolar_core, (kpts_A,), (kpts_B,), shared, min_baseline=float(min_baseline))
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 

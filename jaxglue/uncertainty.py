@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxglue.geometry import backproject, project, se3, se3_inverse, so3_exp
+from jaxglue.geometry import backproject, fundamental_matrix, project, se3, se3_inverse, so3_exp
 
 Array = jax.Array
 
@@ -109,6 +109,53 @@ def predicted_covariance(kpts_A: Array, z_A: Array, K_A: Array, K_B: Array, T_AB
     s_z = depth_std_rel * jnp.where(z_A > 0, z_A, 1.0)
     cov = cov + (s_z ** 2)[:, None, None] * J_z[:, :, None] * J_z[:, None, :]
     return cov + (keypoint_std_px ** 2) * jnp.eye(2, dtype=cov.dtype)
+
+
+def _line_normalised(uv: Array, K_A: Array, K_B: Array, T: Array, wh: Array) -> Array:
+    """[3] epipolar line (a, b, c) in B's normalised coordinates of pixel uv [2] of A, scaled
+    to a unit normal (a^2 + b^2 = 1, c the signed offset)."""
+    F = fundamental_matrix(K_A, K_B, T)
+    ln = F @ jnp.concatenate([uv, jnp.ones((1,), uv.dtype)])
+    ln = ln * jnp.concatenate([wh, jnp.ones((1,), uv.dtype)])
+    return ln / jnp.sqrt(jnp.maximum(jnp.sum(ln[:2] ** 2), jnp.finfo(uv.dtype).tiny))
+
+
+def epipolar_line_std(kpts_A: Array, K_A: Array, K_B: Array, T_AB: Array, pose_cov: Array, size_B,
+                      keypoint_std_px: float = 1.0, inverse: bool = False) -> Array:
+    """[N] standard deviation (B's normalised units) of each keypoint's epipolar band in B.
+
+    The band is measured where the line passes closest to B's image centre (its ``pred`` in
+    :func:`jaxglue.prior.epipolar_lines`): the signed distance of that point to the line of the
+    perturbed motion, to first order, for the motion error `pose_cov` (module convention) and
+    the keypoint's own localisation error in A (``keypoint_std_px``, isotropic), plus B's
+    keypoint localisation across the line. Where the line pivots about the epipole, points
+    far from the image centre along the line move more than this; the band is a per-line
+    width, not per point.
+
+    kpts_A: [N, 2] pixels; K_A, K_B: [3, 3]; T_AB: [4, 4]; size_B: (H, W); inverse: the lines
+    of B's keypoints in A under T_AB^-1, the error still that of T_AB.
+    """
+    chex.assert_shape(kpts_A, (None, 2))
+    chex.assert_shape(pose_cov, (6, 6))
+    dtype = kpts_A.dtype
+    wh = jnp.asarray(size_B, dtype)[::-1]
+    centre = jnp.full((2,), 0.5, dtype)
+
+    def line(delta, uv):
+        T = perturb_pose(T_AB, delta)
+        return _line_normalised(uv, K_A, K_B, se3_inverse(T) if inverse else T, wh)
+
+    def dist(delta, uv, foot):   # signed distance of the nominal foot point to the perturbed line
+        ln = line(delta, uv)
+        return ln[:2] @ foot + ln[2]
+
+    zero = jnp.zeros(6, dtype)
+    ln0 = jax.vmap(lambda uv: line(zero, uv))(kpts_A)
+    foot = centre[None] - (ln0[:, :2] @ centre + ln0[:, 2])[:, None] * ln0[:, :2]     # [N, 2]
+    J_pose, J_uv = jax.vmap(jax.jacfwd(dist, argnums=(0, 1)), (None, 0, 0))(zero, kpts_A, foot)
+    var = jnp.einsum("ni,ij,nj->n", J_pose, pose_cov, J_pose) + keypoint_std_px ** 2 * jnp.sum(J_uv ** 2, -1)
+    var = var + keypoint_std_px ** 2 * jnp.sum((ln0[:, :2] / wh) ** 2, -1)   # B's keypoint across the line
+    return jnp.sqrt(var)
 
 
 def covariance_metric(cov_px: Array, size) -> Array:

@@ -207,3 +207,58 @@ def test_prior_error_draws():
     assert min(ratios) >= 1 / 16 - 1e-6 and max(ratios) <= 4 + 1e-6 and np.std(np.log(ratios)) > 0.3
     with pytest.raises(ValueError, match="covariance"):
         PriorError(2.0, 0.04, covariance=True)
+
+
+@pytest.mark.parametrize("inverse", [False, True])
+def test_epipolar_band_width_agrees_with_a_numpy_monte_carlo(rng, inverse):
+    """The band's std: the nominal foot point's signed distance to the epipolar lines of
+    sampled motions (and of A's keypoint shaken by its localisation error), in NumPy."""
+    kpts, _, T = scene(rng, 12)
+    C = U.pose_covariance(0.3, 0.01).astype(np.float64)
+    kp_std = 0.7
+    std = np.asarray(U.epipolar_line_std(kpts, K, K, T, C.astype(np.float32), SIZE, kp_std, inverse=inverse))
+    Kd, wh = K.astype(np.float64), np.array([SIZE[1], SIZE[0]], np.float64)
+
+    def lines(uv, R, t):   # [N, 3] unit-normal lines in normalised coordinates
+        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        F = np.linalg.inv(Kd).T @ tx @ R @ np.linalg.inv(Kd)
+        ln = (np.c_[uv, np.ones(len(uv))] @ F.T) * np.r_[wh, 1.0]
+        return ln / np.linalg.norm(ln[:, :2], axis=1, keepdims=True)
+
+    def motion(d):
+        R, t = np_so3_exp(d[:3]) @ T[:3, :3].astype(np.float64), T[:3, 3].astype(np.float64) + d[3:]
+        return (R.T, -R.T @ t) if inverse else (R, t)
+
+    ln0 = lines(kpts.astype(np.float64), *motion(np.zeros(6)))
+    foot = 0.5 - (ln0[:, :2] @ [0.5, 0.5] + ln0[:, 2])[:, None] * ln0[:, :2]
+    L = np.linalg.cholesky(C)
+    n = 3000
+    dist = np.empty((n, len(kpts)))
+    for s in range(n):
+        ln = lines(kpts + kp_std * rng.normal(size=kpts.shape), *motion(L @ rng.normal(size=6)))
+        b = kp_std * rng.normal(size=kpts.shape) / wh                      # B's keypoint off the point
+        dist[s] = np.sum(ln[:, :2] * (foot + b), 1) + ln[:, 2]
+    np.testing.assert_allclose(dist.std(0), std, rtol=0.08)
+
+
+def test_epipolar_prior_with_covariance_is_a_band_of_that_width(rng):
+    kpts, _, T = scene(rng, 40)
+    kB = rng.uniform([20, 20], [620, 460], (35, 2)).astype(np.float32)
+    line = P.prior_from_epipolar(kpts, kB, K, K, T, SIZE, SIZE)
+    narrow = P.prior_from_epipolar(kpts, kB, K, K, T, SIZE, SIZE, pose_cov=U.pose_covariance(0.05, 0.001))
+    wide = P.prior_from_epipolar(kpts, kB, K, K, T, SIZE, SIZE, pose_cov=U.pose_covariance(1.0, 0.02))
+    std = np.asarray(U.epipolar_line_std(kpts, K, K, T, U.pose_covariance(0.05, 0.001), SIZE, 1.0))
+    ok = np.asarray(line.valid_A)
+    d2_line, d2_narrow, d2_wide = (np.asarray(p.d2_AB)[ok] for p in (line, narrow, wide))
+    # the same lines, each distance rescaled by c / std^2 of its band
+    np.testing.assert_allclose(d2_narrow, d2_line * (U.METRIC_SCALE / std[ok] ** 2)[:, None],
+                               rtol=2e-3, atol=1e-6)
+    assert np.all(d2_wide <= d2_narrow * (1 + 1e-5) + 1e-9)
+    np.testing.assert_array_equal(np.asarray(narrow.pred_AB), np.asarray(line.pred_AB))
+    with pytest.raises(ValueError, match="pose_cov"):
+        P.prior_from_epipolar(kpts, kB, K, K, T, SIZE, SIZE, pose_cov=np.eye(5))
+    # a pure rotation keeps the point prediction and its identity metric
+    T0 = T.copy()
+    T0[:3, 3] = 0
+    rot = P.prior_from_epipolar(kpts, kB, K, K, T0, SIZE, SIZE, pose_cov=U.pose_covariance(0.3, 0.01))
+    np.testing.assert_allclose(np.asarray(rot.metric_AB), np.broadcast_to(np.eye(2), (40, 2, 2)))
