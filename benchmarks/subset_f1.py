@@ -1,11 +1,14 @@
 """F1 per method and prior level from evaluate.py pairs.jsonl files, on the pairs all runs share.
 
     python benchmarks/subset_f1.py cov=runs/xholo-cov/pairs.jsonl point=runs/xholo-point/pairs.jsonl
+
+Pairs are matched by name; a resized sequence's "@WxH" suffix (evaluate.py --resize) is
+ignored, so runs at several resolutions compare on the same frame pairs.
 """
-import json, sys
+import json, re, sys
 runs = {}
 for tag, path in (a.split("=") for a in sys.argv[1:]):
-    runs[tag] = {json.loads(l)["name"]: json.loads(l) for l in open(path)}
+    runs[tag] = {re.sub(r"@\d+x\d+", "", json.loads(l)["name"]): json.loads(l) for l in open(path)}
 common = set.intersection(*(set(v) for v in runs.values()))
 print(f"{len(common)} common pairs")
 for tag, rows in runs.items():
