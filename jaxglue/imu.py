@@ -369,10 +369,9 @@ def relative_pose_covariance(pre: Preintegrated, cov: Array, v_body: Array, g_bo
     Args: pre, v_body, g_body, T_cam_to_imu as in :func:`relative_pose`.
     """
     checks.check_shape("cov", cov, (9, 9))
-    if velocity_cov is not None:
-        checks.check_shape("velocity_cov", velocity_cov, (3, 3))
     checks.check_finite("cov", cov)
     if velocity_cov is not None:
+        checks.check_shape("velocity_cov", velocity_cov, (3, 3))
         checks.check_finite("velocity_cov", velocity_cov)
     dtype = pre.dR.dtype
     vcov = jnp.zeros((3, 3), dtype) if velocity_cov is None else jnp.asarray(velocity_cov, dtype)

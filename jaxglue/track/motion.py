@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from jaxglue import imu
+from jaxglue.geometry import hat
 from jaxglue.data.common import Sequence
 from jaxglue.data.motion import synthesize_imu
 
@@ -40,11 +41,6 @@ def _exp(phi: np.ndarray) -> np.ndarray:
 
 def _log(R: np.ndarray) -> np.ndarray:
     return cv2.Rodrigues(np.ascontiguousarray(R, np.float64))[0].ravel()
-
-
-def _hat(v: np.ndarray) -> np.ndarray:
-    x, y, z = np.asarray(v, np.float64)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def keyframe_pose_covariance(increment: np.ndarray, T_AB: np.ndarray, cov_increment: np.ndarray) -> np.ndarray:
@@ -67,7 +63,7 @@ def keyframe_pose_covariance(increment: np.ndarray, T_AB: np.ndarray, cov_increm
     """
     J = np.zeros((6, 6))
     J[:3, :3] = -np.eye(3)
-    J[3:, :3] = _hat(np.asarray(T_AB, np.float64)[:3, 3])
+    J[3:, :3] = np.asarray(hat(np.asarray(T_AB, np.float64)[:3, 3]), np.float64)
     J[3:, 3:] = -np.asarray(increment, np.float64)[:3, :3].T
     C = J @ np.asarray(cov_increment, np.float64) @ J.T
     return 0.5 * (C + C.T)
