@@ -5,7 +5,8 @@
 
 A front end keeps the previous frame A's keypoints; for each new frame B it runs:
 
-1. ``features``: ``jaxglue.features.extract(image_B)`` (OpenCV SIFT, top N after NMS) on the
+1. ``features``: ``jaxglue.features.extract(image_B)`` (OpenCV SIFT or ORB as the model's
+   descriptors need, ``--extractor``; top N after NMS) on the
    640x480 image (already decoded and undistorted: loading is timed apart as ``load``);
 2. ``prior``: ``jaxglue.prior_from_depth(kpts_A, kpts_B, depth_A, depth_B, K, K, T_AB)`` with
    T_AB from the motion estimate (here the GT pose of the TUM sample) -- eagerly, as users call
@@ -34,7 +35,7 @@ from export_speed import cpu_bf16, cpu_name  # noqa: E402
 
 import jaxglue  # noqa: E402
 from jaxglue.data.tum_format import read_tum_sequence  # noqa: E402
-from jaxglue.features import FeatureConfig, extract  # noqa: E402
+from jaxglue.features import DESCRIPTOR_DIM, EXTRACTORS, FeatureConfig, extract  # noqa: E402
 from jaxglue.geometry import relative_pose_from_world  # noqa: E402
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr1_rpy"
@@ -47,6 +48,9 @@ def main() -> None:
                    help="a TUM-format sequence folder (default: the shared TUM sample)")
     p.add_argument("--ckpt", default="pretrained")
     p.add_argument("--keypoints", type=int, default=512)
+    p.add_argument("--extractor", choices=EXTRACTORS,
+                   help="features of the frames (default: the one whose descriptor size the model takes: "
+                        "sift for sift-prior-l2, orb for orb-prior-l2)")
     p.add_argument("--gap", type=int, default=3, help="frames between A and B")
     p.add_argument("--repeats", type=int, default=15)
     p.add_argument("--compute-dtype", default="auto", choices=jaxglue.precision.CONFIG_DTYPES,
@@ -58,7 +62,8 @@ def main() -> None:
 
     seq = read_tum_sequence(a.data)
     params = jaxglue.load(a.ckpt).with_compute_dtype(a.compute_dtype)
-    fcfg = FeatureConfig(max_keypoints=a.keypoints)
+    extractor = a.extractor or next(e for e, c in DESCRIPTOR_DIM.items() if c == params.config.descriptor_dim)
+    fcfg = FeatureConfig(extractor=extractor, max_keypoints=a.keypoints)
     iA, iB = 0, a.gap
     size = seq.image_size
     img_A, img_B = seq.image(iA), seq.image(iB)
@@ -109,7 +114,7 @@ def main() -> None:
     ms = {k: 1e3 * statistics.median(v) for k, v in times.items()}
     n_matches = int((match().matches0 >= 0).sum())
     print(f"CPU: {cpu_name()} ({cpu_bf16()}), {os.cpu_count()} cores; jax {jax.__version__}; "
-          f"{a.data.name} frames {iA} -> {iB}, {size[1]}x{size[0]}, {len(fA.kpts)} / {len(fB.kpts)} keypoints, "
+          f"{a.data.name} frames {iA} -> {iB}, {size[1]}x{size[0]}, {len(fA.kpts)} / {len(fB.kpts)} {extractor} keypoints, "
           f"{a.ckpt} (L={params.config.layers}, {params.config.sinkhorn_iterations} Sinkhorn iterations, "
           f"{jaxglue.precision.describe_compute_dtype(a.compute_dtype)}), {n_matches} matches; median of {a.repeats}, interleaved")
     total = ms["features"] + ms["prior"] + ms["match"]
@@ -120,7 +125,7 @@ def main() -> None:
     if a.out:
         with open(a.out, "w") as f:
             json.dump({"cpu": cpu_name(), "cpu_flags": cpu_bf16(), "ms": ms, "first_call_s": first,
-                       "keypoints": [len(fA.kpts), len(fB.kpts)], "matches": n_matches,
+                       "keypoints": [len(fA.kpts), len(fB.kpts)], "extractor": extractor, "matches": n_matches,
                        "compute_dtype": a.compute_dtype,
                        "compute_dtype_used": jaxglue.precision.resolve_compute_dtype(a.compute_dtype)}, f, indent=2)
 

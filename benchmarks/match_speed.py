@@ -1,7 +1,7 @@
 """Speed of ``jaxglue.match`` and of training on this machine (not a test: run it by hand).
 
     python benchmarks/match_speed.py                       # everything below, ~20 min on 2 cores
-    python benchmarks/match_speed.py --compute-dtype float32 --only breakdown   # one dtype, ~1 min
+    python benchmarks/match_speed.py --only breakdown --keypoints 512 2048   # both dtypes, ~3 min
     python benchmarks/match_speed.py --only sweep --keypoints 512 --layers 2 9
     python benchmarks/match_speed.py --out bench.json      # also write the results as JSON
 
@@ -12,10 +12,14 @@ Sections (``--only`` picks some); sweep, breakdown, batch and train run once per
   warm-up, first-call (compile) time separately; one factor at a time around the reference
   (N = 512, L = 2, probabilistic prior, 100 Sinkhorn iterations), or the full grid with
   ``--grid``: N x L x attention x iterations.
-* ``breakdown``: the reference configuration split into host-side checks and padding,
-  host<->device transfer, GNN, score matrix, Sinkhorn and match extraction (each part jitted
-  and timed alone on device arrays); the machine's matmul rate in that dtype (a 2048^3
-  ``jnp.dot``) measured in the same run and the GNN's achieved fraction of it, from a FLOP count.
+* ``breakdown``: one match of ``--model`` (default: the shipped SIFT model) at each
+  ``--keypoints`` N, split into host-side checks and padding, host<->device copy, the encoders,
+  the prior's distance matrices, each attention step, and inside one cross step its q/k/v
+  projections, q.k logits, prior bias + mask + softmax, alpha.v and merge + MLP; final
+  projection + score matrix, Sinkhorn (fixed count and to the model's tolerance), match
+  extraction -- each jitted and timed alone on device arrays, with its GEMM floor (FLOPs at the
+  machine's 2048^3 matmul rate in that dtype) -- and, in situ inside the whole compiled forward
+  (where XLA fuses across parts), the cost of one layer and of Sinkhorn's iterations.
 * ``batch``: throughput of ``jaxglue.match_batch`` for B = 1, 4, 8, 16 against B single calls.
 * ``train``: the training step (projection loss, Adam) at N = 512, L = 2, batch 8, pairs/s.
 * ``compile``: compilations of ``jaxglue.match`` over a sweep of keypoint counts (one per
@@ -36,6 +40,7 @@ cost does not depend on the values). Compare numbers only within one run on one 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import os
@@ -142,66 +147,191 @@ def matmul_rate(repeats: int, size: int = 2048, dtype: str = "float32") -> float
 
 
 def breakdown(args) -> dict:
-    """{compute dtype: breakdown} for each --compute-dtype."""
-    return {dtype: breakdown_one(args, dtype) for dtype in args.compute_dtype}
+    """{"<dtype>@<N>": breakdown} for each --compute-dtype and --keypoints."""
+    return {f"{dtype}@{n}": breakdown_one(args, dtype, n) for n in args.keypoints for dtype in args.compute_dtype}
 
 
-def breakdown_one(args, dtype: str) -> dict:
+def _breakdown_model(args, dtype: str) -> jaxglue.MatcherParams:
+    """The model the breakdown times: --model (a shipped name or folder) or the random reference."""
+    if args.model:
+        params = jaxglue.load(args.model, compute_dtype=dtype)
+        return params
+    return jaxglue.init(reference_config(compute_dtype=dtype), 0)
+
+
+def step_flops(D: int, n: int, m: int) -> dict:
+    """Multiply-add FLOPs of one direction of one attention step (n queries, m keys, 1 head)."""
+    return {"qkv": 2 * n * D * D + 2 * 2 * m * D * D, "qk": 2 * n * m * D, "av": 2 * n * m * D,
+            "merge_mlp": 2 * n * D * D + 2 * n * (2 * D) * (2 * D) + 2 * n * (2 * D) * D}
+
+
+def breakdown_one(args, dtype: str, n: int) -> dict:
+    """Every part of one match at N = M = n, each jitted and timed alone on device arrays.
+
+    The parts: host-side checks and padding, host->device copy, the encoders, the prior's
+    four distance matrices, each attention step (both images), inside one step of image 0 its
+    q/k/v projections, q.k logits, prior bias + mask + softmax, alpha.v, merge + MLP; final
+    projection + score matrix; Sinkhorn; match extraction. Each with its GEMM floor (FLOPs at
+    the machine's 2048^3 matmul rate in `dtype`)."""
     import jax
     import jax.numpy as jnp
 
     from jaxglue.api import _match_padded, pad_pair
-    from jaxglue.model import extract_matches, forward
-    from jaxglue.sinkhorn import log_optimal_transport, optimal_transport_scaling
+    from jaxglue.attention import attend, attention_logits, split_heads
+    from jaxglue.model import MLP, AttentionalStep, extract_matches, forward, normalize_for_encoder, unit_descriptors
+    from jaxglue.precision import bmm, matmul, resolve_compute_dtype
+    from jaxglue.prior import cross_sqdist, self_sqdist
+    from jaxglue.sinkhorn import optimal_transport_scaling, optimal_transport_until_converged
 
-    n, R = 512, args.repeats
-    print(f"  compute dtype {dtype}:")
-    cfg = reference_config(compute_dtype=dtype)
-    params = jaxglue.init(cfg, 0)
+    R = args.repeats
+    params = _breakdown_model(args, dtype)
+    cfg = params.config
+    cdt = resolve_compute_dtype(cfg.compute_dtype)
+    print(f"  compute dtype {cdt}, N = M = {n}, model {args.model or 'random reference'} "
+          f"(C={cfg.descriptor_dim}, D={cfg.model_dim}, L={cfg.layers}, {cfg.sinkhorn_iterations} iterations):")
     kpts, desc, prior = random_pair(cfg, n)
-    _, t_match = median_time(lambda: jaxglue.match(params, kpts, desc, prior, image_size=SIZE), R)
-    _, t_pad = median_time(lambda: pad_pair(params, kpts, desc, prior, image_size=SIZE), R)
+    T = lambda fn: median_time(lambda: jax.block_until_ready(fn()), R)[1]
+    rows: list[tuple[str, float, float]] = []  # (part, ms, GFLOP)
+    t_match = T(lambda: jaxglue.match(params, kpts, desc, prior, image_size=SIZE))
+    fixed = jaxglue.MatcherParams(params.variables, dataclasses.replace(cfg, sinkhorn_tolerance=0.0))
+    t_match_fixed = T(lambda: jaxglue.match(fixed, kpts, desc, prior, image_size=SIZE))
+    t_pad = T(lambda: pad_pair(params, kpts, desc, prior, image_size=SIZE))
     batch, _ = pad_pair(params, kpts, desc, prior, image_size=SIZE)
-    _, t_put = median_time(lambda: jax.block_until_ready(jax.device_put(batch)), R)
+    t_put = T(lambda: jax.device_put(batch))
     dev = jax.device_put(batch)
-    run_padded = lambda: jax.block_until_ready(_match_padded(params, dev, np.float32(params.config.match_threshold), False))
-    _, t_padded = median_time(run_padded, R)
+    thr = np.float32(cfg.match_threshold)
+    t_padded = T(lambda: _match_padded(params, dev, thr, False))
     fwd = jax.jit(forward)
-    _, t_fwd = median_time(lambda: fwd(params, dev).block_until_ready(), R)
-    log_P = fwd(params, dev)
-    ext = jax.jit(extract_matches, static_argnums=3)
-    _, t_ext = median_time(lambda: jax.block_until_ready(ext(log_P, dev.mask0, dev.mask1, 0.2)), R)
-    D = cfg.model_dim
-    f0 = jax.random.normal(jax.random.PRNGKey(0), (1, n, D))
-    f1 = jax.random.normal(jax.random.PRNGKey(1), (1, n, D))
-    W = jax.random.normal(jax.random.PRNGKey(2), (D, D)) / 16
-    score = jax.jit(lambda a, b: jnp.einsum("bnd,bmd->bnm", a @ W, b @ W) / 16.0)
-    _, t_score = median_time(lambda: score(f0, f1).block_until_ready(), R)
-    S = score(f0, f1) * 0.05
+    t_fwd = T(lambda: fwd(params, dev))
+    V = params.variables["params"]
+    D, C = cfg.model_dim, cfg.descriptor_dim
+    # in situ (inside the whole compiled forward, where XLA fuses across parts): the cost of
+    # the last layer = forward - forward without it; Sinkhorn's = forward - forward with 1 iteration
+    situ = {}
+    if cfg.layers > 1:
+        cut = dict(V)
+        for i in (2 * cfg.layers - 2, 2 * cfg.layers - 1):
+            cut.pop(f"layers_{i}")
+        if "log_sigma" in cut:
+            cut["log_sigma"] = cut["log_sigma"][:-1]
+        fewer = jaxglue.MatcherParams({**params.variables, "params": cut},
+                                      dataclasses.replace(cfg, layers=cfg.layers - 1))
+        situ["one layer (self + cross step), in situ"] = t_fwd - T(lambda: fwd(fewer, dev))
+    one_it = jaxglue.MatcherParams(params.variables, dataclasses.replace(cfg, sinkhorn_iterations=1))
+    situ[f"Sinkhorn, {cfg.sinkhorn_iterations - 1} of its iterations, in situ"] = t_fwd - T(lambda: fwd(one_it, dev))
+    fwd_es = jax.jit(lambda p, b: forward(p, b, early_stop=True))
+    situ[f"forward with Sinkhorn stopped at tolerance {cfg.sinkhorn_tolerance:g}"] = T(lambda: fwd_es(params, dev))
+
+    @jax.jit
+    def encoders(b):
+        f0, f1 = b.desc0, b.desc1
+        if cfg.descriptor_norm == "l2":
+            f0, f1 = unit_descriptors(f0), unit_descriptors(f1)
+        if C != D:
+            f0, f1 = (matmul(f, V["input_proj"]["kernel"], cdt) + V["input_proj"]["bias"] for f in (f0, f1))
+        kenc = MLP((*cfg.keypoint_encoder_layers, D), cfg.mlp_norm, cdt)
+        for k, f in ((b.kpts0, f0), (b.kpts1, f1)):
+            x = jnp.concatenate([normalize_for_encoder(k, b.size0), jnp.ones_like(k[..., :1])], -1)
+            f = f + kenc.apply({"params": V["kenc"]}, x)
+        return f0, f1
+
+    enc_fl = 2 * 2 * n * C * D * (C != D)
+    dims = (3, *cfg.keypoint_encoder_layers, D)
+    enc_fl += sum(2 * 2 * n * a * b for a, b in zip(dims[:-1], dims[1:]))
+    rows.append(("encoders (unit descriptors, input projection, keypoint MLP)", T(lambda: encoders(dev)), enc_fl))
+
+    @jax.jit
+    def distances(b):
+        pr = b.prior
+        vA, vB = pr.valid_A & b.mask0, pr.valid_B & b.mask1
+        return (self_sqdist(b.kpts0, b.size0), self_sqdist(b.kpts1, b.size1),
+                cross_sqdist(pr.pred_AB, vA, b.kpts1, b.size1, pr.metric_AB),
+                cross_sqdist(pr.pred_BA, vB, b.kpts0, b.size0, pr.metric_BA))
+
+    rows.append(("prior: 4 distance matrices [N, N]", T(lambda: distances(dev)), 0))
+    d2s = distances(dev)
+    f0, f1 = encoders(dev)
+    sig = jnp.exp(V["log_sigma"]) if "log_sigma" in V else jnp.full((cfg.layers, 2), 0.1)
+    vA, vB = dev.prior.valid_A & dev.mask0, dev.prior.valid_B & dev.mask1
+    sf = step_flops(D, n, n)
+    for i in range(2 * cfg.layers):
+        cross = bool(i % 2)
+        kw = (dict(d2_0=d2s[2], valid_0=vA, d2_1=d2s[3], valid_1=vB) if cross else dict(d2_0=d2s[0], d2_1=d2s[1]))
+        step = jax.jit(lambda a, b, kw, s: AttentionalStep(cfg).apply({"params": V[f"layers_{i}"]}, a, b, dev.mask0,
+                                                                         dev.mask1, cross, sigma=s, **kw))
+        rows.append((f"attention step {i} ({'cross' if cross else 'self'}, both images)",
+                     T(lambda: step(f0, f1, kw, sig[i // 2, i % 2])), 2 * sum(sf.values())))
+        f0, f1 = step(f0, f1, kw, sig[i // 2, i % 2])
+
+    # inside one cross step of image 0 (the parts the whole step fuses)
+    P = V["layers_1"]
+    proj = lambda f, name: matmul(f, P[name]["kernel"], cdt) + P[name]["bias"]
+    qkv = jax.jit(lambda a, b: tuple(split_heads(proj(x, nm), cfg.heads) for x, nm in ((a, "q"), (b, "k"), (b, "v"))))
+    q, k, v = qkv(f0, f1)
+    qk = jax.jit(lambda q, k: bmm(q, k, cdt, transpose_b=True))
+    lg = qk(q, k)
+    soft = jax.jit(lambda lg, d2, vd, s: jax.nn.softmax(jnp.where(dev.mask1[:, None, None, :], lg / 16.0 - jnp.where(
+        vd[..., None], jnp.clip(d2 / s, 0, 1e4), 0)[:, None], -jnp.inf), -1))
+    alpha = soft(lg, d2s[2], vA, sig[0, 1])
+    av = jax.jit(lambda a, v: bmm(a, v, cdt))
+    msg = av(alpha, v)[:, 0]
+    mlp = MLP((2 * D, D), cfg.mlp_norm, cdt)
+    merge_mlp = jax.jit(lambda f, m: f + mlp.apply({"params": P["mlp"]}, jnp.concatenate([f, proj(m, "merge")], -1)))
+    logits_all = jax.jit(lambda q, k, d2, vd, s: attention_logits(q, k, cfg.attention, d2, vd, s, cdt))
+    whole = jax.jit(lambda q, k, v, d2, vd, s: attend(q, k, v, dev.mask1, cfg.attention, d2, vd, s, cdt)[0])
+    inner = [("  q/k/v projections", T(lambda: qkv(f0, f1)), sf["qkv"]),
+             ("  q.k logits [N, N]", T(lambda: qk(q, k)), sf["qk"]),
+             ("  prior bias + mask + softmax", T(lambda: soft(lg, d2s[2], vA, sig[0, 1])), 0),
+             ("  alpha.v", T(lambda: av(alpha, v)), sf["av"]),
+             ("  merge + MLP", T(lambda: merge_mlp(f0, msg)), sf["merge_mlp"]),
+             ("  attend() as one jit (logits to messages)", T(lambda: whole(q, k, v, d2s[2], vA, sig[0, 1])),
+              sf["qk"] + sf["av"]),
+             ("  attention_logits() alone", T(lambda: logits_all(q, k, d2s[2], vA, sig[0, 1])), sf["qk"])]
+
+    @jax.jit
+    def scores_fn(a, b):
+        W, bias = V["final_proj"]["kernel"], V["final_proj"]["bias"]
+        m0, m1 = a @ W + bias, b @ W + bias
+        return jnp.einsum("bnd,bmd->bnm", m0, m1) / jnp.sqrt(jnp.float32(D))
+
+    rows.append(("final projection + score matrix (float32)", T(lambda: scores_fn(f0, f1)), 2 * 2 * n * D * D + 2 * n * n * D))
+    S = scores_fn(f0, f1)
     ot = jax.jit(optimal_transport_scaling, static_argnums=2)
-    _, t_sink = median_time(lambda: ot(S, 1.0, cfg.sinkhorn_iterations, dev.mask0, dev.mask1).block_until_ready(), R)
-    ot_log = jax.jit(log_optimal_transport, static_argnums=2)
-    _, t_sink_log = median_time(lambda: ot_log(S, 1.0, cfg.sinkhorn_iterations, dev.mask0, dev.mask1)
-                                .block_until_ready(), R)
-    t_gnn = t_fwd - t_sink - t_score
-    rate = matmul_rate(R, dtype=dtype)
-    fl = gnn_flops(cfg, n, n)
-    out = {"keypoints": n, "compute_dtype": dtype, "match_ms": t_match, "checks_and_padding_ms": t_pad, "host_to_device_ms": t_put,
-           "device_forward_and_extract_ms": t_padded, "forward_ms": t_fwd, "gnn_ms": t_gnn,
-           "score_matrix_ms": t_score, "sinkhorn_ms": t_sink, "sinkhorn_log_domain_ms": t_sink_log,
-           "extract_ms": t_ext, "overhead_ms": t_match - t_padded,
-           "sinkhorn_fraction_of_match": t_sink / t_match, "matmul_gflops": rate / 1e9,
-           "flops": fl, "gnn_gflops_achieved": (fl["gnn"] + fl["encoders"]) / (t_gnn / 1e3) / 1e9}
-    out["gnn_fraction_of_matmul_rate"] = out["gnn_gflops_achieved"] / out["matmul_gflops"]
-    out["floor_ms"] = fl["total"] / rate * 1e3
-    for k in ("match_ms", "checks_and_padding_ms", "host_to_device_ms", "device_forward_and_extract_ms",
-              "forward_ms", "gnn_ms", "score_matrix_ms", "sinkhorn_ms", "sinkhorn_log_domain_ms", "extract_ms",
-              "overhead_ms"):
-        print(f"  {k:32s} {out[k]:8.2f}")
-    print(f"  {dtype} matmul rate {rate / 1e9:.0f} GFLOP/s (2048^3 jnp.dot); forward {fl['total'] / 1e9:.2f} GFLOP "
-          f"(GNN {fl['gnn'] / 1e9:.2f}), floor {out['floor_ms']:.1f} ms; GNN achieves "
-          f"{out['gnn_gflops_achieved']:.0f} GFLOP/s = {100 * out['gnn_fraction_of_matmul_rate']:.0f} % of the rate; "
-          f"Sinkhorn = {100 * out['sinkhorn_fraction_of_match']:.1f} % of match", flush=True)
+    bin_score = V["bin_score"]
+    rows.append((f"Sinkhorn, {cfg.sinkhorn_iterations} iterations (scaling domain)",
+                 T(lambda: ot(S, bin_score, cfg.sinkhorn_iterations, dev.mask0, dev.mask1)), 0))
+    if cfg.sinkhorn_tolerance > 0:
+        until = jax.jit(optimal_transport_until_converged, static_argnums=(2, 3))
+        its = int(until(S, bin_score, cfg.sinkhorn_iterations, cfg.sinkhorn_tolerance, dev.mask0, dev.mask1)[1])
+        rows.append((f"Sinkhorn to tolerance {cfg.sinkhorn_tolerance:g} ({its} iterations on these scores)",
+                     T(lambda: until(S, bin_score, cfg.sinkhorn_iterations, cfg.sinkhorn_tolerance, dev.mask0,
+                                     dev.mask1)), 0))
+    log_P = fwd(params, dev)
+    ext = jax.jit(extract_matches)
+    rows.append(("match extraction", T(lambda: ext(log_P, dev.mask0, dev.mask1, thr)), 0))
+    rate = matmul_rate(R, dtype=cdt)
+    out = {"keypoints": n, "compute_dtype": cdt, "model": args.model or "reference", "match_ms": t_match,
+           "match_fixed_iterations_ms": t_match_fixed,
+           "checks_and_padding_ms": t_pad, "host_to_device_ms": t_put, "device_forward_and_extract_ms": t_padded,
+           "forward_ms": t_fwd, "matmul_gflops": rate / 1e9, "in_situ_ms": situ,
+           "parts": [{"part": p, "ms": ms, "gflop": fl / 1e9, "floor_ms": 1e3 * fl / rate} for p, ms, fl in rows],
+           "inside_one_cross_step_image0": [{"part": p.strip(), "ms": ms, "gflop": fl / 1e9, "floor_ms": 1e3 * fl / rate}
+                                            for p, ms, fl in inner]}
+    out["parts_sum_ms"] = sum(r["ms"] for r in out["parts"])
+    print(f"  {'jaxglue.match end to end':60s} {t_match:8.2f} ms")
+    print(f"  {'jaxglue.match, sinkhorn_tolerance=0 (fixed iterations)':60s} {t_match_fixed:8.2f} ms")
+    print(f"  {'host-side checks + padding (pad_pair)':60s} {t_pad:8.2f} ms")
+    print(f"  {'host -> device copy':60s} {t_put:8.2f} ms")
+    print(f"  {'compiled forward + extraction (device arrays)':60s} {t_padded:8.2f} ms")
+    print(f"  {'of which forward (log P), fixed iterations':60s} {t_fwd:8.2f} ms")
+    for k, v in situ.items():
+        print(f"  {k:60s} {v:8.2f} ms")
+    for r in out["parts"] + [{"part": "inside one cross step, image 0 only:", "ms": float("nan"), "gflop": 0,
+                              "floor_ms": 0}] + out["inside_one_cross_step_image0"]:
+        fl = f"  {r['gflop']:6.2f} GFLOP, floor {r['floor_ms']:6.2f} ms" if r["gflop"] else ""
+        print(f"  {r['part']:60s} {r['ms']:8.2f} ms{fl}")
+    print(f"  sum of the parts {out['parts_sum_ms']:.1f} ms vs forward + extraction {t_padded:.1f} ms; "
+          f"{cdt} matmul rate {rate / 1e9:.0f} GFLOP/s (2048^3 jnp.dot)", flush=True)
     return out
 
 
@@ -391,6 +521,8 @@ def main() -> None:
                     help="matrix-product dtypes to measure (sweep, breakdown, batch, train)")
     ap.add_argument("--grid", action="store_true", help="sweep the full grid instead of one factor at a time")
     ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--model", default="pretrained",
+                    help="breakdown: a shipped model name or model folder ('' = the random D=256 reference config)")
     ap.add_argument("--out", help="write the results as JSON here")
     args = ap.parse_args()
     import jax

@@ -70,10 +70,10 @@ BATCH_CHUNK = 4
 def _forward_chunked(params: MatcherParams, batch: PairBatch, chunk: int):
     B = batch.kpts0.shape[0]
     if B <= chunk:
-        return forward(params, batch)
+        return forward(params, batch, early_stop=True)
     chunk = math.gcd(B, chunk)  # the largest chunk <= `chunk` that divides B (lax.map needs equal chunks)
     chunks = jax.tree.map(lambda x: x.reshape(B // chunk, chunk, *x.shape[1:]), batch)
-    log_P = jax.lax.map(lambda b: forward(params, b), chunks)
+    log_P = jax.lax.map(lambda b: forward(params, b, early_stop=True), chunks)
     return log_P.reshape(B, *log_P.shape[2:])
 
 

@@ -111,7 +111,9 @@ def from_superglue(state_dict: Mapping[str, np.ndarray], heads: int = 4,
     config = MatcherConfig(descriptor_dim=D, model_dim=D, layers=len(gnn) // 2, heads=heads,
                            attention="none", keypoint_encoder=bool(convs), keypoint_scores="detector",
                            keypoint_encoder_layers=kenc_layers or (32, 64, 128, 256), mlp_norm="none",
-                           sinkhorn_iterations=sinkhorn_iterations, match_threshold=match_threshold)
+                           sinkhorn_iterations=sinkhorn_iterations, match_threshold=match_threshold,
+                           # the published model's fixed count, so imports reproduce the reference
+                           sinkhorn_tolerance=0.0)
     params: dict = {}
     if convs:
         kenc = {}

@@ -38,8 +38,9 @@ assignment held NaN/inf, the inputs are broken; ``jaxglue.match`` raises there),
 ``--log-assignment`` ``log_assignment`` [N + 1, N + 1] (last row/column = dustbins).
 
 The Sinkhorn loop survives both exports as a loop (ONNX ``Loop``, StableHLO ``while``) with
-the model's fixed iteration count, :data:`EXPORT_UNROLL` iterations per step (the same
-result), and the scaling Sinkhorn's range guard with its
+the model's fixed iteration count (``jaxglue.match`` stops earlier, at the model's
+``sinkhorn_tolerance``: an export computes what match gives with ``sinkhorn_tolerance=0``),
+:data:`EXPORT_UNROLL` iterations per step (the same result), and the scaling Sinkhorn's range guard with its
 log-domain fallback as a conditional (ONNX ``If``). Products run in float32 whatever the
 checkpoint's ``compute_dtype`` (the runtimes choose their own kernels).
 """

@@ -32,7 +32,8 @@ from jaxglue.attention import MODES, attend, merge_heads, split_heads
 from jaxglue.batch import PairBatch
 from jaxglue.precision import CONFIG_DTYPES, dense_dot_general, resolve_compute_dtype
 from jaxglue.prior import Prior, cross_sqdist, self_sqdist
-from jaxglue.sinkhorn import NEG, log_optimal_transport, optimal_transport_scaling
+from jaxglue.sinkhorn import (NEG, log_optimal_transport, optimal_transport_scaling,
+                              optimal_transport_until_converged)
 
 Array = jax.Array
 NORMS = ("layer", "none")
@@ -66,6 +67,13 @@ class MatcherConfig:
     # iterations per loop step: the same result for every value; exports set 10 (an ONNX
     # Loop step costs onnxruntime ~0.4 ms on a CPU), XLA runs 1 as fast
     sinkhorn_unroll: int = 1
+    # inference (jaxglue.match, match_batch) stops Sinkhorn once every real keypoint's total
+    # probability (its row, dustbin included) is within this relative error of 1; the columns
+    # are exact after every iteration; sinkhorn_iterations stays the most it runs; 0 = always
+    # run sinkhorn_iterations. Training, validation and exports run the fixed count. 3 % stops
+    # the shipped model after a median 52 of 100 iterations on TUM test pairs with F1
+    # unchanged to 3 digits on both real test splits (docs/speed.md).
+    sinkhorn_tolerance: float = 3e-2
     match_threshold: float = 0.2       # on exp(log P) of mutual best matches
     # probabilistic: initial sigma of every layer and step, in normalised units (d2 of 10 px
     # in a 640-px image is 2.4e-4: sigma = 0.1 would make the prior negligible at pixel scale)
@@ -98,6 +106,7 @@ class MatcherConfig:
         need(self.sinkhorn_iterations >= 1, "sinkhorn_iterations", "at least 1")
         need(self.sinkhorn_mode in ("scaling", "log"), "sinkhorn_mode", "'scaling' or 'log'")
         need(self.sinkhorn_unroll >= 1, "sinkhorn_unroll", "at least 1")
+        need(0.0 <= self.sinkhorn_tolerance < 1.0, "sinkhorn_tolerance", "a relative error in [0, 1) (0 = fixed count)")
         need(self.compute_dtype in CONFIG_DTYPES, "compute_dtype", f"one of {CONFIG_DTYPES}")
         need(0.0 <= self.match_threshold < 1.0, "match_threshold", "a value in [0, 1)")
         need(self.sigma_init > 0, "sigma_init", "a positive number")
@@ -150,6 +159,8 @@ LEGACY_FIELDS = {
     "sinkhorn_mode": "log",          # the only Sinkhorn before the scaling-domain one
     "compute_dtype": "float32",
     "sinkhorn_unroll": 1,            # changes the loop, not the result
+    # an inference-only stopping rule (training never used it): older models get today's
+    "sinkhorn_tolerance": 3e-2,
     # every earlier model was trained on unit descriptors: normalising is what they expect
     "descriptor_norm": "l2",
 }
@@ -157,7 +168,7 @@ _FIELD_TYPES = {"descriptor_dim": int, "model_dim": int, "layers": int, "heads":
                 "keypoint_encoder": bool, "keypoint_encoder_layers": tuple, "keypoint_scores": str,
                 "mlp_norm": str, "sinkhorn_iterations": int, "sinkhorn_mode": str, "match_threshold": float,
                 "sinkhorn_unroll": int, "sigma_init": float, "direct_sigma": float, "bin_score_init": float,
-                "compute_dtype": str, "descriptor_norm": str}
+                "compute_dtype": str, "descriptor_norm": str, "sinkhorn_tolerance": float}
 
 
 @flax.struct.dataclass
@@ -263,7 +274,9 @@ class Matcher(nn.Module):
     config: MatcherConfig
 
     @nn.compact
-    def __call__(self, batch: PairBatch) -> Array:
+    def __call__(self, batch: PairBatch, early_stop: bool = False) -> Array:
+        """`early_stop`: stop Sinkhorn at ``config.sinkhorn_tolerance`` (inference only: not
+        reverse-differentiable); False runs ``sinkhorn_iterations`` exactly."""
         # "auto" becomes this machine's product dtype here, at trace time
         cfg = dataclasses.replace(self.config, compute_dtype=resolve_compute_dtype(self.config.compute_dtype))
         f0, f1 = batch.desc0, batch.desc1
@@ -316,6 +329,10 @@ class Matcher(nn.Module):
         m0, m1 = final(f0), final(f1)
         scores = jnp.einsum("bnd,bmd->bnm", m0, m1) / jnp.sqrt(jnp.asarray(cfg.model_dim, m0.dtype))
         bin_score = self.param("bin_score", nn.initializers.constant(cfg.bin_score_init), ())
+        if early_stop and cfg.sinkhorn_mode == "scaling" and cfg.sinkhorn_tolerance > 0:
+            log_P, _ = optimal_transport_until_converged(scores, bin_score, cfg.sinkhorn_iterations,
+                                                         cfg.sinkhorn_tolerance, batch.mask0, batch.mask1)
+            return log_P
         ot = optimal_transport_scaling if cfg.sinkhorn_mode == "scaling" else log_optimal_transport
         return ot(scores, bin_score, cfg.sinkhorn_iterations, batch.mask0, batch.mask1, cfg.sinkhorn_unroll)
 
@@ -329,13 +346,30 @@ def sigmas(params: MatcherParams) -> Array | None:
     return jnp.exp(params.variables["params"]["log_sigma"])
 
 
-def forward(params: MatcherParams, batch: PairBatch, capture_attention: bool = False):
-    """log P [B, N+1, M+1] of a batch (and the attention maps when `capture_attention`)."""
+def forward(params: MatcherParams, batch: PairBatch, capture_attention: bool = False,
+            early_stop: bool = False):
+    """log P [B, N+1, M+1] of a batch (and the attention maps when `capture_attention`).
+
+    `early_stop`: Sinkhorn stops at ``config.sinkhorn_tolerance`` (what ``jaxglue.match``
+    runs; not reverse-differentiable); the default runs ``sinkhorn_iterations`` exactly."""
     model = Matcher(params.config)
     if capture_attention:
-        out, state = model.apply(params.variables, batch, mutable=["intermediates"])
+        out, state = model.apply(params.variables, batch, early_stop, mutable=["intermediates"])
         return out, state["intermediates"]
-    return model.apply(params.variables, batch)
+    return model.apply(params.variables, batch, early_stop)
+
+
+def first_argmax(x: Array, axis: int) -> Array:
+    """``jnp.argmax(x, axis)`` for finite x (the first index of the maximum), as two plain
+    reductions: XLA:CPU runs argmax's (value, index) reduction as a scalar loop, ~8x slower
+    on a [2049, 2049] matrix (19 vs 2.2 ms). Indices are compared as float32, exact below 2^24.
+    A row holding NaN gives its last index instead of NaN's (callers reject non-finite
+    assignments anyway)."""
+    n = x.shape[axis]
+    mx = jnp.max(x, axis, keepdims=True)
+    iota = jax.lax.broadcasted_iota(jnp.float32, x.shape, axis)
+    idx = jnp.min(jnp.where(x == mx, iota, jnp.float32(n)), axis)
+    return jnp.minimum(idx, n - 1).astype(jnp.int32)
 
 
 def extract_matches(log_P: Array, mask0: Array, mask1: Array, threshold: float):
@@ -351,8 +385,8 @@ def extract_matches(log_P: Array, mask0: Array, mask1: Array, threshold: float):
       its match is -1), 0 for keypoints without a mutual best (and for padding).
     """
     P = log_P[:, :-1, :-1]
-    max0, idx0 = jnp.max(P, 2), jnp.argmax(P, 2)
-    idx1 = jnp.argmax(P, 1)
+    max0 = jnp.max(P, 2)
+    idx0, idx1 = first_argmax(P, 2), first_argmax(P, 1)
     N, M = P.shape[1], P.shape[2]
     mutual0 = jnp.take_along_axis(idx1, idx0, 1) == jnp.arange(N)[None]
     mutual1 = jnp.take_along_axis(idx0, idx1, 1) == jnp.arange(M)[None]

@@ -20,6 +20,7 @@ masked losses and gradients stay finite).
 from __future__ import annotations
 
 from functools import partial
+from typing import NamedTuple
 
 import chex
 import jax
@@ -107,12 +108,20 @@ def log_optimal_transport(scores: Array, alpha: Array, iters: int,
     return jnp.where(ok, out, NEG)
 
 
-def _scaling(scores: Array, alpha: Array, iters: int, mask0: Array, mask1: Array,
-             unroll: int = 1) -> tuple[Array, Array]:
-    """The scaling-domain iterations (see :func:`optimal_transport_scaling`): (log P, safe),
-    where `safe` says that every scaling vector and kernel product stayed inside
-    :data:`SAFE_RANGE` (so float32 neither overflows nor underflows, in the forward pass or in
-    its gradient)."""
+class _Kernel(NamedTuple):
+    """The scaling-domain problem of :func:`_scaling`: K = exp(Z - r - c) on valid entries."""
+
+    K: Array        # [..., M+1, N+1]
+    logK: Array     # [..., M+1, N+1]
+    mu: Array       # [..., M+1] row marginals (0 on padding)
+    nu: Array       # [..., N+1] column marginals
+    row_ok: Array   # [..., M+1] bool
+    col_ok: Array   # [..., N+1] bool
+    ok: Array       # [..., M+1, N+1] bool
+    norm: Array     # [...] -log(m + n)
+
+
+def _kernel(scores: Array, alpha: Array, mask0: Array, mask1: Array) -> _Kernel:
     dtype = scores.dtype
     *batch, M, N = scores.shape
     m = jnp.sum(mask0, -1).astype(dtype)
@@ -136,43 +145,99 @@ def _scaling(scores: Array, alpha: Array, iters: int, mask0: Array, mask1: Array
                           (jnp.maximum(m, 1.0) * jnp.exp(norm))[..., None]], -1)
     mu = jnp.where(row_ok, mu, 0.0)
     nu = jnp.where(col_ok, nu, 0.0)
-    tiny = jnp.finfo(dtype).tiny
+    return _Kernel(K, logK, mu, nu, row_ok, col_ok, ok, norm)
 
-    def safe(x, ok):  # double where: padded entries divide by 1, so no 0/0 in the gradient
-        return jnp.where(ok, jnp.maximum(x, tiny), 1.0)
 
-    # K b and K^T a as matmuls (an ONNX export gets MatMul; its Einsum for K^T a is ~15x slower)
-    def matvec(K, b):
-        return (K @ b[..., None])[..., 0]
+def _safe(x, ok):  # double where: padded entries divide by 1, so no 0/0 in the gradient
+    return jnp.where(ok, jnp.maximum(x, jnp.finfo(x.dtype).tiny), 1.0)
 
-    def vecmat(a, K):
-        return (a[..., None, :] @ K)[..., 0, :]
 
-    def body(carry):
-        a, b = carry
-        a = jnp.where(row_ok, mu / safe(matvec(K, b), row_ok), 0.0)
-        b = jnp.where(col_ok, nu / safe(vecmat(a, K), col_ok), 0.0)
-        return a, b
+# K b and K^T a as matmuls (an ONNX export gets MatMul; its Einsum for K^T a is ~15x slower)
+def _matvec(K, b):
+    return (K @ b[..., None])[..., 0]
 
-    a0 = jnp.where(row_ok, 1.0, 0.0).astype(dtype)
-    b0 = jnp.where(col_ok, 1.0, 0.0).astype(dtype)
-    a, b = _iterate(body, (a0, b0), iters, unroll)
-    # the range check runs once, after the last iteration: the iterates converge from
-    # a0 = b0 = 1 (where K b >= 1), so the last ones span the widest range (fuzzed against
-    # the gradient by tests/test_robustness.py)
-    Kb = matvec(jax.lax.stop_gradient(K), jax.lax.stop_gradient(b))
-    Ka = vecmat(jax.lax.stop_gradient(a), jax.lax.stop_gradient(K))
+
+def _vecmat(a, K):
+    return (a[..., None, :] @ K)[..., 0, :]
+
+
+def _finish(k: _Kernel, a: Array, b: Array) -> tuple[Array, Array]:
+    """(log P, safe) from the scaling vectors: see :func:`_scaling`."""
+    K = jax.lax.stop_gradient(k.K)
+    Kb = _matvec(K, jax.lax.stop_gradient(b))
+    Ka = _vecmat(jax.lax.stop_gradient(a), K)
     lo, hi = SAFE_RANGE
 
     def in_range(x, ok):  # every valid entry strictly inside the safe range
         x = jax.lax.stop_gradient(x)
         return jnp.all(~ok | ((x > lo) & (x < hi)))
 
-    good = in_range(Kb, row_ok) & in_range(Ka, col_ok) & in_range(a, row_ok) & in_range(b, col_ok)
-    log_a = jnp.where(row_ok, jnp.log(safe(a, row_ok)), 0.0)
-    log_b = jnp.where(col_ok, jnp.log(safe(b, col_ok)), 0.0)
-    out = logK + log_a[..., :, None] + log_b[..., None, :] - norm[..., None, None]
-    return jnp.where(ok, out, NEG), good
+    good = in_range(Kb, k.row_ok) & in_range(Ka, k.col_ok) & in_range(a, k.row_ok) & in_range(b, k.col_ok)
+    log_a = jnp.where(k.row_ok, jnp.log(_safe(a, k.row_ok)), 0.0)
+    log_b = jnp.where(k.col_ok, jnp.log(_safe(b, k.col_ok)), 0.0)
+    out = k.logK + log_a[..., :, None] + log_b[..., None, :] - k.norm[..., None, None]
+    return jnp.where(k.ok, out, NEG), good
+
+
+def _scaling(scores: Array, alpha: Array, iters: int, mask0: Array, mask1: Array,
+             unroll: int = 1) -> tuple[Array, Array]:
+    """The scaling-domain iterations (see :func:`optimal_transport_scaling`): (log P, safe),
+    where `safe` says that every scaling vector and kernel product stayed inside
+    :data:`SAFE_RANGE` (so float32 neither overflows nor underflows, in the forward pass or in
+    its gradient)."""
+    k = _kernel(scores, alpha, mask0, mask1)
+
+    def body(carry):
+        a, b = carry
+        a = jnp.where(k.row_ok, k.mu / _safe(_matvec(k.K, b), k.row_ok), 0.0)
+        b = jnp.where(k.col_ok, k.nu / _safe(_vecmat(a, k.K), k.col_ok), 0.0)
+        return a, b
+
+    a0 = jnp.where(k.row_ok, 1.0, 0.0).astype(scores.dtype)
+    b0 = jnp.where(k.col_ok, 1.0, 0.0).astype(scores.dtype)
+    a, b = _iterate(body, (a0, b0), iters, unroll)
+    # the range check runs once, after the last iteration: the iterates converge from
+    # a0 = b0 = 1 (where K b >= 1), so the last ones span the widest range (fuzzed against
+    # the gradient by tests/test_robustness.py)
+    return _finish(k, a, b)
+
+
+def _scaling_until(scores: Array, alpha: Array, max_iters: int, tol: float, mask0: Array,
+                   mask1: Array) -> tuple[Array, Array, Array]:
+    """The iterations of :func:`_scaling`, stopped for each pair as soon as every one of its row
+    marginals is within relative error `tol` (the column marginals are exact after each
+    iteration), or after `max_iters`: (log P, safe, iterations run per pair [...]). A pair that
+    has converged keeps its scaling vectors while the others iterate on, so each pair's result
+    is the one it gets alone, whatever else is in the batch. A ``lax.while_loop``: not
+    reverse-differentiable. The test costs no extra product: K b, needed by the next
+    iteration, is what the row marginals a * (K b) are made of."""
+    k = _kernel(scores, alpha, mask0, mask1)
+    mu_safe = jnp.where(k.row_ok, k.mu, 1.0)
+
+    def row_error(a, Kb):  # [...] per pair
+        return jnp.max(jnp.where(k.row_ok, jnp.abs(a * Kb - k.mu) / mu_safe, 0.0), -1)
+
+    def body(carry):
+        a, b, Kb, it, iters, err = carry
+        active = err > tol
+        a_new = jnp.where(k.row_ok, k.mu / _safe(Kb, k.row_ok), 0.0)
+        b_new = jnp.where(k.col_ok, k.nu / _safe(_vecmat(a_new, k.K), k.col_ok), 0.0)
+        Kb_new = _matvec(k.K, b_new)
+        keep = active[..., None]
+        return (jnp.where(keep, a_new, a), jnp.where(keep, b_new, b), jnp.where(keep, Kb_new, Kb), it + 1,
+                iters + active.astype(jnp.int32), jnp.where(active, row_error(a_new, Kb_new), err))
+
+    def cond(carry):
+        return (carry[3] < max_iters) & jnp.any(carry[5] > tol)
+
+    batch = scores.shape[:-2]
+    a0 = jnp.where(k.row_ok, 1.0, 0.0).astype(scores.dtype)
+    b0 = jnp.where(k.col_ok, 1.0, 0.0).astype(scores.dtype)
+    init = (a0, b0, _matvec(k.K, b0), jnp.int32(0), jnp.zeros(batch, jnp.int32),
+            jnp.full(batch, jnp.inf, scores.dtype))
+    a, b, _, _, iters, _ = jax.lax.while_loop(cond, body, init)
+    out, good = _finish(k, a, b)
+    return out, good, iters
 
 
 def _masks(scores, mask0, mask1):
@@ -251,3 +316,37 @@ def scaling_is_safe(scores: Array, alpha: Array, iters: int,
     scores = jnp.asarray(scores)
     mask0, mask1 = _masks(scores, mask0, mask1)
     return _scaling(scores, jnp.asarray(alpha, scores.dtype), iters, mask0, mask1)[1]
+
+
+def optimal_transport_until_converged(scores: Array, alpha: Array, max_iters: int, tolerance: float,
+                                      mask0: Array | None = None, mask1: Array | None = None
+                                      ) -> tuple[Array, Array]:
+    """:func:`optimal_transport_scaling` for inference: the same iterations, stopped once they
+    have converged.
+
+    Each pair's iterations stop as soon as every one of its real rows' marginals is within
+    relative error `tolerance` of its target (each iteration ends on the column update, so the
+    column marginals are exact), or after `max_iters`. Its result is then what the fixed-count
+    transport gives after that many iterations, whatever else is in the batch. A ``lax.while_loop``, so it
+    cannot be reverse-differentiated: training runs the fixed count. Inputs outside the scaling
+    domain's safe range get the log-domain transport with `max_iters` iterations, as in
+    :func:`optimal_transport_scaling`.
+
+    Args:
+      scores, alpha, mask0, mask1: as :func:`log_optimal_transport`.
+      max_iters: most iterations (static).
+      tolerance: the largest relative row-marginal error accepted, > 0 (e.g. 1e-3: every real
+        keypoint's total probability within 0.1 % of 1).
+
+    Returns:
+      (log_P [..., M + 1, N + 1] as :func:`log_optimal_transport`, iterations run per pair:
+      [...] int32).
+    """
+    if not tolerance > 0:
+        raise ValueError(f"tolerance: expected a positive relative error, got {tolerance!r}")
+    scores = jnp.asarray(scores)
+    mask0, mask1 = _masks(scores, mask0, mask1)
+    alpha = jnp.asarray(alpha, scores.dtype)
+    out, good, iters = _scaling_until(scores, alpha, max_iters, tolerance, mask0, mask1)
+    out = jax.lax.cond(good, lambda: out, lambda: log_optimal_transport(scores, alpha, max_iters, mask0, mask1))
+    return out, jnp.where(good, iters, max_iters)

@@ -72,9 +72,10 @@ def _crop_log_assignment(la, nA, nB):
 
 @pytest.fixture(scope="module")
 def params():
-    # a small prior model with a sharp assignment: trained-like enough that many matches pass
+    # a small prior model with a sharp assignment: trained-like enough that many matches pass;
+    # exports run the fixed Sinkhorn count, which jaxglue.match runs with sinkhorn_tolerance 0
     cfg = jaxglue.MatcherConfig(model_dim=32, layers=1, sinkhorn_iterations=20, match_threshold=0.01,
-                                bin_score_init=-2.0)
+                                bin_score_init=-2.0, sinkhorn_tolerance=0.0)
     return jaxglue.init(cfg, 3)
 
 

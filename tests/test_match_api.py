@@ -93,7 +93,7 @@ def test_swapping_images_swaps_outputs(params, rng):
     # (on this pair: max |diff| of the scores 0.13 at 50 iterations, 3.6e-4 at 1000); before
     # it, a few borderline matches may differ.
     assert np.mean(rs.matches0 == r.matches1) > 0.9 and np.mean(rs.matches1 == r.matches0) > 0.9
-    p = jaxglue.init(dataclasses.replace(SMALL, sinkhorn_iterations=1000), 0)
+    p = jaxglue.init(dataclasses.replace(SMALL, sinkhorn_iterations=1000, sinkhorn_tolerance=0.0), 0)
     r = jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
     rs = jaxglue.match(p, (kB, kA), (dB, dA), swap_prior(pr), image_size=SIZE, return_log_assignment=True)
     np.testing.assert_array_equal(rs.matches0, r.matches1)
@@ -389,7 +389,8 @@ def test_fast_sinkhorn_agrees_with_log_domain_model(rng):
     kA, kB, dA, dB, pr = make_pair(rng, 300, 280)
     out = {}
     for mode in ("scaling", "log"):
-        cfg = dataclasses.replace(jaxglue.MatcherConfig(descriptor_dim=32), sinkhorn_mode=mode)
+        # the same 100 iterations in both (match would stop the scaling one at its tolerance)
+        cfg = jaxglue.MatcherConfig(descriptor_dim=32, sinkhorn_mode=mode, sinkhorn_tolerance=0.0)
         p = jaxglue.init(cfg, 0)
         out[mode] = jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
     a, b = out["scaling"].log_assignment, out["log"].log_assignment
@@ -434,3 +435,64 @@ def test_raw_and_unit_descriptors_give_the_same_matches(shared_data):
     assert not np.array_equal(a.matches0, c.matches0)
     with pytest.raises(ValueError, match="descriptor_norm"):
         jaxglue.MatcherConfig(descriptor_norm="unit")
+
+
+def np_mutual_matches(log_P, mask0, mask1, threshold):
+    """extract_matches written out in NumPy for one pair: mutual first-argmax, then threshold."""
+    P = log_P[:-1, :-1]
+    idx0, idx1 = P.argmax(1), P.argmax(0)
+    m0 = np.full(P.shape[0], -1)
+    s0 = np.zeros(P.shape[0])
+    for i, j in enumerate(idx0):
+        if mask0[i] and idx1[j] == i and P[i, j] > -1e8:
+            s0[i] = np.exp(P[i, j])
+            if s0[i] > threshold:
+                m0[i] = j
+    m1 = np.full(P.shape[1], -1)
+    for i, j in enumerate(m0):
+        if j >= 0 and mask1[j]:
+            m1[j] = i
+    return m0, m1, s0
+
+
+def test_extract_matches_agrees_with_numpy_including_ties_and_padding(rng):
+    """The two-reduction argmax picks the first maximum as np.argmax does: rounded scores make
+    ties in rows and columns; padded columns (NEG) never win; padded rows never match."""
+    from jaxglue.sinkhorn import NEG
+
+    for rounding in (False, True):
+        log_P = rng.normal(size=(2, 61, 45)).astype(np.float32) - 3
+        if rounding:
+            log_P = np.round(log_P * 2) / 2
+        mask0 = np.arange(60)[None] < np.array([[60], [51]])
+        mask1 = np.arange(44)[None] < np.array([[44], [30]])
+        for b in range(2):
+            log_P[b, :-1][~mask0[b]] = NEG
+            log_P[b, :, :-1][:, ~mask1[b]] = NEG
+        m0, m1, s0, _ = jax.jit(model.extract_matches)(log_P, mask0, mask1, 0.01)
+        for b in range(2):
+            r0, r1, rs0 = np_mutual_matches(log_P[b], mask0[b], mask1[b], 0.01)
+            np.testing.assert_array_equal(np.asarray(m0[b]), r0)
+            np.testing.assert_array_equal(np.asarray(m1[b]), r1)
+            np.testing.assert_allclose(np.asarray(s0[b]), rs0, rtol=1e-6)
+    x = jnp.asarray(np.round(rng.normal(size=(3, 50, 70))))
+    for axis in (1, 2):
+        np.testing.assert_array_equal(model.first_argmax(x, axis), jnp.argmax(x, axis))
+
+
+def test_early_stopped_sinkhorn_changes_the_assignment_by_its_tolerance(rng):
+    """match stops Sinkhorn at config.sinkhorn_tolerance; against the fixed 100 iterations its
+    probabilities move by about that much and the matches stay."""
+    kA, kB, dA, dB, pr = make_pair(rng, 300, 280)
+    cfg = jaxglue.MatcherConfig(descriptor_dim=32)
+    assert cfg.sinkhorn_tolerance == 3e-2
+    out = {}
+    for tol in (0.0, 1e-3, 3e-2):
+        p = jaxglue.init(dataclasses.replace(cfg, sinkhorn_tolerance=tol), 0)
+        out[tol] = jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+    for tol in (1e-3, 3e-2):
+        pa, pb = np.exp(out[0.0].log_assignment[:-1]), np.exp(out[tol].log_assignment[:-1])
+        assert np.abs(pa - pb).max() < 2 * tol
+        np.testing.assert_array_equal(out[0.0].matches0, out[tol].matches0)
+    with pytest.raises(ValueError, match="sinkhorn_tolerance"):
+        jaxglue.MatcherConfig(sinkhorn_tolerance=-1e-3)

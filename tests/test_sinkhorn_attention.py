@@ -192,3 +192,54 @@ def test_sinkhorn_unroll_changes_the_loop_not_the_result(mode):
         (_, out), g = grad(scores, unroll)
         np.testing.assert_allclose(out, ref, rtol=1e-6, atol=1e-5)
         np.testing.assert_allclose(g, g_ref, rtol=1e-5, atol=1e-5)
+
+
+from jaxglue.sinkhorn import optimal_transport_until_converged  # noqa: E402
+
+
+def test_early_stop_sinkhorn_is_the_fixed_count_truncated_and_meets_its_tolerance(rng, x64):
+    """Stopping is a rule on when, not a different iteration: each pair's result equals the
+    fixed-count transport after its reported number of iterations, alone or in a batch; its
+    real row marginals are within the tolerance and its columns exact; a tighter tolerance
+    runs longer and lands closer to the converged answer; padding holds NEG."""
+    S = rng.normal(size=(2, 40, 33)) * 3
+    S[1] *= 2  # a sharper pair converges more slowly
+    m0 = np.arange(40)[None] < np.array([[40], [31]])
+    m1 = np.arange(33)[None] < np.array([[33], [27]])
+    converged = np.asarray(log_optimal_transport(S, 1.0, 3000, m0, m1))
+    prev_iters, prev_err = np.zeros(2), np.full(2, np.inf)
+    for tol in (1e-2, 1e-4, 1e-6):
+        out, iters = optimal_transport_until_converged(S, 1.0, 2000, tol, m0, m1)
+        out, iters = np.asarray(out), np.asarray(iters)
+        assert iters.shape == (2,) and np.all(prev_iters < iters) and np.all(iters < 2000)
+        for b, (m, n) in enumerate(((40, 33), (31, 27))):
+            alone, it_alone = optimal_transport_until_converged(S[b], 1.0, 2000, tol, m0[b], m1[b])
+            assert int(it_alone) == iters[b]
+            np.testing.assert_allclose(out[b], np.asarray(alone), atol=1e-12)
+            fixed = np.asarray(optimal_transport_scaling(S[b:b + 1], 1.0, int(iters[b]), m0[b:b + 1], m1[b:b + 1]))
+            np.testing.assert_allclose(out[b], fixed[0], atol=1e-12)
+            P = np.exp(out[b])  # real rows and columns of P sum to 1 (padding holds NEG)
+            np.testing.assert_allclose(P[:m, :n].sum(1) + P[:m, -1], 1.0, rtol=tol * 1.01)
+            np.testing.assert_allclose(P[:m, :n].sum(0) + P[-1, :n], 1.0, atol=1e-10)
+            assert np.all(out[b, m:-1] == NEG)
+            real = converged[b] > -30
+            err = np.abs(out[b] - converged[b])[real].max()
+            assert err < prev_err[b]
+            prev_err[b] = err
+        prev_iters = iters
+    assert np.all(prev_err < 1e-4)
+
+
+def test_early_stop_sinkhorn_stops_at_its_budget_and_refuses_no_tolerance(rng):
+    S = jnp.asarray(rng.normal(size=(1, 20, 20)) * 5, jnp.float32)
+    out, iters = jax.jit(optimal_transport_until_converged, static_argnums=(2, 3))(S, 1.0, 3, 1e-9)
+    assert iters.tolist() == [3]
+    np.testing.assert_allclose(out, optimal_transport_scaling(S, 1.0, 3), atol=1e-6)
+    for bad in (0.0, -1e-3, float("nan")):
+        with pytest.raises(ValueError, match="tolerance"):
+            optimal_transport_until_converged(S, 1.0, 10, bad)
+    # far beyond float32's range in the scaling domain: the log domain answers, full count
+    big = jnp.asarray(rng.normal(size=(1, 30, 30)) * 300, jnp.float32)
+    out, iters = optimal_transport_until_converged(big, 1.0, 50, 1e-3)
+    assert iters.tolist() == [50] and np.isfinite(np.asarray(out)).all()
+    np.testing.assert_allclose(out, log_optimal_transport(big, 1.0, 50), atol=1e-4)

@@ -578,3 +578,25 @@ def test_resized_sequence_keeps_rays_depth_and_the_gt_warp(seq, size):
         parse_size("1280")
     with pytest.raises(ValueError, match="resize"):
         DataConfig(resize="12x9")
+
+
+def test_nms_is_greedy_suppression_strongest_first(rng):
+    """features.nms against a brute-force greedy reference: strongest first (stable order for
+    equal responses), a point survives when no kept point lies strictly within the radius;
+    integer coordinates put points exactly on cell borders and at exactly the radius."""
+    def reference(pts, response, radius):
+        keep = []
+        for i in np.argsort(-response, kind="stable"):
+            if all(np.sum((pts[k] - pts[i]) ** 2) >= radius * radius for k in keep):
+                keep.append(i)
+        return np.array(keep, np.int64)
+
+    for n in (1, 60, 500):
+        for radius in (2.0, 4.0, 13.0):
+            pts = rng.uniform(0, 200, (n, 2)).astype(np.float32)
+            pts[: n // 3] = np.round(pts[: n // 3] / 2) * 2
+            response = rng.integers(0, 20, n).astype(np.float32)
+            np.testing.assert_array_equal(F.nms(pts, response, radius), reference(pts, response, radius))
+    pts = rng.uniform(0, 50, (40, 2)).astype(np.float32)
+    np.testing.assert_array_equal(F.nms(pts, np.arange(40.0), 0.0), np.arange(40)[::-1])
+    assert F.nms(np.zeros((0, 2), np.float32), np.zeros(0), 4.0).shape == (0,)
