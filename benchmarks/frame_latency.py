@@ -115,7 +115,7 @@ def main() -> None:
     n_matches = int((match().matches0 >= 0).sum())
     print(f"CPU: {cpu_name()} ({cpu_bf16()}), {os.cpu_count()} cores; jax {jax.__version__}; "
           f"{a.data.name} frames {iA} -> {iB}, {size[1]}x{size[0]}, {len(fA.kpts)} / {len(fB.kpts)} {extractor} keypoints, "
-          f"{a.ckpt} (L={params.config.layers}, {params.config.sinkhorn_iterations} Sinkhorn iterations, "
+          f"{a.ckpt} (L={params.config.layers}, Sinkhorn: at most {params.config.sinkhorn_iterations} iterations, stopped at tolerance {params.config.sinkhorn_tolerance:g}, "
           f"{jaxglue.precision.describe_compute_dtype(a.compute_dtype)}), {n_matches} matches; median of {a.repeats}, interleaved")
     total = ms["features"] + ms["prior"] + ms["match"]
     for k in parts:

@@ -49,6 +49,7 @@ import subprocess
 import sys
 import time
 from functools import partial
+from pathlib import Path
 
 import numpy as np
 
@@ -75,6 +76,27 @@ def random_pair(cfg: jaxglue.MatcherConfig, n: int, seed: int = 0):
     dB = (dA + 0.3 * rng.normal(size=dA.shape)).astype(np.float32)
     prior = jaxglue.prior_from_homography(kA, kB, np.eye(3), SIZE, SIZE) if cfg.uses_prior else None
     return (kA, kB), (dA, dB), prior
+
+
+def tum_pair(cfg: jaxglue.MatcherConfig, n: int, data: Path, gap: int = 3):
+    """A real pair: TUM frames 0 and `gap` of `data`, the top n keypoints of the features the
+    model takes (SIFT for 128-d, ORB for 256-d descriptors) with random fill-in to exactly n,
+    the prior from depth and the GT pose. None when `data` is not there."""
+    from jaxglue.data.tum_format import read_tum_sequence
+    from jaxglue.features import DESCRIPTOR_DIM, FeatureConfig, extract
+    from jaxglue.geometry import relative_pose_from_world
+
+    if not (data / "rgb.txt").is_file() and not (data / "associated.txt").is_file():
+        return None
+    extractor = next((e for e, c in DESCRIPTOR_DIM.items() if c == cfg.descriptor_dim), None)
+    if extractor is None:
+        return None
+    seq = read_tum_sequence(data)
+    fcfg = FeatureConfig(extractor=extractor, max_keypoints=n, fill_random=True)
+    fA, fB = (extract(seq.image(i), fcfg, np.random.default_rng(i)) for i in (0, gap))
+    T_AB = relative_pose_from_world(seq.frames[0].pose, seq.frames[gap].pose)
+    prior = jaxglue.prior_from_depth(fA.kpts, fB.kpts, seq.depth(0), seq.depth(gap), seq.K, seq.K, T_AB)
+    return (fA.kpts, fB.kpts), (fA.desc, fB.desc), prior, seq.image_size
 
 
 def median_time(fn, repeats: int, warmup: int = 2) -> tuple[float, float]:
@@ -189,14 +211,21 @@ def breakdown_one(args, dtype: str, n: int) -> dict:
     cdt = resolve_compute_dtype(cfg.compute_dtype)
     print(f"  compute dtype {cdt}, N = M = {n}, model {args.model or 'random reference'} "
           f"(C={cfg.descriptor_dim}, D={cfg.model_dim}, L={cfg.layers}, {cfg.sinkhorn_iterations} iterations):")
-    kpts, desc, prior = random_pair(cfg, n)
+    real = tum_pair(cfg, n, args.data) if args.data else None
+    if real is None:
+        kpts, desc, prior = random_pair(cfg, n)
+        size, what = SIZE, "random keypoints and descriptors"
+    else:
+        kpts, desc, prior, size = real
+        what = f"{args.data.name} frames 0 -> 3, top {n} keypoints + random fill-in, depth + GT-pose prior"
+    print(f"  pair: {what}")
     T = lambda fn: median_time(lambda: jax.block_until_ready(fn()), R)[1]
     rows: list[tuple[str, float, float]] = []  # (part, ms, GFLOP)
-    t_match = T(lambda: jaxglue.match(params, kpts, desc, prior, image_size=SIZE))
+    t_match = T(lambda: jaxglue.match(params, kpts, desc, prior, image_size=size))
     fixed = jaxglue.MatcherParams(params.variables, dataclasses.replace(cfg, sinkhorn_tolerance=0.0))
-    t_match_fixed = T(lambda: jaxglue.match(fixed, kpts, desc, prior, image_size=SIZE))
-    t_pad = T(lambda: pad_pair(params, kpts, desc, prior, image_size=SIZE))
-    batch, _ = pad_pair(params, kpts, desc, prior, image_size=SIZE)
+    t_match_fixed = T(lambda: jaxglue.match(fixed, kpts, desc, prior, image_size=size))
+    t_pad = T(lambda: pad_pair(params, kpts, desc, prior, image_size=size))
+    batch, _ = pad_pair(params, kpts, desc, prior, image_size=size)
     t_put = T(lambda: jax.device_put(batch))
     dev = jax.device_put(batch)
     thr = np.float32(cfg.match_threshold)
@@ -302,7 +331,7 @@ def breakdown_one(args, dtype: str, n: int) -> dict:
                  T(lambda: ot(S, bin_score, cfg.sinkhorn_iterations, dev.mask0, dev.mask1)), 0))
     if cfg.sinkhorn_tolerance > 0:
         until = jax.jit(optimal_transport_until_converged, static_argnums=(2, 3))
-        its = int(until(S, bin_score, cfg.sinkhorn_iterations, cfg.sinkhorn_tolerance, dev.mask0, dev.mask1)[1])
+        its = int(until(S, bin_score, cfg.sinkhorn_iterations, cfg.sinkhorn_tolerance, dev.mask0, dev.mask1)[1][0])
         rows.append((f"Sinkhorn to tolerance {cfg.sinkhorn_tolerance:g} ({its} iterations on these scores)",
                      T(lambda: until(S, bin_score, cfg.sinkhorn_iterations, cfg.sinkhorn_tolerance, dev.mask0,
                                      dev.mask1)), 0))
@@ -310,7 +339,7 @@ def breakdown_one(args, dtype: str, n: int) -> dict:
     ext = jax.jit(extract_matches)
     rows.append(("match extraction", T(lambda: ext(log_P, dev.mask0, dev.mask1, thr)), 0))
     rate = matmul_rate(R, dtype=cdt)
-    out = {"keypoints": n, "compute_dtype": cdt, "model": args.model or "reference", "match_ms": t_match,
+    out = {"keypoints": n, "pair": what, "compute_dtype": cdt, "model": args.model or "reference", "match_ms": t_match,
            "match_fixed_iterations_ms": t_match_fixed,
            "checks_and_padding_ms": t_pad, "host_to_device_ms": t_put, "device_forward_and_extract_ms": t_padded,
            "forward_ms": t_fwd, "matmul_gflops": rate / 1e9, "in_situ_ms": situ,
@@ -521,6 +550,8 @@ def main() -> None:
                     help="matrix-product dtypes to measure (sweep, breakdown, batch, train)")
     ap.add_argument("--grid", action="store_true", help="sweep the full grid instead of one factor at a time")
     ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr1_rpy",
+                    help="breakdown: a TUM-format sequence for a real pair (frames 0 -> 3); '' or missing = random inputs")
     ap.add_argument("--model", default="pretrained",
                     help="breakdown: a shipped model name or model folder ('' = the random D=256 reference config)")
     ap.add_argument("--out", help="write the results as JSON here")

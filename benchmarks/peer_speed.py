@@ -142,7 +142,7 @@ def main() -> None:
         print("LightGlue not timed: no --lightglue-python environment given (see the docstring)")
     print(f"CPU: {cpu_name()} ({cpu_bf16()}), {os.cpu_count()} cores; jaxglue: shipped model, "
           f"{jaxglue.precision.describe_compute_dtype(params.config.compute_dtype)}, "
-          f"L={params.config.layers}, {params.config.sinkhorn_iterations} Sinkhorn iterations, prior from depth + pose"
+          f"L={params.config.layers}, Sinkhorn: at most {params.config.sinkhorn_iterations} iterations, stopped at tolerance {params.config.sinkhorn_tolerance:g}, prior from depth + pose"
           + (f"; LightGlue (DISK) torch {worker.info['torch']}, {worker.info['threads']} threads" if worker else ""))
     rng = np.random.default_rng(0)
     results = []

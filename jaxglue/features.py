@@ -53,23 +53,36 @@ class Features(NamedTuple):
     random: np.ndarray
 
 
-def nms(pts: np.ndarray, response: np.ndarray, radius: float) -> np.ndarray:
-    """Indices kept by greedy non-maximum suppression (strongest first) within `radius` px."""
+def nms(pts: np.ndarray, response: np.ndarray, radius: float, limit: int | None = None) -> np.ndarray:
+    """Indices kept by greedy non-maximum suppression (strongest first) within `radius` px;
+    with `limit`, the first `limit` of them (the suppression stops there: same result as
+    slicing the full one, for less work)."""
     order = np.argsort(-response, kind="stable")
     if radius <= 0 or len(pts) == 0:
-        return order
+        return order[:limit]
     # plain Python floats and a dict of grid cells of side `radius`: per point a few float
     # operations instead of NumPy scalar indexing (~5x faster for ~2000 detections)
     xs, ys = pts[order, 0].astype(np.float64).tolist(), pts[order, 1].astype(np.float64).tolist()
     cxs = np.floor(pts[order, 0] / radius).astype(np.int64).tolist()
     cys = np.floor(pts[order, 1] / radius).astype(np.int64).tolist()
     grid: dict[tuple[int, int], list[tuple[float, float]]] = {}
-    keep = []
+    keep: list[int] = []
     r2 = radius * radius
-    for rank, (x, y, cx, cy) in enumerate(zip(xs, ys, cxs, cys)):
-        if not any((qx - x) * (qx - x) + (qy - y) * (qy - y) < r2
-                   for gx in (cx - 1, cx, cx + 1) for gy in (cy - 1, cy, cy + 1)
-                   for qx, qy in grid.get((gx, gy), ())):
+    want = len(order) if limit is None else limit
+    for rank in range(len(order)):
+        if len(keep) >= want:
+            break
+        x, y, cx, cy = xs[rank], ys[rank], cxs[rank], cys[rank]
+        free = True
+        for cell in (grid.get((cx + i, cy + j)) for i in (-1, 0, 1) for j in (-1, 0, 1)):
+            if cell:
+                for qx, qy in cell:
+                    if (qx - x) * (qx - x) + (qy - y) * (qy - y) < r2:
+                        free = False
+                        break
+                if not free:
+                    break
+        if free:
             keep.append(rank)
             grid.setdefault((cx, cy), []).append((x, y))
     return order[np.array(keep, np.int64)]
@@ -118,7 +131,7 @@ def extract(image: np.ndarray, cfg: FeatureConfig = FeatureConfig(),
         kps, desc_all = det.detect(image, None), None
     pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
     resp = np.array([k.response for k in kps], np.float32)
-    keep = nms(pts, resp, cfg.nms_radius)[: cfg.max_keypoints]
+    keep = nms(pts, resp, cfg.nms_radius, cfg.max_keypoints)
     kps = [kps[i] for i in keep]
     if desc_all is not None:
         desc = _unit_descriptors(desc_all[keep], cfg.extractor)

@@ -596,7 +596,10 @@ def test_nms_is_greedy_suppression_strongest_first(rng):
             pts = rng.uniform(0, 200, (n, 2)).astype(np.float32)
             pts[: n // 3] = np.round(pts[: n // 3] / 2) * 2
             response = rng.integers(0, 20, n).astype(np.float32)
-            np.testing.assert_array_equal(F.nms(pts, response, radius), reference(pts, response, radius))
+            full = F.nms(pts, response, radius)
+            np.testing.assert_array_equal(full, reference(pts, response, radius))
+            for limit in (1, 7, n + 5):  # stopping early keeps the same first ones
+                np.testing.assert_array_equal(F.nms(pts, response, radius, limit), full[:limit])
     pts = rng.uniform(0, 50, (40, 2)).astype(np.float32)
     np.testing.assert_array_equal(F.nms(pts, np.arange(40.0), 0.0), np.arange(40)[::-1])
     assert F.nms(np.zeros((0, 2), np.float32), np.zeros(0), 4.0).shape == (0,)
