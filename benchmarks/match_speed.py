@@ -176,8 +176,7 @@ def breakdown(args) -> dict:
 def _breakdown_model(args, dtype: str) -> jaxglue.MatcherParams:
     """The model the breakdown times: --model (a shipped name or folder) or the random reference."""
     if args.model:
-        params = jaxglue.load(args.model, compute_dtype=dtype)
-        return params
+        return jaxglue.load(args.model, compute_dtype=dtype)
     return jaxglue.init(reference_config(compute_dtype=dtype), 0)
 
 

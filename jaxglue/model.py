@@ -70,7 +70,8 @@ class MatcherConfig:
     # inference (jaxglue.match, match_batch) stops Sinkhorn once every real keypoint's total
     # probability (its row, dustbin included) is within this relative error of 1; the columns
     # are exact after every iteration; sinkhorn_iterations stays the most it runs; 0 = always
-    # run sinkhorn_iterations. Training, validation and exports run the fixed count. 3 % stops
+    # run sinkhorn_iterations (as does sinkhorn_mode="log", the reference). Training,
+    # validation and exports run the fixed count. 3 % stops
     # the shipped model after a median 52 of 100 iterations on TUM test pairs with F1
     # unchanged to 3 digits on both real test splits (docs/speed.md).
     sinkhorn_tolerance: float = 3e-2

@@ -161,10 +161,21 @@ def _vecmat(a, K):
     return (a[..., None, :] @ K)[..., 0, :]
 
 
-def _finish(k: _Kernel, a: Array, b: Array) -> tuple[Array, Array]:
-    """(log P, safe) from the scaling vectors: see :func:`_scaling`."""
+def _update_a(k: _Kernel, Kb: Array) -> Array:
+    """Row scaling a = mu / (K b) (0 on padding)."""
+    return jnp.where(k.row_ok, k.mu / _safe(Kb, k.row_ok), 0.0)
+
+
+def _update_b(k: _Kernel, a: Array) -> Array:
+    """Column scaling b = nu / (K^T a) (0 on padding)."""
+    return jnp.where(k.col_ok, k.nu / _safe(_vecmat(a, k.K), k.col_ok), 0.0)
+
+
+def _finish(k: _Kernel, a: Array, b: Array, Kb: Array | None = None) -> tuple[Array, Array]:
+    """(log P, safe) from the scaling vectors: see :func:`_scaling`. `Kb`: K b when the caller
+    already has it."""
     K = jax.lax.stop_gradient(k.K)
-    Kb = _matvec(K, jax.lax.stop_gradient(b))
+    Kb = _matvec(K, jax.lax.stop_gradient(b)) if Kb is None else jax.lax.stop_gradient(Kb)
     Ka = _vecmat(jax.lax.stop_gradient(a), K)
     lo, hi = SAFE_RANGE
 
@@ -189,9 +200,8 @@ def _scaling(scores: Array, alpha: Array, iters: int, mask0: Array, mask1: Array
 
     def body(carry):
         a, b = carry
-        a = jnp.where(k.row_ok, k.mu / _safe(_matvec(k.K, b), k.row_ok), 0.0)
-        b = jnp.where(k.col_ok, k.nu / _safe(_vecmat(a, k.K), k.col_ok), 0.0)
-        return a, b
+        a = _update_a(k, _matvec(k.K, b))
+        return a, _update_b(k, a)
 
     a0 = jnp.where(k.row_ok, 1.0, 0.0).astype(scores.dtype)
     b0 = jnp.where(k.col_ok, 1.0, 0.0).astype(scores.dtype)
@@ -220,8 +230,8 @@ def _scaling_until(scores: Array, alpha: Array, max_iters: int, tol: float, mask
     def body(carry):
         a, b, Kb, it, iters, err = carry
         active = err > tol
-        a_new = jnp.where(k.row_ok, k.mu / _safe(Kb, k.row_ok), 0.0)
-        b_new = jnp.where(k.col_ok, k.nu / _safe(_vecmat(a_new, k.K), k.col_ok), 0.0)
+        a_new = _update_a(k, Kb)
+        b_new = _update_b(k, a_new)
         Kb_new = _matvec(k.K, b_new)
         keep = active[..., None]
         return (jnp.where(keep, a_new, a), jnp.where(keep, b_new, b), jnp.where(keep, Kb_new, Kb), it + 1,
@@ -235,8 +245,8 @@ def _scaling_until(scores: Array, alpha: Array, max_iters: int, tol: float, mask
     b0 = jnp.where(k.col_ok, 1.0, 0.0).astype(scores.dtype)
     init = (a0, b0, _matvec(k.K, b0), jnp.int32(0), jnp.zeros(batch, jnp.int32),
             jnp.full(batch, jnp.inf, scores.dtype))
-    a, b, _, _, iters, _ = jax.lax.while_loop(cond, body, init)
-    out, good = _finish(k, a, b)
+    a, b, Kb, _, iters, _ = jax.lax.while_loop(cond, body, init)
+    out, good = _finish(k, a, b, Kb)
     return out, good, iters
 
 
