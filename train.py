@@ -106,6 +106,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="matrix-product dtype: bfloat16 = mixed precision (float32 weights, bf16 products "
                         "on the CPU's AMX/AVX512-BF16 units, ~2x faster there); auto = bfloat16 where the "
                         "CPU has those units, else float32; see docs/speed.md)")
+    m.add_argument("--assignment-prior", action="store_true",
+                   help="the prior also enters the assignment scores (a robust log-likelihood with trainable "
+                        "weight and dof, see jaxglue.prior.assignment_log_prior), not only attention")
     m.add_argument("--sigma-init", type=float, default=MatcherConfig.sigma_init,
                    help="initial prior width sigma (normalised units; 10 px in 640 px is d2 = 2.4e-4)")
     t = ap.add_argument_group("training")
@@ -173,7 +176,8 @@ def main(argv=None) -> int:
                              heads=args.heads or (1 if args.prior != "none" else 4), attention=args.prior,
                              keypoint_encoder=args.keypoint_encoder, keypoint_scores=args.keypoint_scores,
                              sinkhorn_iterations=args.sinkhorn_iterations,
-                             sigma_init=args.sigma_init, compute_dtype=args.compute_dtype)
+                             sigma_init=args.sigma_init, compute_dtype=args.compute_dtype,
+                             assignment_prior=args.assignment_prior)
         dcfg = DataConfig(dataset=args.dataset, data_root=args.data_root, cache_dir=args.cache_dir,
                           keypoints=args.keypoints, extractor=args.extractor, max_pairs=args.max_pairs,
                           nms_radius=args.nms_radius, fill_random=args.fill,

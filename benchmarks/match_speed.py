@@ -201,7 +201,7 @@ def breakdown_one(args, dtype: str, n: int) -> dict:
     from jaxglue.attention import attend, attention_logits, split_heads
     from jaxglue.model import MLP, AttentionalStep, extract_matches, forward, normalize_for_encoder, unit_descriptors
     from jaxglue.precision import bmm, matmul, resolve_compute_dtype
-    from jaxglue.prior import cross_sqdist, self_sqdist
+    from jaxglue.prior import assignment_log_prior, cross_sqdist, self_sqdist
     from jaxglue.sinkhorn import optimal_transport_scaling, optimal_transport_until_converged
 
     R = args.repeats
@@ -324,6 +324,11 @@ def breakdown_one(args, dtype: str, n: int) -> dict:
 
     rows.append(("final projection + score matrix (float32)", T(lambda: scores_fn(f0, f1)), 2 * 2 * n * D * D + 2 * n * n * D))
     S = scores_fn(f0, f1)
+    if cfg.assignment_prior:
+        w_ap, nu_ap = jnp.exp(V["log_assignment_prior"])
+        ap = jax.jit(lambda S: S + assignment_log_prior(d2s[2], vA, d2s[3], vB, w_ap, nu_ap))
+        rows.append(("assignment prior (score bias) [N, N]", T(lambda: ap(S)), 0))
+        S = ap(S)
     ot = jax.jit(optimal_transport_scaling, static_argnums=2)
     bin_score = V["bin_score"]
     rows.append((f"Sinkhorn, {cfg.sinkhorn_iterations} iterations (scaling domain)",

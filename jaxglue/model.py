@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from jaxglue.attention import MODES, attend, merge_heads, split_heads
 from jaxglue.batch import PairBatch
 from jaxglue.precision import CONFIG_DTYPES, dense_dot_general, resolve_compute_dtype
-from jaxglue.prior import Prior, cross_sqdist, self_sqdist
+from jaxglue.prior import Prior, assignment_log_prior, cross_sqdist, self_sqdist
 from jaxglue.sinkhorn import (NEG, log_optimal_transport, optimal_transport_scaling,
                               optimal_transport_until_converged)
 
@@ -81,6 +81,13 @@ class MatcherConfig:
     sigma_init: float = 1e-3
     direct_sigma: float = 0.1          # direct: fixed sigma (paper)
     bin_score_init: float = 1.0
+    # the prior also enters the assignment scores as a robust log-likelihood
+    # (prior.assignment_log_prior: -w * nu * log1p(m2 / nu), w and nu trainable), so a precise
+    # prior can pick between look-alike keypoints as a window search does; False = the prior
+    # enters attention only (the paper, and every model trained before the field existed)
+    assignment_prior: bool = False
+    assignment_prior_weight_init: float = 0.1   # w at initialisation
+    assignment_prior_dof_init: float = 4.0      # nu at initialisation
     # dtype of the GNN's matrix-product inputs. "bfloat16" runs them on the CPU's bf16 units
     # (AMX / AVX512-BF16: ~2-3x the float32 GEMM rate here) with float32 accumulation; the
     # residual stream, LayerNorm, softmax, prior, score matrix and Sinkhorn stay float32.
@@ -112,6 +119,10 @@ class MatcherConfig:
         need(0.0 <= self.match_threshold < 1.0, "match_threshold", "a value in [0, 1)")
         need(self.sigma_init > 0, "sigma_init", "a positive number")
         need(self.direct_sigma > 0, "direct_sigma", "a positive number")
+        need(not self.assignment_prior or self.attention != "none", "assignment_prior",
+             "False for attention='none' (a model without a prior)")
+        need(self.assignment_prior_weight_init > 0, "assignment_prior_weight_init", "a positive number")
+        need(self.assignment_prior_dof_init > 0, "assignment_prior_dof_init", "a positive number")
         object.__setattr__(self, "keypoint_encoder_layers", tuple(self.keypoint_encoder_layers))
 
     @property
@@ -164,12 +175,17 @@ LEGACY_FIELDS = {
     "sinkhorn_tolerance": 3e-2,
     # every earlier model was trained on unit descriptors: normalising is what they expect
     "descriptor_norm": "l2",
+    "assignment_prior": False,       # the prior entered attention only
+    "assignment_prior_weight_init": 0.1,
+    "assignment_prior_dof_init": 4.0,
 }
 _FIELD_TYPES = {"descriptor_dim": int, "model_dim": int, "layers": int, "heads": int, "attention": str,
                 "keypoint_encoder": bool, "keypoint_encoder_layers": tuple, "keypoint_scores": str,
                 "mlp_norm": str, "sinkhorn_iterations": int, "sinkhorn_mode": str, "match_threshold": float,
                 "sinkhorn_unroll": int, "sigma_init": float, "direct_sigma": float, "bin_score_init": float,
-                "compute_dtype": str, "descriptor_norm": str, "sinkhorn_tolerance": float}
+                "compute_dtype": str, "descriptor_norm": str, "sinkhorn_tolerance": float,
+                "assignment_prior": bool, "assignment_prior_weight_init": float,
+                "assignment_prior_dof_init": float}
 
 
 @flax.struct.dataclass
@@ -329,6 +345,15 @@ class Matcher(nn.Module):
         final = nn.Dense(cfg.model_dim, name="final_proj")
         m0, m1 = final(f0), final(f1)
         scores = jnp.einsum("bnd,bmd->bnm", m0, m1) / jnp.sqrt(jnp.asarray(cfg.model_dim, m0.dtype))
+        if cfg.assignment_prior:
+            # [2] = log (weight, dof); trained at the prior widths' learning rate
+            log_ap = self.param("log_assignment_prior",
+                                lambda _: jnp.log(jnp.asarray([cfg.assignment_prior_weight_init,
+                                                                      cfg.assignment_prior_dof_init], jnp.float32)))
+            if pr is not None:
+                w, dof = jnp.exp(log_ap[0]), jnp.exp(log_ap[1])
+                scores = scores + assignment_log_prior(kw_cross["d2_0"], kw_cross["valid_0"],
+                                                       kw_cross["d2_1"], kw_cross["valid_1"], w, dof)
         bin_score = self.param("bin_score", nn.initializers.constant(cfg.bin_score_init), ())
         if early_stop and cfg.sinkhorn_mode == "scaling" and cfg.sinkhorn_tolerance > 0:
             log_P, _ = optimal_transport_until_converged(scores, bin_score, cfg.sinkhorn_iterations,

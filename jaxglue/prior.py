@@ -182,6 +182,43 @@ def self_sqdist(kpts: Array, size) -> Array:
     return sqdist(x, x)
 
 
+def assignment_log_prior(d2_AB: Array, valid_A: Array, d2_BA: Array, valid_B: Array,
+                         weight: Array | float, dof: Array | float) -> Array:
+    """The prior's log-likelihood term for the assignment scores (added before Sinkhorn).
+
+    Attention alone lets the model read the prior as a hint; this term lets a precise prior
+    decide between keypoints whose descriptors are alike, as a window search does. With
+    m2 = d2 / METRIC_SCALE (a squared Mahalanobis distance when the prior states its
+    covariance, else the distance in units of 2 % of the image side), the term is the
+    log-density of a Student-t with ``dof`` degrees of freedom scaled by ``weight``:
+    ``-weight * dof * log1p(m2 / dof)``, which is ``-weight * m2`` near the prediction and
+    grows only logarithmically far from it, so an over-confident covariance cannot veto a
+    match outright. Both directions are averaged where both rows carry a prediction; a pair
+    of keypoints without any prediction gets 0.
+
+    Args:
+      d2_AB: [B, N, M] squared normalised distances of B's keypoints to A's predictions
+        (:func:`cross_sqdist`); valid_A: [B, N] bool, rows of d2_AB with a prediction.
+      d2_BA: [B, M, N] the same from B's predictions in A; valid_B: [B, M] bool.
+      weight, dof: positive scalars.
+
+    Returns:
+      [B, N, M] float32, <= 0.
+    """
+    chex.assert_rank([d2_AB, d2_BA], 3)
+    chex.assert_shape(d2_BA, (d2_AB.shape[0], d2_AB.shape[2], d2_AB.shape[1]))
+    chex.assert_shape(valid_A, d2_AB.shape[:2])
+    chex.assert_shape(valid_B, d2_BA.shape[:2])
+
+    def rho(d2):
+        return dof * jnp.log1p(d2 / (uncertainty.METRIC_SCALE * dof))
+
+    vA = valid_A.astype(d2_AB.dtype)[:, :, None]             # [B, N, 1]
+    vB = jnp.swapaxes(valid_B.astype(d2_AB.dtype)[:, :, None], 1, 2)  # [B, 1, M]
+    total = vA * rho(d2_AB) + vB * rho(jnp.swapaxes(d2_BA, 1, 2))
+    return -weight * total / jnp.maximum(vA + vB, 1.0)
+
+
 def epipolar_lines(kpts_A: Array, K_A: Array, K_B: Array, T_AB: Array, size_B,
                    min_baseline: float = 1e-6) -> tuple[Array, Array, Array]:
     """The epipolar line in B of each keypoint of A, as a point and a metric (see :class:`Prior`).

@@ -112,15 +112,20 @@ CONFIG_CLASSES = {"data": DataConfig, "train": TrainConfig}   # check_workdir fi
 
 # ----------------------------------------------------------------------------- step
 
+# log-scale parameters of the prior (widths, the assignment prior's weight and dof)
+PRIOR_LOG_PARAMS = ("log_sigma", "log_assignment_prior")
+
+
 def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    """Adam; the prior widths (log sigma) get `sigma_lr_multiplier` x the learning rate, since
-    Adam moves a log-parameter by ~lr per step and sigma would otherwise barely change."""
+    """Adam; the prior's log-parameters (:data:`PRIOR_LOG_PARAMS`) get `sigma_lr_multiplier` x
+    the learning rate, since Adam moves a log-parameter by ~lr per step and they would
+    otherwise barely change."""
     if cfg.sigma_lr_multiplier == 1.0:
         return optax.adam(cfg.lr)
 
     def labels(variables):
         return jax.tree_util.tree_map_with_path(
-            lambda path, _: "sigma" if any(getattr(k, "key", None) == "log_sigma" for k in path) else "rest",
+            lambda path, _: "sigma" if any(getattr(k, "key", None) in PRIOR_LOG_PARAMS for k in path) else "rest",
             variables)
 
     return optax.multi_transform({"rest": optax.adam(cfg.lr), "sigma": optax.adam(cfg.lr * cfg.sigma_lr_multiplier)},

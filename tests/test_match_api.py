@@ -496,3 +496,42 @@ def test_early_stopped_sinkhorn_changes_the_assignment_by_its_tolerance(rng):
         np.testing.assert_array_equal(out[0.0].matches0, out[tol].matches0)
     with pytest.raises(ValueError, match="sinkhorn_tolerance"):
         jaxglue.MatcherConfig(sinkhorn_tolerance=-1e-3)
+
+
+def test_assignment_prior_is_wired_equivariant_and_trains(rng):
+    """A model whose prior also enters the assignment scores: a strong weight makes a clean
+    prior decide the matches, keypoint permutations permute them, a prior without predictions
+    is prior=None, and the weight and dof get gradients."""
+    cfg = dataclasses.replace(SMALL, assignment_prior=True, assignment_prior_weight_init=10.0,
+                              match_threshold=0.05)
+    p = jaxglue.init(cfg, 0)
+    kA, kB, dA, dB, pr = make_pair(rng)
+    dB = rng.normal(size=dB.shape)  # descriptors say nothing: only the prior can match
+    r = jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+    common = np.arange(30)
+    assert np.mean(r.matches0[common] == common) > 0.9
+    assert np.all(r.matches0[30:] == -1) or np.mean(r.matches0[30:] == -1) > 0.6
+    weak = jaxglue.init(dataclasses.replace(SMALL, match_threshold=0.05), 0)
+    assert np.mean(jaxglue.match(weak, (kA, kB), (dA, dB), pr, image_size=SIZE).matches0[common] == common) < 0.6
+
+    pA, pB = rng.permutation(40), rng.permutation(35)
+    rp = jaxglue.match(p, (kA[pA], kB[pB]), (dA[pA], dB[pB]), permute_prior(pr, pA, pB),
+                       image_size=SIZE, return_log_assignment=True)
+    np.testing.assert_allclose(rp.log_assignment[:-1, :-1], r.log_assignment[:-1, :-1][pA][:, pB], atol=1e-4)
+
+    a = jaxglue.match(p, (kA, kB), (dA, dB), pr.without_predictions(), image_size=SIZE, return_log_assignment=True)
+    b = jaxglue.match(p, (kA, kB), (dA, dB), None, image_size=SIZE, return_log_assignment=True)
+    np.testing.assert_allclose(a.log_assignment, b.log_assignment, atol=1e-5)
+
+    f32 = lambda x: jnp.asarray(x, jnp.float32)[None]  # noqa: E731
+    batch = model.PairBatch(f32(kA), f32(kB), f32(dA), f32(dB), jnp.ones((1, 40)), jnp.ones((1, 35)),
+                            jnp.ones((1, 40), bool), jnp.ones((1, 35), bool), f32(SIZE), f32(SIZE),
+                            jax.tree.map(lambda x: jnp.asarray(x)[None], pr))
+    gt0 = jnp.asarray(np.r_[np.arange(30), [-1] * 10], jnp.int32)[None]
+    gt1 = jnp.asarray(np.r_[np.arange(30), [-1] * 5], jnp.int32)[None]
+    g = jax.jit(jax.grad(lambda v: losses.matching_loss(model.forward(jaxglue.MatcherParams(v, cfg), batch),
+                                                        gt0, gt1, batch.mask0, batch.mask1).mean()))(p.variables)
+    ga = np.asarray(g["params"]["log_assignment_prior"])
+    assert ga.shape == (2,) and np.all(np.isfinite(ga)) and np.abs(ga).max() > 0
+    with pytest.raises(ValueError, match="MatcherConfig.assignment_prior"):
+        jaxglue.MatcherConfig(attention="none", heads=4, assignment_prior=True)

@@ -288,3 +288,36 @@ def test_real_tum_pair_prior_ranks_verified_matches_first(shared_data, x64):
           f"error median {np.median(err_px):.2f} px")
     assert np.median(rank) <= 1 and np.mean(rank < 5) > 0.8, np.percentile(rank, [50, 80, 95])
     assert np.median(err_px) < 6.0, np.median(err_px)
+
+
+def test_assignment_log_prior_matches_numpy_reference(rng):
+    """The score-level prior: a Student-t log-density of the (Mahalanobis) distance, averaged
+    over the two directions where both carry a prediction, 0 where neither does."""
+    from jaxglue.uncertainty import METRIC_SCALE
+    B, N, M, w, nu = 2, 7, 5, 0.3, 2.5
+    d2_AB = rng.uniform(0, 0.05, (B, N, M)).astype(np.float32)
+    d2_BA = rng.uniform(0, 0.05, (B, M, N)).astype(np.float32)
+    vA, vB = rng.random((B, N)) < 0.6, rng.random((B, M)) < 0.6
+    d2_AB[~vA] = 0.0  # cross_sqdist's invalid rows
+    d2_BA[~vB] = 0.0
+    out = np.asarray(P.assignment_log_prior(d2_AB, vA, d2_BA, vB, w, nu))
+    want = np.zeros((B, N, M))
+    for b in range(B):
+        for i in range(N):
+            for j in range(M):
+                terms = ([nu * np.log1p(d2_AB[b, i, j] / METRIC_SCALE / nu)] if vA[b, i] else []) + \
+                        ([nu * np.log1p(d2_BA[b, j, i] / METRIC_SCALE / nu)] if vB[b, j] else [])
+                want[b, i, j] = -w * np.mean(terms) if terms else 0.0
+    np.testing.assert_allclose(out, want, rtol=1e-5, atol=1e-6)
+    assert out.shape == (B, N, M) and np.all(out <= 0)
+    # near the prediction it is the Gaussian log-density -w * m2, far away it grows like a log
+    tiny = np.full((1, 1, 1), 1e-3 * METRIC_SCALE, np.float32)
+    one = np.ones((1, 1), bool)
+    near = float(P.assignment_log_prior(tiny, one, tiny, one, 1.0, 4.0)[0, 0, 0])
+    np.testing.assert_allclose(near, -1e-3, rtol=1e-3)
+    far = [float(P.assignment_log_prior(np.full((1, 1, 1), s * METRIC_SCALE, np.float32), one,
+                                        np.full((1, 1, 1), s * METRIC_SCALE, np.float32), one, 1.0, 4.0)[0, 0, 0])
+           for s in (1e2, 1e4)]
+    assert -far[1] < 3 * -far[0]  # 100x the squared distance costs < 3x the log-likelihood
+    with pytest.raises(AssertionError):
+        P.assignment_log_prior(d2_AB, vA, d2_AB, vB, w, nu)  # d2_BA must be [B, M, N]
