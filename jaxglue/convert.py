@@ -158,6 +158,26 @@ def with_prior(params: MatcherParams, attention: str = "probabilistic",
     return MatcherParams({**params.variables, "params": new}, config)
 
 
+def with_assignment_prior(params: MatcherParams, weight_init: float | None = None,
+                          dof_init: float | None = None) -> MatcherParams:
+    """Add the score-level prior (``MatcherConfig.assignment_prior``) to a prior model, e.g. to
+    fine-tune a model trained without it. Every weight is kept; the new log (weight, dof) starts
+    at the given values (default: the config's)."""
+    cfg = params.config
+    if not cfg.uses_prior:
+        raise ValueError("params: the model has no prior (attention='none'); add one with with_prior first")
+    if cfg.assignment_prior:
+        raise ValueError("params: the model already has the assignment prior")
+    config = dataclasses.replace(
+        cfg, assignment_prior=True,
+        assignment_prior_weight_init=cfg.assignment_prior_weight_init if weight_init is None else weight_init,
+        assignment_prior_dof_init=cfg.assignment_prior_dof_init if dof_init is None else dof_init)
+    new = dict(params.variables["params"])
+    new["log_assignment_prior"] = jnp.log(jnp.asarray([config.assignment_prior_weight_init,
+                                                       config.assignment_prior_dof_init], jnp.float32))
+    return MatcherParams({**params.variables, "params": new}, config)
+
+
 def with_descriptor_dim(params: MatcherParams, descriptor_dim: int, key=0) -> tuple[MatcherParams, list[str]]:
     """The same model for descriptors of another size (e.g. a SIFT-128 model to start an ORB-256
     fine-tune from).

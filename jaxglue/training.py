@@ -36,7 +36,7 @@ from jax.sharding import Mesh, PartitionSpec as P
 
 from jaxglue import checkpoint, losses, viz
 from jaxglue.baselines import mutual_nearest_neighbour
-from jaxglue.convert import with_descriptor_dim, with_prior
+from jaxglue.convert import with_assignment_prior, with_descriptor_dim, with_prior
 from jaxglue.data import DataError
 from jaxglue.data.splits import DataConfig, build_splits
 from jaxglue.data.pairs import TrainingBatch, iterate_batches
@@ -269,6 +269,11 @@ def _initial_params(path: str, requested: MatcherConfig, log) -> tuple[MatcherPa
     if not params.config.uses_prior and requested.uses_prior:
         params = with_prior(params, requested.attention, requested.sigma_init)
         log(f"--init: {path} has no prior; switched to attention={requested.attention!r} for fine-tuning")
+    if requested.assignment_prior and not params.config.assignment_prior:
+        params = with_assignment_prior(params, requested.assignment_prior_weight_init,
+                                       requested.assignment_prior_dof_init)
+        log(f"--init: {path} has no assignment prior; added it (weight {requested.assignment_prior_weight_init:g}, "
+            f"dof {requested.assignment_prior_dof_init:g}) for fine-tuning")
     if params.config.descriptor_dim != requested.descriptor_dim:
         # e.g. an ORB model started from a SIFT one: all but the descriptor input projection carry over
         old_dim = params.config.descriptor_dim

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -209,3 +211,30 @@ def test_with_descriptor_dim_keeps_every_weight_but_the_input_projection(rng):
     assert out.matches0.shape == (n,) and np.isfinite(out.matching_scores0).all()
     with pytest.raises(ValueError, match="descriptor_dim"):
         convert.with_descriptor_dim(src, 0)
+
+
+def test_with_assignment_prior_keeps_every_weight_and_starts_at_its_init(rng):
+    """Fine-tuning a model with the score-level prior: every weight carries over, the new
+    log (weight, dof) starts at the requested values, and a prior-free call is unchanged."""
+    from flax import traverse_util
+
+    cfg = jaxglue.MatcherConfig(descriptor_dim=32, model_dim=32, layers=1, keypoint_encoder_layers=(16,),
+                                sinkhorn_iterations=20)
+    src = jaxglue.init(cfg, 0)
+    out = convert.with_assignment_prior(src, 0.5, 3.0)
+    assert out.config.assignment_prior and out.config.assignment_prior_weight_init == 0.5
+    flat_src = traverse_util.flatten_dict(src.variables, sep="/")
+    flat = traverse_util.flatten_dict(out.variables, sep="/")
+    assert set(flat) - set(flat_src) == {"params/log_assignment_prior"}
+    np.testing.assert_allclose(np.exp(flat["params/log_assignment_prior"]), [0.5, 3.0], rtol=1e-6)
+    for name, leaf in flat_src.items():
+        np.testing.assert_array_equal(flat[name], leaf)
+    k0 = rng.uniform([20, 20], [620, 460], (16, 2))
+    d = rng.normal(size=(16, 32))
+    a = jaxglue.match(src, (k0, k0 + 2.0), (d, d), None, image_size=SIZE, return_log_assignment=True)
+    b = jaxglue.match(out, (k0, k0 + 2.0), (d, d), None, image_size=SIZE, return_log_assignment=True)
+    np.testing.assert_allclose(a.log_assignment, b.log_assignment, atol=1e-6)
+    with pytest.raises(ValueError, match="already has the assignment prior"):
+        convert.with_assignment_prior(out)
+    with pytest.raises(ValueError, match="no prior"):
+        convert.with_assignment_prior(jaxglue.init(dataclasses.replace(cfg, attention="none", heads=4), 0))

@@ -179,6 +179,12 @@ def test_init_from_checkpoint_switches_on_the_prior(tmp_path, cache):
     train(MODEL, data_cfg(cache), tcfg, tmp_path / "tuned", init_from=str(src), progress=False, log=lambda *_: None)
     tuned = jaxglue.load(tmp_path / "tuned" / "latest")
     assert tuned.config.attention == "probabilistic" and tuned.config.heads == 4
+    # a model without the assignment prior gains it when the run asks for it
+    ap = dataclasses.replace(MODEL, assignment_prior=True)
+    train(ap, data_cfg(cache), tcfg, tmp_path / "ap", init_from=str(tmp_path / "tuned" / "latest"), progress=False,
+          log=lambda *_: None)
+    with_ap = jaxglue.load(tmp_path / "ap" / "latest")
+    assert with_ap.config.assignment_prior and "log_assignment_prior" in with_ap.variables["params"]
     with pytest.raises(TrainingError, match="--init: path: no checkpoint folder"):
         train(MODEL, data_cfg(cache), tcfg, tmp_path / "bad", init_from=str(tmp_path / "nope"), progress=False)
 
