@@ -114,3 +114,27 @@ def test_protocol_factors_counts_are_consistent(shared_data, tmp_path):
     assert any(v[0] > 0 for v in counts.values())
     md = (out / "factors.md").read_text()
     assert "| project (NMS 4 + fill" in md and "| + no NMS = standard |" in md
+
+
+def test_ckpt_variant_changes_only_inference_settings(tmp_path, capsys):
+    """benchmarks/ckpt_variant.py: the copy loads with the new settings and the same weights;
+    the assignment prior is switched off by dropping its parameter; anything that would change
+    what the weights mean, and an existing destination, are refused."""
+    import jaxglue
+
+    mod = load_script("ckpt_variant")
+    cfg = jaxglue.MatcherConfig(descriptor_dim=32, model_dim=32, layers=1, keypoint_encoder_layers=(16,),
+                                assignment_prior=True)
+    src = jaxglue.save(jaxglue.init(cfg, 0), tmp_path / "src")
+    assert mod.main([str(src), str(tmp_path / "v"), "--set", "sinkhorn_tolerance=0",
+                     "--set", "assignment_prior=false", "--set", "match_threshold=0.4"]) == 0
+    a, b = jaxglue.load(src), jaxglue.load(tmp_path / "v")
+    assert (b.config.sinkhorn_tolerance, b.config.match_threshold, b.config.assignment_prior) == (0.0, 0.4, False)
+    assert set(a.variables["params"]) - set(b.variables["params"]) == {"log_assignment_prior"}
+    np.testing.assert_array_equal(a.variables["params"]["final_proj"]["kernel"],
+                                  b.variables["params"]["final_proj"]["kernel"])
+    assert mod.main([str(src), str(tmp_path / "v"), "--set", "match_threshold=0.3"]) == 2      # exists
+    assert mod.main([str(src), str(tmp_path / "w"), "--set", "layers=3"]) == 2                 # not inference
+    assert mod.main([str(src), str(tmp_path / "w"), "--set", "assignment_prior=true"]) == 2
+    assert not (tmp_path / "w").exists()
+    assert "refusing to overwrite" in capsys.readouterr().err
