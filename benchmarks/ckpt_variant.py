@@ -54,7 +54,12 @@ def main(argv=None) -> int:
             variables = {**variables, "params": {k: v for k, v in variables["params"].items()
                                                  if k != "log_assignment_prior"}}
         config = dataclasses.replace(params.config, **changes)
-        jaxglue.save(jaxglue.MatcherParams(variables, config), dst)
+        # the source's metadata (training configs, step, validation scores) travels along,
+        # with a record of what was changed
+        from jaxglue.checkpoint import model_folder, read_metadata
+        extra = dict(read_metadata(model_folder(args.src)).get("extra", {}))
+        extra["variant_of"] = {"source": str(args.src), "changed": changes}
+        jaxglue.save(jaxglue.MatcherParams(variables, config), dst, extra=extra)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

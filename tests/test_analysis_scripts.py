@@ -131,6 +131,8 @@ def test_ckpt_variant_changes_only_inference_settings(tmp_path, capsys):
     a, b = jaxglue.load(src), jaxglue.load(tmp_path / "v")
     assert (b.config.sinkhorn_tolerance, b.config.match_threshold, b.config.assignment_prior) == (0.0, 0.4, False)
     assert set(a.variables["params"]) - set(b.variables["params"]) == {"log_assignment_prior"}
+    from jaxglue.checkpoint import read_metadata
+    assert read_metadata(tmp_path / "v")["extra"]["variant_of"]["changed"]["match_threshold"] == 0.4
     np.testing.assert_array_equal(a.variables["params"]["final_proj"]["kernel"],
                                   b.variables["params"]["final_proj"]["kernel"])
     assert mod.main([str(src), str(tmp_path / "v"), "--set", "match_threshold=0.3"]) == 2      # exists
