@@ -39,6 +39,8 @@ PRETRAINED = {
     "pretrained": "sift-prior-l2",
     "sift-prior-l2": "sift-prior-l2",
     "orb-prior-l2": "orb-prior-l2",   # ORB-256 features (ORB-SLAM front ends)
+    # SIFT raw top-N, a prior with a stated covariance, the prior also in the assignment scores
+    "sift-cov-ap": "sift-cov-ap",
 }
 
 

@@ -193,10 +193,11 @@ def test_shipped_orb_model_loads_and_fits_the_size_budget():
     assert checkpoint.read_metadata("orb-prior-l2")["extra"]["configs"]["data"]["extractor"] == "orb"
 
 
-def _tum_sample_counts(shared_data, name: str, fcfg: FeatureConfig):
+def _tum_sample_counts(shared_data, name: str, fcfg: FeatureConfig, pose_cov=None):
     """(with prior, prior=None, mutual NN) match counts of the shipped model `name` on five pairs
     of the TUM sample (test frames, never trained on), labelled with the refined GT pose as in the
-    evaluation, at a 1 deg / 1 cm prior error: the README's quick start."""
+    evaluation, at a 1 deg / 1 cm prior error: the README's quick start (`pose_cov`: the prior
+    states that covariance)."""
     from jaxglue.metrics import MatchCounts, match_counts
 
     seq = read_tum(shared_data / "tum_fr1_rpy")[0]
@@ -211,7 +212,8 @@ def _tum_sample_counts(shared_data, name: str, fcfg: FeatureConfig):
         m_nn = mutual_nearest_neighbour(fa.desc, fb.desc)
         T = GT.refine_relative_pose(fa.kpts, za, fb.kpts, m_nn, seq.K, seq.K, T).T_01
         gt = GT.gt_from_depth(fa.kpts, fb.kpts, da, db, seq.K, seq.K, T)
-        prior = jaxglue.prior_from_depth(fa.kpts, fb.kpts, da, db, seq.K, seq.K, pose_with_error(T, 1.0, 0.01, rng))
+        prior = jaxglue.prior_from_depth(fa.kpts, fb.kpts, da, db, seq.K, seq.K, pose_with_error(T, 1.0, 0.01, rng),
+                                         pose_cov=pose_cov)
         r = jaxglue.match(params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), prior, image_size=seq.image_size)
         model = model + match_counts(r.matches0, gt.matches0)
         # the IMU lost: trained with prior dropout, the model still beats descriptor matching
@@ -229,5 +231,24 @@ def test_shipped_model_matches_real_pairs_better_than_mutual_nn(shared_data):
 
 def test_shipped_orb_model_matches_real_pairs_better_than_mutual_nn(shared_data):
     model, blind, mnn = _tum_sample_counts(shared_data, "orb-prior-l2", FeatureConfig(extractor="orb"))
+    assert model.f1 > mnn.f1 + 0.05 and model.recall > mnn.recall, (model, mnn)
+    assert blind.f1 > mnn.f1, (blind, mnn)
+
+
+def test_shipped_cross_scene_recipe_model_loads_and_beats_mutual_nn_on_raw_keypoints(shared_data):
+    """sift-cov-ap: raw SIFT top-N, a prior that states its covariance, the prior in the
+    assignment scores; on the TUM sample (test frames) it beats mutual NN with and without
+    its prior."""
+    from jaxglue import checkpoint
+    from jaxglue.uncertainty import pose_covariance_for_error
+
+    folder = checkpoint.resolve("sift-cov-ap")
+    assert sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) < 15e6
+    c = jaxglue.load("sift-cov-ap").config
+    assert (c.descriptor_dim, c.layers, c.assignment_prior, c.match_threshold) == (128, 2, True, 0.5)
+    data = checkpoint.read_metadata("sift-cov-ap")["extra"]["configs"]["data"]
+    assert data["nms_radius"] == 0.0 and data["prior_covariance"] and data["dataset"] == "tum,eth3d"
+    model, blind, mnn = _tum_sample_counts(shared_data, "sift-cov-ap", FeatureConfig(nms_radius=0.0),
+                                           pose_cov=pose_covariance_for_error(1.0, 0.01))
     assert model.f1 > mnn.f1 + 0.05 and model.recall > mnn.recall, (model, mnn)
     assert blind.f1 > mnn.f1, (blind, mnn)
