@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 import jaxglue
+from jaxglue.checkpoint import model_folder, read_metadata
 
 CHANGEABLE = {"sinkhorn_tolerance": float, "sinkhorn_iterations": int, "match_threshold": float,
               "compute_dtype": str, "assignment_prior": "false-only"}
@@ -56,7 +57,6 @@ def main(argv=None) -> int:
         config = dataclasses.replace(params.config, **changes)
         # the source's metadata (training configs, step, validation scores) travels along,
         # with a record of what was changed
-        from jaxglue.checkpoint import model_folder, read_metadata
         extra = dict(read_metadata(model_folder(args.src)).get("extra", {}))
         extra["variant_of"] = {"source": str(args.src), "changed": changes}
         jaxglue.save(jaxglue.MatcherParams(variables, config), dst, extra=extra)

@@ -34,7 +34,7 @@ import numpy as np
 from flax import traverse_util
 
 from jaxglue.api import init
-from jaxglue.model import MatcherConfig, MatcherParams
+from jaxglue.model import MatcherConfig, MatcherParams, initial_log_assignment_prior
 
 BN_EPS = 1e-5  # torch.nn.BatchNorm1d default, used by SuperGlue
 
@@ -173,8 +173,7 @@ def with_assignment_prior(params: MatcherParams, weight_init: float | None = Non
         assignment_prior_weight_init=cfg.assignment_prior_weight_init if weight_init is None else weight_init,
         assignment_prior_dof_init=cfg.assignment_prior_dof_init if dof_init is None else dof_init)
     new = dict(params.variables["params"])
-    new["log_assignment_prior"] = jnp.log(jnp.asarray([config.assignment_prior_weight_init,
-                                                       config.assignment_prior_dof_init], jnp.float32))
+    new["log_assignment_prior"] = initial_log_assignment_prior(config)
     return MatcherParams({**params.variables, "params": new}, config)
 
 

@@ -347,9 +347,7 @@ class Matcher(nn.Module):
         scores = jnp.einsum("bnd,bmd->bnm", m0, m1) / jnp.sqrt(jnp.asarray(cfg.model_dim, m0.dtype))
         if cfg.assignment_prior:
             # [2] = log (weight, dof); trained at the prior widths' learning rate
-            log_ap = self.param("log_assignment_prior",
-                                lambda _: jnp.log(jnp.asarray([cfg.assignment_prior_weight_init,
-                                                                      cfg.assignment_prior_dof_init], jnp.float32)))
+            log_ap = self.param("log_assignment_prior", lambda _: initial_log_assignment_prior(cfg))
             if pr is not None:
                 w, dof = jnp.exp(log_ap[0]), jnp.exp(log_ap[1])
                 scores = scores + assignment_log_prior(kw_cross["d2_0"], kw_cross["valid_0"],
@@ -361,6 +359,11 @@ class Matcher(nn.Module):
             return log_P
         ot = optimal_transport_scaling if cfg.sinkhorn_mode == "scaling" else log_optimal_transport
         return ot(scores, bin_score, cfg.sinkhorn_iterations, batch.mask0, batch.mask1, cfg.sinkhorn_unroll)
+
+
+def initial_log_assignment_prior(config: MatcherConfig) -> Array:
+    """[2] log (weight, dof) the assignment prior starts from (``log_assignment_prior``)."""
+    return jnp.log(jnp.asarray([config.assignment_prior_weight_init, config.assignment_prior_dof_init], jnp.float32))
 
 
 # ----------------------------------------------------------------------------- pure wrappers
