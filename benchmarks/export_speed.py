@@ -56,6 +56,8 @@ def feeds_for(params, n, kpts, desc, prior, size) -> dict:
     if params.config.uses_prior:
         f.update(pred_AB=np.asarray(prior.pred_AB, np.float32), pred_BA=np.asarray(prior.pred_BA, np.float32),
                  valid_A=np.asarray(prior.valid_A), valid_B=np.asarray(prior.valid_B))
+        pm = jaxglue.prior.with_identity_metric(prior)  # a point prior: identity metric rows
+        f.update(metric_AB=np.asarray(pm.metric_AB, np.float32), metric_BA=np.asarray(pm.metric_BA, np.float32))
     return f
 
 

@@ -21,16 +21,21 @@ this order (``manifest.json`` repeats them with shapes and dtypes):
     size0, size1      [2]    float32   (H, W) of each image in pixels
     pred_AB, pred_BA  [N, 2] float32   predicted positions (models with a prior only), see below
     valid_A, valid_B  [N]    bool      rows of pred_AB / pred_BA that carry a prediction
+    metric_AB, metric_BA [N, 2, 2] float32  each row's prior metric (identity: a point prediction)
     threshold         []     float32   on the matching probability (the model's default in
                                        manifest.json "model"/"match_threshold")
 
 ``pred_AB[i]`` is where the motion estimate puts keypoint i of A in image B (pixels), e.g.
 warped with its depth and T_AB -- the ``pred_AB`` of a :class:`jaxglue.Prior`; ``pred_BA``
 likewise for B's keypoints in A. Rows without a prediction have ``valid_A[i]`` False (no
-motion estimate: everything False). The program derives the squared distances and the self
-prior from these and the keypoints, as the model does inside ``jaxglue.match``. Point
-predictions only: an epipolar prior (a line per keypoint) is not part of the exported
-interface.
+motion estimate: everything False). ``metric_AB[i]`` is the 2x2 matrix M of row i's distance
+|M (x_j - pred_AB[i])|^2 in normalised coordinates (x / W, y / H), the ``metric_AB`` of a
+:class:`jaxglue.Prior`: the identity for a point prediction; a prior with a covariance
+(``prior_from_depth(..., pose_cov=...)``) or an epipolar prior (a line per keypoint) carries
+its own, which a C++ caller computes as :func:`jaxglue.uncertainty.covariance_metric` does
+(M = 0.02 L^-1, L the Cholesky factor of the predicted 2x2 covariance in normalised units).
+The program derives the squared distances and the self prior from these and the keypoints,
+as the model does inside ``jaxglue.match``.
 
 Outputs: ``matches0`` [N] int32 (index into image 1 or -1), ``matches1`` [N] int32,
 ``matching_scores0`` / ``matching_scores1`` [N] float32, ``finite`` [] bool (False: the log
@@ -69,7 +74,9 @@ from jaxglue.version import __version__
 FORMATS = ("onnx", "stablehlo")
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "jaxglue-export"
-MANIFEST_VERSION = 2  # 2: the prior enters as predicted positions (pred_AB, pred_BA), not d2 matrices
+# 2: the prior enters as predicted positions (pred_AB, pred_BA), not d2 matrices;
+# 3: and per-row metrics (metric_AB, metric_BA): covariance widths and epipolar priors export too
+MANIFEST_VERSION = 3
 ONNX_OPSET = 23
 # Sinkhorn iterations per loop step in the exported programs (MatcherConfig.sinkhorn_unroll):
 # onnxruntime with its default (spinning) threads, N = 512: 100 Loop steps 251 ms/pair, 10
@@ -110,6 +117,9 @@ def input_specs(params: MatcherParams, n: int) -> list[TensorSpec]:
             TensorSpec("pred_BA", (n, 2), "float32", "where B's keypoint j is predicted in image A (pixels x, y)"),
             TensorSpec("valid_A", (n,), "bool", "rows of pred_AB that carry a prediction"),
             TensorSpec("valid_B", (n,), "bool", "rows of pred_BA that carry a prediction"),
+            TensorSpec("metric_AB", (n, 2, 2), "float32", "row i's prior metric M: distance |M (x - pred_AB[i])|^2 "
+                                                          "in normalised coordinates; identity = a point prediction"),
+            TensorSpec("metric_BA", (n, 2, 2), "float32", "the same for pred_BA"),
         ]
     specs.append(TensorSpec("threshold", (), "float32", "match threshold on the matching probability"))
     return specs
@@ -144,9 +154,9 @@ def matcher_function(params: MatcherParams, log_assignment: bool = False, unroll
         threshold = args[-1]
         prior = None
         if uses_prior:
-            pred_AB, pred_BA, valid_A, valid_B = args[10:14]
+            pred_AB, pred_BA, valid_A, valid_B, metric_AB, metric_BA = args[10:16]
             prior = jax.tree.map(lambda x: x[None], Prior(kpts0, kpts1, pred_AB, valid_A, pred_BA, valid_B,
-                                                          size0, size1))
+                                                          size0, size1, metric_AB, metric_BA))
         batch = PairBatch(kpts0[None], kpts1[None], desc0[None], desc1[None], scores0[None], scores1[None],
                           mask0[None], mask1[None], size0[None], size1[None], prior)
         log_P = forward(params, batch)

@@ -60,8 +60,10 @@ def _feeds(params, n, kpts, desc, prior, threshold=None):
                  size0=np.array(SIZE, np.float32), size1=np.array(SIZE, np.float32),
                  threshold=np.array(params.config.match_threshold if threshold is None else threshold, np.float32))
     if params.config.uses_prior:
+        pm = jaxglue.prior.with_identity_metric(prior)  # a point prior: identity metric rows
         feeds.update(pred_AB=pad(prior.pred_AB).astype(np.float32), pred_BA=pad(prior.pred_BA).astype(np.float32),
-                     valid_A=pad(prior.valid_A).astype(bool), valid_B=pad(prior.valid_B).astype(bool))
+                     valid_A=pad(prior.valid_A).astype(bool), valid_B=pad(prior.valid_B).astype(bool),
+                     metric_AB=pad(pm.metric_AB).astype(np.float32), metric_BA=pad(pm.metric_BA).astype(np.float32))
     return feeds
 
 
@@ -118,6 +120,45 @@ def test_onnx_round_trip_equals_match(params, exported, rng):
             continue
         matched += _check_against_match(params, outs, kpts, desc, prior)
     assert matched >= 10  # the comparison is about real matches
+
+
+def _geometric_pair(rng, n):
+    """A pair seen by two cameras with depth and a known motion (for covariance and epipolar priors)."""
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-1.0, 1.0, n), rng.uniform(2.0, 5.0, n)], 1)
+    T_AB = np.eye(4)
+    T_AB[:3, :3] = jaxglue.geometry.so3_exp(np.array([0.02, -0.03, 0.01]))
+    T_AB[:3, 3] = (0.08, -0.02, 0.03)
+    XB = X @ T_AB[:3, :3].T + T_AB[:3, 3]
+    kA = (X[:, :2] / X[:, 2:] * 500 + (320, 240)).astype(np.float32)
+    kB = (XB[:, :2] / XB[:, 2:] * 500 + (320, 240) + rng.normal(0, 0.5, (n, 2))).astype(np.float32)
+    dA = rng.normal(size=(n, 128)).astype(np.float32)
+    dB = dA + 0.5 * rng.normal(size=(n, 128)).astype(np.float32)
+    dA /= np.linalg.norm(dA, axis=1, keepdims=True)
+    dB /= np.linalg.norm(dB, axis=1, keepdims=True)
+    return (kA, kB), (dA, dB), X[:, 2].astype(np.float32), XB[:, 2].astype(np.float32), K, T_AB
+
+
+@pytest.mark.parametrize("kind", ["covariance", "epipolar"])
+def test_onnx_metric_priors_equal_match(params, exported, rng, kind):
+    """A prior with per-row metrics (covariance widths, epipolar lines) exports: the ONNX program
+    fed the Prior's metric_AB / metric_BA gives jaxglue.match's answer, and the identity metric
+    would not (the metrics are read)."""
+    out, manifest = exported
+    sess = _session(str(out / "matcher_n64.onnx"))
+    kpts, desc, zA, zB, K, T_AB = _geometric_pair(rng, 50)
+    if kind == "covariance":
+        cov = jaxglue.uncertainty.pose_covariance(1.0, 0.01)
+        prior = jaxglue.prior_from_keypoint_depth(kpts[0], zA, kpts[1], zB, K, K, T_AB, SIZE, SIZE, pose_cov=cov)
+    else:
+        prior = jaxglue.prior_from_epipolar(kpts[0], kpts[1], K, K, T_AB, SIZE, SIZE)
+    assert prior.metric_AB is not None
+    names = [o.name for o in sess.get_outputs()]
+    outs = dict(zip(names, sess.run(None, _feeds(params, 64, kpts, desc, prior))))  # the prior's metrics
+    assert _check_against_match(params, outs, kpts, desc, prior) >= 5
+    point = prior._replace(metric_AB=None, metric_BA=None)  # fed as identity metrics
+    point = dict(zip(names, sess.run(None, _feeds(params, 64, kpts, desc, point))))
+    assert np.max(np.abs(point["log_assignment"][:50, :50] - outs["log_assignment"][:50, :50])) > 1e-2
 
 
 def test_onnx_threshold_is_an_input(params, exported, rng):
@@ -202,7 +243,7 @@ def test_model_without_prior_has_no_prior_inputs(rng, tmp_path):
                                                 sinkhorn_iterations=10, match_threshold=0.01, bin_score_init=-2.0), 1)
     model = ex.to_onnx(params, 32, log_assignment=True)
     sess = _session(model.SerializeToString())
-    assert not {"pred_AB", "pred_BA", "valid_A", "valid_B"} & {i.name for i in sess.get_inputs()}
+    assert not {"pred_AB", "pred_BA", "valid_A", "valid_B", "metric_AB", "metric_BA"} & {i.name for i in sess.get_inputs()}
     kpts, desc, _ = _pair(rng, 30, 25)
     outs = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, _feeds(params, 32, kpts, desc, None))))
     assert _check_against_match(params, outs, kpts, desc, None) >= 3
