@@ -288,9 +288,9 @@ def export(params: MatcherParams, out: str | os.PathLike, formats: Sequence[str]
             "inputs": {str(n): [s.as_json() for s in input_specs(params, n)] for n in buckets},
             "outputs": {str(n): [s.as_json() for s in output_specs(n, log_assignment)] for n in buckets},
             "artefacts": artefacts,
-            "notes": ("Both images padded to the bucket size N (mask False for padding). d2_AB: squared "
-                      "distance in B's normalised coordinates (x / W_B, y / H_B) between A's keypoint warped "
-                      "into B and B's keypoints; see jaxglue/export.py."),
+            "notes": ("Both images padded to the bucket size N (mask False for padding). The prior enters as "
+                      "predicted positions pred_AB / pred_BA with per-row 2x2 metrics metric_AB / metric_BA "
+                      "(identity = a point prediction); see jaxglue/export.py."),
         }
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
         atomic_replace(tmp, out)

@@ -126,9 +126,8 @@ def _geometric_pair(rng, n):
     """A pair seen by two cameras with depth and a known motion (for covariance and epipolar priors)."""
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     X = np.stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-1.0, 1.0, n), rng.uniform(2.0, 5.0, n)], 1)
-    T_AB = np.eye(4)
-    T_AB[:3, :3] = jaxglue.geometry.so3_exp(np.array([0.02, -0.03, 0.01]))
-    T_AB[:3, 3] = (0.08, -0.02, 0.03)
+    g = jaxglue.geometry
+    T_AB = np.asarray(g.se3(g.so3_exp(np.array([0.02, -0.03, 0.01])), np.array([0.08, -0.02, 0.03])), np.float64)
     XB = X @ T_AB[:3, :3].T + T_AB[:3, 3]
     kA = (X[:, :2] / X[:, 2:] * 500 + (320, 240)).astype(np.float32)
     kB = (XB[:, :2] / XB[:, 2:] * 500 + (320, 240) + rng.normal(0, 0.5, (n, 2))).astype(np.float32)
