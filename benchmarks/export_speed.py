@@ -47,20 +47,6 @@ def random_pair(n: int, C: int, seed: int = 0):
     return (kA, kB), (dA, dB), prior, size
 
 
-def feeds_for(params, n, kpts, desc, prior, size) -> dict:
-    f = dict(kpts0=kpts[0], kpts1=kpts[1], desc0=desc[0], desc1=desc[1],
-             scores0=np.ones(n, np.float32), scores1=np.ones(n, np.float32),
-             mask0=np.ones(n, bool), mask1=np.ones(n, bool),
-             size0=np.array(size, np.float32), size1=np.array(size, np.float32),
-             threshold=np.array(params.config.match_threshold, np.float32))
-    if params.config.uses_prior:
-        f.update(pred_AB=np.asarray(prior.pred_AB, np.float32), pred_BA=np.asarray(prior.pred_BA, np.float32),
-                 valid_A=np.asarray(prior.valid_A), valid_B=np.asarray(prior.valid_B))
-        pm = jaxglue.prior.with_identity_metric(prior)  # a point prior: identity metric rows
-        f.update(metric_AB=np.asarray(pm.metric_AB, np.float32), metric_BA=np.asarray(pm.metric_BA, np.float32))
-    return f
-
-
 def timed(fn) -> float:
     t = time.perf_counter()
     fn()
@@ -91,7 +77,7 @@ def main() -> None:
     results = []
     for n in a.keypoints:
         kpts, desc, prior, size = random_pair(n, params.config.descriptor_dim)
-        feeds = feeds_for(params, n, kpts, desc, prior, size)
+        feeds = ex.feeds(params, n, kpts, desc, prior, size)
         args = [feeds[s.name] for s in ex.input_specs(params, n)]
         runners, setup = {}, {}
         variants = {"onnxruntime": ex.EXPORT_UNROLL}

@@ -125,6 +125,51 @@ def input_specs(params: MatcherParams, n: int) -> list[TensorSpec]:
     return specs
 
 
+def feeds(params: MatcherParams, n: int, kpts, desc, prior: Prior | None = None,
+          image_size: tuple[int, int] | tuple[tuple[int, int], tuple[int, int]] = (480, 640),
+          threshold: float | None = None, scores=None) -> dict[str, np.ndarray]:
+    """The exported program's inputs for one pair, padded to bucket `n`, by name (for onnxruntime's
+    ``sess.run(None, feeds(...))``); what a caller in another language builds itself.
+
+    kpts: (kpts0 [NA, 2], kpts1 [NB, 2]) pixels; desc: (desc0 [NA, C], desc1 [NB, C]); prior: a
+    :class:`jaxglue.Prior` for these keypoints, or None (a prior model then gets no valid rows);
+    image_size: (H, W) of both images, or one per image; threshold: None = the model's;
+    scores: (scores0 [NA], scores1 [NB]) detection scores, None = ones.
+    """
+    (kA, kB), (dA, dB) = kpts, desc
+    nA, nB = len(kA), len(kB)
+    if max(nA, nB) > n:
+        raise ValueError(f"kpts: {nA} and {nB} keypoints do not fit bucket n={n}; export a larger bucket")
+    sizes = (image_size, image_size) if np.ndim(image_size) == 1 else image_size
+    if scores is None:
+        scores = (np.ones(nA, np.float32), np.ones(nB, np.float32))
+
+    def pad(x, dtype=np.float32):
+        x = np.asarray(x, dtype)
+        return np.pad(x, [(0, n - len(x))] + [(0, 0)] * (x.ndim - 1))
+
+    out = dict(kpts0=pad(kA), kpts1=pad(kB), desc0=pad(dA), desc1=pad(dB),
+               scores0=pad(scores[0]), scores1=pad(scores[1]),
+               mask0=np.arange(n) < nA, mask1=np.arange(n) < nB,
+               size0=np.asarray(sizes[0], np.float32), size1=np.asarray(sizes[1], np.float32))
+    if params.config.uses_prior:
+        if prior is None:  # no motion estimate: no row carries a prediction
+            eye = np.broadcast_to(np.eye(2, dtype=np.float32), (n, 2, 2))
+            out.update(pred_AB=np.zeros((n, 2), np.float32), pred_BA=np.zeros((n, 2), np.float32),
+                       valid_A=np.zeros(n, bool), valid_B=np.zeros(n, bool), metric_AB=eye.copy(), metric_BA=eye.copy())
+        else:
+            if len(prior.pred_AB) != nA or len(prior.pred_BA) != nB:
+                raise ValueError(f"prior: rows {len(prior.pred_AB)} / {len(prior.pred_BA)} do not match the "
+                                 f"{nA} / {nB} keypoints")
+            from jaxglue.prior import with_identity_metric
+            pm = with_identity_metric(prior)  # a point prior: identity metric rows
+            out.update(pred_AB=pad(prior.pred_AB), pred_BA=pad(prior.pred_BA),
+                       valid_A=pad(prior.valid_A, bool), valid_B=pad(prior.valid_B, bool),
+                       metric_AB=pad(pm.metric_AB), metric_BA=pad(pm.metric_BA))
+    out["threshold"] = np.asarray(params.config.match_threshold if threshold is None else threshold, np.float32)
+    return out
+
+
 def output_specs(n: int, log_assignment: bool) -> list[TensorSpec]:
     """The exported program's outputs for bucket `n`, in order."""
     specs = [

@@ -48,23 +48,23 @@ def _pair(rng, nA, nB, C=128):
 
 def _feeds(params, n, kpts, desc, prior, threshold=None):
     """The exported program's inputs: the pair padded to n, as a caller in C++ would."""
-    (kA, kB), (dA, dB) = kpts, desc
-    nA, nB = len(kA), len(kB)
+    return ex.feeds(params, n, kpts, desc, prior, SIZE, threshold=threshold)
 
-    def pad(x):
-        return np.pad(np.asarray(x), [(0, n - len(x))] + [(0, 0)] * (np.ndim(x) - 1))
 
-    feeds = dict(kpts0=pad(kA), kpts1=pad(kB), desc0=pad(dA), desc1=pad(dB),
-                 scores0=np.ones(n, np.float32), scores1=np.ones(n, np.float32),
-                 mask0=np.arange(n) < nA, mask1=np.arange(n) < nB,
-                 size0=np.array(SIZE, np.float32), size1=np.array(SIZE, np.float32),
-                 threshold=np.array(params.config.match_threshold if threshold is None else threshold, np.float32))
-    if params.config.uses_prior:
-        pm = jaxglue.prior.with_identity_metric(prior)  # a point prior: identity metric rows
-        feeds.update(pred_AB=pad(prior.pred_AB).astype(np.float32), pred_BA=pad(prior.pred_BA).astype(np.float32),
-                     valid_A=pad(prior.valid_A).astype(bool), valid_B=pad(prior.valid_B).astype(bool),
-                     metric_AB=pad(pm.metric_AB).astype(np.float32), metric_BA=pad(pm.metric_BA).astype(np.float32))
-    return feeds
+def test_feeds_follow_the_input_specs(params, rng):
+    """ex.feeds gives every input of input_specs, in its order, shape and dtype; a prior model
+    without a prior gets no valid rows; keypoints beyond the bucket are a clear error."""
+    kpts, desc, prior = _pair(rng, 30, 20)
+    for p in (prior, None):
+        f = ex.feeds(params, 32, kpts, desc, p, SIZE)
+        specs = ex.input_specs(params, 32)
+        assert list(f) == [s.name for s in specs]
+        for s in specs:
+            assert f[s.name].shape == s.shape and f[s.name].dtype == np.dtype(s.dtype), s.name
+        assert f["mask0"].sum() == 30 and f["mask1"].sum() == 20
+    assert not f["valid_A"].any() and not f["valid_B"].any()
+    with pytest.raises(ValueError, match="do not fit bucket n=16"):
+        ex.feeds(params, 16, kpts, desc, prior, SIZE)
 
 
 def _crop_log_assignment(la, nA, nB):
