@@ -425,11 +425,14 @@ def _threshold(params: MatcherParams, threshold) -> np.ndarray:
 
 
 def pad_pair(params: MatcherParams, kpts, desc, prior: Prior | None = None, *, image_size=None,
-             scores=None) -> tuple[PairBatch | None, tuple[int, int]]:
+             scores=None, pad_to: int | None = None,
+             with_metric: bool = False) -> tuple[PairBatch | None, tuple[int, int]]:
     """Check one pair's inputs (as :func:`match`) and pad them to their buckets.
 
     Returns (a [1, ...] :class:`PairBatch`, (N_A, N_B)); the batch is None when either image
     has no keypoints. ``match`` is ``_match_padded`` on this batch, cropped to (N_A, N_B).
+    `pad_to`: pad both images to this many rows instead (an exported bucket); `with_metric`:
+    a point prior gets identity metric rows (the exported program's inputs).
     """
     _check_params(params)
     cfg = params.config
@@ -471,10 +474,10 @@ def pad_pair(params: MatcherParams, kpts, desc, prior: Prior | None = None, *, i
     nA, nB = len(kA), len(kB)
     if nA == 0 or nB == 0:
         return None, (nA, nB)
-    NA, NB = bucket_size(nA), bucket_size(nB)
+    NA, NB = (bucket_size(nA), bucket_size(nB)) if pad_to is None else (pad_to, pad_to)
     if prior is None and cfg.uses_prior:
         prior = no_motion_prior(kA, kB, size_A, size_B)
-    pr = None if prior is None else jax.tree.map(lambda x: x[None], pad_prior(prior, NA, NB))
+    pr = None if prior is None else jax.tree.map(lambda x: x[None], pad_prior(prior, NA, NB, with_metric))
     batch = PairBatch(
         pad_rows(kA, NA)[None], pad_rows(kB, NB)[None], pad_rows(dA, NA)[None], pad_rows(dB, NB)[None],
         pad_rows(sA, NA)[None], pad_rows(sB, NB)[None],

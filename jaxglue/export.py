@@ -66,6 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxglue.api import pad_pair
 from jaxglue.checkpoint import atomic_replace, load, make_tmp_dir, recover
 from jaxglue.model import MatcherParams, PairBatch, extract_matches, forward
 from jaxglue.prior import Prior
@@ -136,36 +137,20 @@ def feeds(params: MatcherParams, n: int, kpts, desc, prior: Prior | None = None,
     image_size: (H, W) of both images, or one per image; threshold: None = the model's;
     scores: (scores0 [NA], scores1 [NB]) detection scores, None = ones.
     """
-    (kA, kB), (dA, dB) = kpts, desc
-    nA, nB = len(kA), len(kB)
+    nA, nB = len(kpts[0]), len(kpts[1])
     if max(nA, nB) > n:
         raise ValueError(f"kpts: {nA} and {nB} keypoints do not fit bucket n={n}; export a larger bucket")
-    sizes = (image_size, image_size) if np.ndim(image_size) == 1 else image_size
-    if scores is None:
-        scores = (np.ones(nA, np.float32), np.ones(nB, np.float32))
-
-    def pad(x, dtype=np.float32):
-        x = np.asarray(x, dtype)
-        return np.pad(x, [(0, n - len(x))] + [(0, 0)] * (x.ndim - 1))
-
-    out = dict(kpts0=pad(kA), kpts1=pad(kB), desc0=pad(dA), desc1=pad(dB),
-               scores0=pad(scores[0]), scores1=pad(scores[1]),
-               mask0=np.arange(n) < nA, mask1=np.arange(n) < nB,
-               size0=np.asarray(sizes[0], np.float32), size1=np.asarray(sizes[1], np.float32))
-    if params.config.uses_prior:
-        if prior is None:  # no motion estimate: no row carries a prediction
-            eye = np.broadcast_to(np.eye(2, dtype=np.float32), (n, 2, 2))
-            out.update(pred_AB=np.zeros((n, 2), np.float32), pred_BA=np.zeros((n, 2), np.float32),
-                       valid_A=np.zeros(n, bool), valid_B=np.zeros(n, bool), metric_AB=eye.copy(), metric_BA=eye.copy())
-        else:
-            if len(prior.pred_AB) != nA or len(prior.pred_BA) != nB:
-                raise ValueError(f"prior: rows {len(prior.pred_AB)} / {len(prior.pred_BA)} do not match the "
-                                 f"{nA} / {nB} keypoints")
-            from jaxglue.prior import with_identity_metric
-            pm = with_identity_metric(prior)  # a point prior: identity metric rows
-            out.update(pred_AB=pad(prior.pred_AB), pred_BA=pad(prior.pred_BA),
-                       valid_A=pad(prior.valid_A, bool), valid_B=pad(prior.valid_B, bool),
-                       metric_AB=pad(pm.metric_AB), metric_BA=pad(pm.metric_BA))
+    # the checks and padding of jaxglue.match, at the exported bucket, metrics as identity rows
+    batch, _ = pad_pair(params, kpts, desc, prior, image_size=image_size, scores=scores, pad_to=n, with_metric=True)
+    if batch is None:
+        raise ValueError(f"kpts: {nA} and {nB} keypoints; the exported program needs at least one per image")
+    b = jax.tree.map(lambda x: np.asarray(x[0]), batch)
+    out = dict(kpts0=b.kpts0, kpts1=b.kpts1, desc0=b.desc0, desc1=b.desc1, scores0=b.scores0, scores1=b.scores1,
+               mask0=b.mask0, mask1=b.mask1, size0=b.size0, size1=b.size1)
+    if params.config.uses_prior:  # pad_pair gives a prior model without a prior uninformative rows
+        p = b.prior
+        out.update(pred_AB=p.pred_AB, pred_BA=p.pred_BA, valid_A=p.valid_A, valid_B=p.valid_B,
+                   metric_AB=p.metric_AB, metric_BA=p.metric_BA)
     out["threshold"] = np.asarray(params.config.match_threshold if threshold is None else threshold, np.float32)
     return out
 
