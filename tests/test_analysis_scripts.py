@@ -143,24 +143,18 @@ def test_ckpt_variant_changes_only_inference_settings(tmp_path, capsys):
 
 
 def test_recall_at_precision_interpolates_the_models_curve(tmp_path, capsys):
-    """Two pairs, hand-summed: the baseline's precision 0.8 lies between the model's curve points
-    (P 0.6, R 0.9) and (P 1.0, R 0.5), so the recall there is 0.7; a model below it everywhere
-    says so."""
+    """The baseline's precision 0.8 lies between the model's curve points (P 0.6, R 0.9) and
+    (P 1.0, R 0.5), so the recall there is 0.7; a model below it everywhere says so."""
     mod = load_script("recall_at_precision")
     T = 20
-    def row(base, curve, low):
-        return {"methods": {"mutual NN": {"levels": {"1deg/1cm": base}},
-                            "m": {"levels": {"1deg/1cm": curve[-1]}, "curve": curve},
-                            "low": {"levels": {"1deg/1cm": low[-1]}, "curve": low}}}
-    # per pair: half the baseline counts and half the curve's (TP, FP, FN)
-    curve = [[45, 30, 5]] + [[25, 0, 25]] * (T - 1)
-    low = [[10, 40, 40]] * T
-    lines = [json.dumps(row([20, 5, 5], curve, low)) for _ in range(2)]
-    path = tmp_path / "pairs.jsonl"
-    path.write_text("\n".join(lines) + "\n")
-    assert mod.main([str(path)]) == 0
+    res = {"pairs": 2, "methods": {"mutual NN": {"precision": 0.8, "recall": 0.8}},
+           "f1_curve": {"m": {"precision": [0.6] + [1.0] * (T - 1), "recall": [0.9] + [0.5] * (T - 1)},
+                        "low": {"precision": [0.2] * T, "recall": [0.2] * T}}}
+    (tmp_path / "results.json").write_text(json.dumps(res))
+    assert mod.main([str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "mutual NN: P 80.0 R 80.0" in out
     assert "m: recall 70.0 at precision 80.0 (interpolated; -10.0 vs mutual NN)" in out
     assert "low: recall nan at precision 80.0 (not reached" in out
-    assert mod.main([str(path), "--baseline", "nope"]) == 1
+    assert mod.main([str(tmp_path), "--baseline", "nope"]) == 1
+    assert mod.main([str(tmp_path / "missing")]) == 1
