@@ -109,6 +109,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     m.add_argument("--assignment-prior", action="store_true",
                    help="the prior also enters the assignment scores (a robust log-likelihood with trainable "
                         "weight and dof, see jaxglue.prior.assignment_log_prior), not only attention")
+    m.add_argument("--descriptor-skip", action="store_true",
+                   help="the descriptors' cosine similarity also enters the assignment scores (a * (cos - 1), "
+                        "a trainable): the GNN learns a residual on descriptor matching")
     m.add_argument("--sigma-init", type=float, default=MatcherConfig.sigma_init,
                    help="initial prior width sigma (normalised units; 10 px in 640 px is d2 = 2.4e-4)")
     t = ap.add_argument_group("training")
@@ -177,7 +180,7 @@ def main(argv=None) -> int:
                              keypoint_encoder=args.keypoint_encoder, keypoint_scores=args.keypoint_scores,
                              sinkhorn_iterations=args.sinkhorn_iterations,
                              sigma_init=args.sigma_init, compute_dtype=args.compute_dtype,
-                             assignment_prior=args.assignment_prior)
+                             assignment_prior=args.assignment_prior, descriptor_skip=args.descriptor_skip)
         dcfg = DataConfig(dataset=args.dataset, data_root=args.data_root, cache_dir=args.cache_dir,
                           keypoints=args.keypoints, extractor=args.extractor, max_pairs=args.max_pairs,
                           nms_radius=args.nms_radius, fill_random=args.fill,

@@ -177,6 +177,20 @@ def with_assignment_prior(params: MatcherParams, weight_init: float | None = Non
     return MatcherParams({**params.variables, "params": new}, config)
 
 
+def with_descriptor_skip(params: MatcherParams, skip_init: float | None = None) -> MatcherParams:
+    """Add the descriptor-similarity term (``MatcherConfig.descriptor_skip``) to a model, e.g. to
+    fine-tune one trained without it. Every weight is kept; the new log scale starts at
+    log(skip_init) (default: the config's ``descriptor_skip_init``)."""
+    cfg = params.config
+    if cfg.descriptor_skip:
+        raise ValueError("params: the model already has the descriptor skip")
+    config = dataclasses.replace(cfg, descriptor_skip=True,
+                                 descriptor_skip_init=cfg.descriptor_skip_init if skip_init is None else skip_init)
+    new = dict(params.variables["params"])
+    new["log_descriptor_skip"] = jnp.asarray(np.log(config.descriptor_skip_init), jnp.float32)
+    return MatcherParams({**params.variables, "params": new}, config)
+
+
 def with_descriptor_dim(params: MatcherParams, descriptor_dim: int, key=0) -> tuple[MatcherParams, list[str]]:
     """The same model for descriptors of another size (e.g. a SIFT-128 model to start an ORB-256
     fine-tune from).

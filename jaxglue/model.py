@@ -88,6 +88,13 @@ class MatcherConfig:
     assignment_prior: bool = False
     assignment_prior_weight_init: float = 0.1   # w at initialisation
     assignment_prior_dof_init: float = 4.0      # nu at initialisation
+    # the raw descriptors' cosine similarity also enters the assignment scores,
+    # a * (cos - 1) with a trainable a > 0: the learned scores become a residual on the
+    # descriptor match, so a room the GNN never saw (or a missing or poor prior) falls back
+    # towards descriptor matching instead of below it; False = learned scores only (every
+    # model trained before the field existed)
+    descriptor_skip: bool = False
+    descriptor_skip_init: float = 10.0          # a at initialisation
     # dtype of the GNN's matrix-product inputs. "bfloat16" runs them on the CPU's bf16 units
     # (AMX / AVX512-BF16: ~2-3x the float32 GEMM rate here) with float32 accumulation; the
     # residual stream, LayerNorm, softmax, prior, score matrix and Sinkhorn stay float32.
@@ -123,6 +130,7 @@ class MatcherConfig:
              "False for attention='none' (a model without a prior)")
         need(self.assignment_prior_weight_init > 0, "assignment_prior_weight_init", "a positive number")
         need(self.assignment_prior_dof_init > 0, "assignment_prior_dof_init", "a positive number")
+        need(self.descriptor_skip_init > 0, "descriptor_skip_init", "a positive number")
         object.__setattr__(self, "keypoint_encoder_layers", tuple(self.keypoint_encoder_layers))
 
     @property
@@ -178,6 +186,8 @@ LEGACY_FIELDS = {
     "assignment_prior": False,       # the prior entered attention only
     "assignment_prior_weight_init": 0.1,
     "assignment_prior_dof_init": 4.0,
+    "descriptor_skip": False,        # scores were the GNN's alone
+    "descriptor_skip_init": 10.0,
 }
 _FIELD_TYPES = {"descriptor_dim": int, "model_dim": int, "layers": int, "heads": int, "attention": str,
                 "keypoint_encoder": bool, "keypoint_encoder_layers": tuple, "keypoint_scores": str,
@@ -185,7 +195,7 @@ _FIELD_TYPES = {"descriptor_dim": int, "model_dim": int, "layers": int, "heads":
                 "sinkhorn_unroll": int, "sigma_init": float, "direct_sigma": float, "bin_score_init": float,
                 "compute_dtype": str, "descriptor_norm": str, "sinkhorn_tolerance": float,
                 "assignment_prior": bool, "assignment_prior_weight_init": float,
-                "assignment_prior_dof_init": float}
+                "assignment_prior_dof_init": float, "descriptor_skip": bool, "descriptor_skip_init": float}
 
 
 @flax.struct.dataclass
@@ -247,6 +257,14 @@ def unit_descriptors(desc: Array) -> Array:
     return d * jax.lax.rsqrt(jnp.maximum(jnp.sum(d * d, -1, keepdims=True), jnp.finfo(desc.dtype).tiny))
 
 
+def descriptor_cosine(desc0: Array, desc1: Array) -> Array:
+    """[B, N, M] cosine similarity of desc0 [B, N, C] and desc1 [B, M, C] (any scale; zero
+    rows, i.e. padding, give 0), in float32."""
+    u0 = unit_descriptors(desc0.astype(jnp.float32))
+    u1 = unit_descriptors(desc1.astype(jnp.float32))
+    return jnp.einsum("bnc,bmc->bnm", u0, u1, precision=jax.lax.Precision.HIGHEST)
+
+
 def normalize_for_encoder(kpts: Array, size: Array) -> Array:
     """SuperGlue's keypoint normalisation: (p - [W/2, H/2]) / (0.7 max(W, H)).
 
@@ -297,6 +315,8 @@ class Matcher(nn.Module):
         # "auto" becomes this machine's product dtype here, at trace time
         cfg = dataclasses.replace(self.config, compute_dtype=resolve_compute_dtype(self.config.compute_dtype))
         f0, f1 = batch.desc0, batch.desc1
+        # float32 cosine of the inputs, whatever the compute dtype and descriptor_norm
+        skip = descriptor_cosine(batch.desc0, batch.desc1) if cfg.descriptor_skip else None
         if cfg.descriptor_norm == "l2":
             f0, f1 = unit_descriptors(f0), unit_descriptors(f1)
         if cfg.descriptor_dim != cfg.model_dim:
@@ -352,6 +372,9 @@ class Matcher(nn.Module):
                 w, dof = jnp.exp(log_ap[0]), jnp.exp(log_ap[1])
                 scores = scores + assignment_log_prior(kw_cross["d2_0"], kw_cross["valid_0"],
                                                        kw_cross["d2_1"], kw_cross["valid_1"], w, dof)
+        if skip is not None:
+            log_a = self.param("log_descriptor_skip", nn.initializers.constant(jnp.log(cfg.descriptor_skip_init)), ())
+            scores = scores + jnp.exp(log_a) * (skip - 1.0)
         bin_score = self.param("bin_score", nn.initializers.constant(cfg.bin_score_init), ())
         if early_stop and cfg.sinkhorn_mode == "scaling" and cfg.sinkhorn_tolerance > 0:
             log_P, _ = optimal_transport_until_converged(scores, bin_score, cfg.sinkhorn_iterations,

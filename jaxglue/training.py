@@ -36,7 +36,7 @@ from jax.sharding import Mesh, PartitionSpec as P
 
 from jaxglue import checkpoint, losses, viz
 from jaxglue.baselines import mutual_nearest_neighbour
-from jaxglue.convert import with_assignment_prior, with_descriptor_dim, with_prior
+from jaxglue.convert import with_assignment_prior, with_descriptor_dim, with_descriptor_skip, with_prior
 from jaxglue.data import DataError
 from jaxglue.data.splits import DataConfig, build_splits
 from jaxglue.data.pairs import TrainingBatch, iterate_batches
@@ -112,8 +112,9 @@ CONFIG_CLASSES = {"data": DataConfig, "train": TrainConfig}   # check_workdir fi
 
 # ----------------------------------------------------------------------------- step
 
-# log-scale parameters of the prior (widths, the assignment prior's weight and dof)
-PRIOR_LOG_PARAMS = ("log_sigma", "log_assignment_prior")
+# log-scale scalars: the prior's (widths, the assignment prior's weight and dof) and the
+# descriptor skip's scale
+PRIOR_LOG_PARAMS = ("log_sigma", "log_assignment_prior", "log_descriptor_skip")
 
 
 def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
@@ -274,6 +275,9 @@ def _initial_params(path: str, requested: MatcherConfig, log) -> tuple[MatcherPa
                                        requested.assignment_prior_dof_init)
         log(f"--init: {path} has no assignment prior; added it (weight {requested.assignment_prior_weight_init:g}, "
             f"dof {requested.assignment_prior_dof_init:g}) for fine-tuning")
+    if requested.descriptor_skip and not params.config.descriptor_skip:
+        params = with_descriptor_skip(params, requested.descriptor_skip_init)
+        log(f"--init: {path} has no descriptor skip; added it (scale {requested.descriptor_skip_init:g}) for fine-tuning")
     if params.config.descriptor_dim != requested.descriptor_dim:
         # e.g. an ORB model started from a SIFT one: all but the descriptor input projection carry over
         old_dim = params.config.descriptor_dim

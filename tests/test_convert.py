@@ -238,3 +238,32 @@ def test_with_assignment_prior_keeps_every_weight_and_starts_at_its_init(rng):
         convert.with_assignment_prior(out)
     with pytest.raises(ValueError, match="no prior"):
         convert.with_assignment_prior(jaxglue.init(dataclasses.replace(cfg, attention="none", heads=4), 0))
+
+
+def test_with_descriptor_skip_keeps_every_weight_and_starts_at_its_init(rng, tmp_path):
+    """Fine-tuning a model with the descriptor-similarity term: every weight carries over, the
+    new log scale starts at the requested value, the scores move by a * (cos - 1) only."""
+    from flax import traverse_util
+
+    cfg = jaxglue.MatcherConfig(descriptor_dim=32, model_dim=32, layers=1, keypoint_encoder_layers=(16,),
+                                sinkhorn_iterations=20)
+    src = jaxglue.init(cfg, 0)
+    out = convert.with_descriptor_skip(src, 4.0)
+    assert out.config.descriptor_skip and out.config.descriptor_skip_init == 4.0
+    flat_src = traverse_util.flatten_dict(src.variables, sep="/")
+    flat = traverse_util.flatten_dict(out.variables, sep="/")
+    assert set(flat) - set(flat_src) == {"params/log_descriptor_skip"}
+    np.testing.assert_allclose(np.exp(flat["params/log_descriptor_skip"]), 4.0, rtol=1e-6)
+    for name, leaf in flat_src.items():
+        np.testing.assert_array_equal(flat[name], leaf)
+    # identical descriptors (cos = 1) leave the scores, hence log P, as they were
+    k0 = rng.uniform([20, 20], [620, 460], (16, 2))
+    d = np.repeat(rng.normal(size=(1, 32)), 16, axis=0)
+    a = jaxglue.match(src, (k0, k0 + 2.0), (d, d), None, image_size=SIZE, return_log_assignment=True)
+    b = jaxglue.match(out, (k0, k0 + 2.0), (d, d), None, image_size=SIZE, return_log_assignment=True)
+    np.testing.assert_allclose(a.log_assignment, b.log_assignment, atol=1e-5)
+    # saved and loaded, the field and the weight survive
+    back = jaxglue.load(jaxglue.save(out, tmp_path / "skip"))
+    assert back.config == out.config
+    with pytest.raises(ValueError, match="already has the descriptor skip"):
+        convert.with_descriptor_skip(out)

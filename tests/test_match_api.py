@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxglue
-from jaxglue import api, losses, model
+from jaxglue import api, losses, model, sinkhorn
 from jaxglue.prior import Prior, pad_prior, prior_from_homography, stack_priors
 
 SIZE = (480, 640)
@@ -535,3 +535,49 @@ def test_assignment_prior_is_wired_equivariant_and_trains(rng):
     assert ga.shape == (2,) and np.all(np.isfinite(ga)) and np.abs(ga).max() > 0
     with pytest.raises(ValueError, match="MatcherConfig.assignment_prior"):
         jaxglue.MatcherConfig(attention="none", heads=4, assignment_prior=True)
+
+
+def test_descriptor_skip_adds_the_scaled_cosine_to_the_scores(rng):
+    """With the GNN's own scores zeroed (final projection = 0), a descriptor-skip model's log P
+    is the log-space Sinkhorn of a * (cos - 1) computed in NumPy; raw and unit descriptors give
+    the same assignment; keypoint permutations permute it; the scale gets a gradient."""
+    from flax import traverse_util
+
+    cfg = dataclasses.replace(SMALL, descriptor_skip=True, descriptor_skip_init=25.0)
+    p = jaxglue.init(cfg, 0)
+    flat = traverse_util.flatten_dict(p.variables, sep="/")
+    assert flat["params/log_descriptor_skip"].shape == ()
+    flat = {k: (jnp.zeros_like(v) if k.startswith("params/final_proj/") else v) for k, v in flat.items()}
+    zeroed = jaxglue.MatcherParams(traverse_util.unflatten_dict(flat, sep="/"), cfg)
+    kA, kB, dA, dB, pr = make_pair(rng)
+    uA = dA / np.linalg.norm(dA, axis=1, keepdims=True)
+    uB = dB / np.linalg.norm(dB, axis=1, keepdims=True)
+    want = sinkhorn.log_optimal_transport(jnp.asarray(25.0 * (uA @ uB.T - 1.0), jnp.float32)[None],
+                                          jnp.float32(cfg.bin_score_init), cfg.sinkhorn_iterations)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)[None]  # noqa: E731
+    batch = model.PairBatch(f32(kA), f32(kB), f32(dA), f32(dB), jnp.ones((1, 40)), jnp.ones((1, 35)),
+                            jnp.ones((1, 40), bool), jnp.ones((1, 35), bool), f32(SIZE), f32(SIZE),
+                            jax.tree.map(lambda x: jnp.asarray(x)[None], pr))
+    got = model.forward(zeroed, batch)   # the fixed iteration count, as in training
+    np.testing.assert_allclose(np.asarray(got)[0, :-1, :-1], np.asarray(want)[0, :-1, :-1], atol=1e-3)
+    r = jaxglue.match(zeroed, (kA, kB), (dA, dB), pr, image_size=SIZE, threshold=0.0)
+    assert np.mean(r.matches0[:30] == np.arange(30)) > 0.9   # the cosine alone ranks the common points first
+
+    trained = jaxglue.init(cfg, 1)
+    a = jaxglue.match(trained, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+    b = jaxglue.match(trained, (kA, kB), (512 * uA, 512 * uB), pr, image_size=SIZE, return_log_assignment=True)
+    np.testing.assert_allclose(a.log_assignment, b.log_assignment, atol=1e-4)
+    pA, pB = rng.permutation(40), rng.permutation(35)
+    rp = jaxglue.match(trained, (kA[pA], kB[pB]), (dA[pA], dB[pB]), permute_prior(pr, pA, pB),
+                       image_size=SIZE, return_log_assignment=True)
+    np.testing.assert_allclose(rp.log_assignment[:-1, :-1], a.log_assignment[:-1, :-1][pA][:, pB], atol=1e-4)
+
+    batch = batch._replace(prior=None)   # and without a prior
+    gt0 = jnp.asarray(np.r_[np.arange(30), [-1] * 10], jnp.int32)[None]
+    gt1 = jnp.asarray(np.r_[np.arange(30), [-1] * 5], jnp.int32)[None]
+    g = jax.jit(jax.grad(lambda v: losses.matching_loss(model.forward(jaxglue.MatcherParams(v, cfg), batch),
+                                                        gt0, gt1, batch.mask0, batch.mask1).mean()))(trained.variables)
+    gs = np.asarray(g["params"]["log_descriptor_skip"])
+    assert np.isfinite(gs) and abs(gs) > 0
+    with pytest.raises(ValueError, match="MatcherConfig.descriptor_skip_init"):
+        jaxglue.MatcherConfig(descriptor_skip=True, descriptor_skip_init=0.0)

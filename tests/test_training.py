@@ -185,6 +185,14 @@ def test_init_from_checkpoint_switches_on_the_prior(tmp_path, cache):
           log=lambda *_: None)
     with_ap = jaxglue.load(tmp_path / "ap" / "latest")
     assert with_ap.config.assignment_prior and "log_assignment_prior" in with_ap.variables["params"]
+    # and one without the descriptor skip gains that (the scale trains at the prior's rate)
+    skip = dataclasses.replace(ap, descriptor_skip=True, descriptor_skip_init=5.0)
+    train(skip, data_cfg(cache), tcfg, tmp_path / "skip", init_from=str(tmp_path / "ap" / "latest"), progress=False,
+          log=lambda *_: None)
+    with_skip = jaxglue.load(tmp_path / "skip" / "latest")
+    assert with_skip.config.descriptor_skip and with_skip.config.assignment_prior
+    a = float(np.exp(with_skip.variables["params"]["log_descriptor_skip"]))
+    assert np.isfinite(a) and a != pytest.approx(5.0, rel=1e-6)
     with pytest.raises(TrainingError, match="--init: path: no checkpoint folder"):
         train(MODEL, data_cfg(cache), tcfg, tmp_path / "bad", init_from=str(tmp_path / "nope"), progress=False)
 
