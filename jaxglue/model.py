@@ -257,12 +257,11 @@ def unit_descriptors(desc: Array) -> Array:
     return d * jax.lax.rsqrt(jnp.maximum(jnp.sum(d * d, -1, keepdims=True), jnp.finfo(desc.dtype).tiny))
 
 
-def descriptor_cosine(desc0: Array, desc1: Array) -> Array:
-    """[B, N, M] cosine similarity of desc0 [B, N, C] and desc1 [B, M, C] (any scale; zero
-    rows, i.e. padding, give 0), in float32."""
-    u0 = unit_descriptors(desc0.astype(jnp.float32))
-    u1 = unit_descriptors(desc1.astype(jnp.float32))
-    return jnp.einsum("bnc,bmc->bnm", u0, u1, precision=jax.lax.Precision.HIGHEST)
+def descriptor_cosine(unit0: Array, unit1: Array) -> Array:
+    """[B, N, M] cosine similarity of unit descriptors unit0 [B, N, C] and unit1 [B, M, C]
+    (:func:`unit_descriptors`; zero rows, i.e. padding, give 0), in float32."""
+    return jnp.einsum("bnc,bmc->bnm", unit0.astype(jnp.float32), unit1.astype(jnp.float32),
+                      precision=jax.lax.Precision.HIGHEST)
 
 
 def normalize_for_encoder(kpts: Array, size: Array) -> Array:
@@ -315,10 +314,12 @@ class Matcher(nn.Module):
         # "auto" becomes this machine's product dtype here, at trace time
         cfg = dataclasses.replace(self.config, compute_dtype=resolve_compute_dtype(self.config.compute_dtype))
         f0, f1 = batch.desc0, batch.desc1
+        if cfg.descriptor_norm == "l2" or cfg.descriptor_skip:
+            u0, u1 = unit_descriptors(f0), unit_descriptors(f1)
         # float32 cosine of the inputs, whatever the compute dtype and descriptor_norm
-        skip = descriptor_cosine(batch.desc0, batch.desc1) if cfg.descriptor_skip else None
+        skip = descriptor_cosine(u0, u1) if cfg.descriptor_skip else None
         if cfg.descriptor_norm == "l2":
-            f0, f1 = unit_descriptors(f0), unit_descriptors(f1)
+            f0, f1 = u0, u1
         if cfg.descriptor_dim != cfg.model_dim:
             proj = dense(cfg.model_dim, "input_proj", cfg.compute_dtype)
             f0, f1 = proj(f0), proj(f1)
