@@ -3,6 +3,7 @@ on a generated sequence with a known trajectory, a blank frame, an IMU gap and r
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 
 import cv2
@@ -266,3 +267,53 @@ def test_evo_accepts_slightly_non_orthogonal_rotations(rng):
     gt[:, :3, :3] += 2e-6 * rng.normal(size=(40, 3, 3))   # evo refuses > 1e-6
     e = evo_errors(np.arange(40) / 10.0, _noisy(rng, gt), gt)
     assert np.isfinite([e.ate_m, e.rpe_m, e.rpe_deg]).all()
+
+
+def _pnp_scene(rng, n_in, n_out):
+    """Keyframe points [M, 3] in front of a 640x480 camera, a true keyframe -> new pose and
+    observations uv [M, 2]: the first n_in exact, the rest random pixels (outliers)."""
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    X = np.column_stack([rng.uniform(-1.5, 1.5, n_in + n_out), rng.uniform(-1, 1, n_in + n_out),
+                         rng.uniform(1.5, 4, n_in + n_out)])
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([0.02, -0.05, 0.01]))[0]
+    T[:3, 3] = [0.05, -0.02, 0.03]
+    Xc = X @ T[:3, :3].T + T[:3, 3]
+    uv = Xc[:, :2] / Xc[:, 2:] * 500.0 + [320, 240]
+    uv[n_in:] = rng.uniform([0, 0], [640, 480], (n_out, 2))
+    return X, uv, K, T
+
+
+def _perturbed(T, deg, m, rng):
+    D = np.eye(4)
+    axis = rng.normal(size=3)
+    D[:3, :3] = cv2.Rodrigues(np.radians(deg) * axis / np.linalg.norm(axis))[0]
+    D[:3, 3] = m * rng.normal(size=3) / np.sqrt(3)
+    return D @ T
+
+
+def test_pnp_keeps_the_motion_prediction_when_ransac_cannot_find_the_pose(rng):
+    from jaxglue.track.odometry import _pnp
+
+    # 20 inliers among 220 matches (9 %): 50 random samples of RANSAC almost never hold only
+    # inliers; a prediction 0.2 deg / 5 mm off lies within 3 px of most of them
+    X, uv, K, T = _pnp_scene(rng, 20, 200)
+    guess = _perturbed(T, 0.2, 0.005, rng)
+    cfg = TrackerConfig(ransac_iterations=50)
+    T_est, inl, from_pred = _pnp(X, uv, K, guess, cfg)
+    assert from_pred and set(range(20)) <= set(inl.tolist()) and len(inl) < 30
+    err = np.linalg.inv(T) @ T_est
+    assert np.degrees(np.linalg.norm(cv2.Rodrigues(np.ascontiguousarray(err[:3, :3]))[0])) < 0.05
+    assert np.linalg.norm(err[:3, 3]) < 0.003
+    _, inl_r, from_pred = _pnp(X, uv, K, guess, dataclasses.replace(cfg, prediction_hypothesis=False))
+    assert not from_pred and len(inl_r) < len(inl)
+
+
+def test_pnp_prefers_ransac_over_a_wrong_prediction(rng):
+    from jaxglue.track.odometry import _pnp
+
+    X, uv, K, T = _pnp_scene(rng, 150, 50)
+    guess = _perturbed(T, 15.0, 0.3, rng)                      # far off: few px-level inliers
+    T_est, inl, from_pred = _pnp(X, uv, K, guess, TrackerConfig())
+    assert not from_pred and set(range(150)) <= set(inl.tolist())
+    np.testing.assert_allclose(T_est, T, atol=1e-4)

@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-inliers", type=int, default=d.min_inliers, help="fewer PnP inliers = lost")
     p.add_argument("--keyframe-min-inliers", type=int, default=d.keyframe_min_inliers)
     p.add_argument("--no-refine", action="store_true", help="skip the motion-only LM refinement")
+    p.add_argument("--no-prediction-hypothesis", action="store_true",
+                   help="PnP from RANSAC only (default: the motion prediction refined on its own inliers is one "
+                        "more hypothesis, kept when it has more inliers)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-evo", action="store_true", help="compute ATE / RPE with jaxglue's own code even if evo is installed")
     p.add_argument("--out", default=None, help="run folder (default: runs/track-<sequence>-<time>)")
@@ -112,7 +115,8 @@ def _run(args) -> int:
                         imu=ImuModel(gyro_bias_dps=args.gyro_bias_dps, velocity_error_mps=args.velocity_error,
                                      seed=args.seed),
                         step=args.step, min_inliers=args.min_inliers, keyframe_min_inliers=args.keyframe_min_inliers,
-                        refine=not args.no_refine, prior_covariance=args.prior_covariance)
+                        refine=not args.no_refine, prediction_hypothesis=not args.no_prediction_hypothesis,
+                        prior_covariance=args.prior_covariance)
     if args.prior_covariance and args.motion != "imu":
         raise ValueError("--prior-covariance: only motion 'imu' states a covariance (constant-velocity gives "
                          "point priors)")

@@ -55,6 +55,10 @@ class TrackerConfig:
     ransac_px: float = 3.0
     ransac_iterations: int = 200
     refine: bool = True                # motion-only LM on the inliers
+    # score the motion prediction as one more PnP hypothesis (refined on its own inliers): at
+    # an inlier ratio of ~10 % RANSAC's random samples rarely find the pose; a VIO's prediction
+    # often lies within a few px of it
+    prediction_hypothesis: bool = True
     keyframe_min_inliers: int = 100
     keyframe_max_parallax_px: float = 40.0
     # state the motion model's covariance to the prior (per-keypoint widths, jaxglue.uncertainty);
@@ -167,24 +171,70 @@ def _backproject(feats: Features, depth: np.ndarray, K: np.ndarray) -> np.ndarra
     return xyz
 
 
-def _pnp(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_guess: np.ndarray, cfg: TrackerConfig
-         ) -> tuple[np.ndarray | None, np.ndarray]:
-    """(T_kf_to_new [4, 4] or None, inlier indices) from 3D keyframe points and 2D observations."""
-    if len(X) < 6:
-        return None, np.zeros(0, int)
-    rvec = cv2.Rodrigues(np.ascontiguousarray(T_guess[:3, :3]))[0]
-    tvec = T_guess[:3, 3].reshape(3, 1).copy()
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(X, uv, K, None, rvec, tvec, useExtrinsicGuess=True,
-                                             iterationsCount=cfg.ransac_iterations, reprojectionError=cfg.ransac_px,
-                                             confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE)
-    if not ok or inl is None:
-        return None, np.zeros(0, int)
-    inl = inl.ravel()
-    if cfg.refine and len(inl) >= 6:
-        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], K, None, rvec, tvec)
+def _inliers(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T: np.ndarray, px: float) -> np.ndarray:
+    """Indices of the points X [M, 3] (keyframe camera, m) that T [4, 4] (keyframe -> new camera)
+    projects in front of the camera and within `px` of their observations uv [M, 2]."""
+    Xc = X @ T[:3, :3].T + T[:3, 3]
+    z = Xc[:, 2]
+    front = z > 1e-6
+    proj = Xc[:, :2] / np.where(front, z, 1.0)[:, None] * K[[0, 1], [0, 1]] + K[:2, 2]
+    return np.flatnonzero(front & (np.linalg.norm(proj - uv, axis=1) < px))
+
+
+def _rt(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return cv2.Rodrigues(np.ascontiguousarray(T[:3, :3]))[0], T[:3, 3].reshape(3, 1).copy()
+
+
+def _from_rt(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     T = np.eye(4)
-    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], np.asarray(tvec).ravel()
+    return T
+
+
+def _refine_hypothesis(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T: np.ndarray, px: float,
+                       rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """A pose hypothesis T [4, 4] refined by LM on its own inliers, re-counted after each round
+    (stops when they no longer grow): (T, inlier indices)."""
+    inl = _inliers(X, uv, K, T, px)
+    for _ in range(rounds):
+        if len(inl) < 6:
+            break
+        T_new = _from_rt(*cv2.solvePnPRefineLM(X[inl], uv[inl], K, None, *_rt(T)))
+        inl_new = _inliers(X, uv, K, T_new, px)
+        if len(inl_new) < len(inl):
+            break
+        done = np.array_equal(inl_new, inl)
+        T, inl = T_new, inl_new
+        if done:
+            break
     return T, inl
+
+
+def _pnp(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_guess: np.ndarray, cfg: TrackerConfig
+         ) -> tuple[np.ndarray | None, np.ndarray, bool]:
+    """(T_kf_to_new [4, 4] or None, inlier indices, whether the prediction won) from 3D keyframe
+    points X [M, 3] and their 2D observations uv [M, 2].
+
+    Two hypotheses, the one with more inliers wins: OpenCV's RANSAC (started at the prediction,
+    then LM on its inliers with ``cfg.refine``), and, with ``cfg.prediction_hypothesis``, the
+    motion prediction T_guess (IMU, or constant velocity) refined on its own inliers."""
+    if len(X) < 6:
+        return None, np.zeros(0, int), False
+    T, inl = None, np.zeros(0, int)
+    rvec, tvec = _rt(T_guess)
+    ok, rvec, tvec, r_inl = cv2.solvePnPRansac(X, uv, K, None, rvec, tvec, useExtrinsicGuess=True,
+                                               iterationsCount=cfg.ransac_iterations, reprojectionError=cfg.ransac_px,
+                                               confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE)
+    if ok and r_inl is not None:
+        inl = r_inl.ravel()
+        if cfg.refine and len(inl) >= 6:
+            rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], K, None, rvec, tvec)
+        T = _from_rt(rvec, tvec)
+    if cfg.prediction_hypothesis:
+        T_p, inl_p = _refine_hypothesis(X, uv, K, T_guess, cfg.ransac_px, rounds=3 if cfg.refine else 0)
+        if len(inl_p) >= 6 and len(inl_p) > len(inl):
+            return T_p, inl_p, True
+    return T, inl, False
 
 
 def _parallax(kf: _Keyframe, feats: Features, ia_inl: np.ndarray, m0: np.ndarray) -> float:
@@ -284,8 +334,10 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
         T, inl = None, np.zeros(0, int)
         if len(ia):
             t0 = time.perf_counter()
-            T, inl = _pnp(kf.xyz[ia], feats.kpts[m0[ia]].astype(np.float64), K, T_guess, cfg)
+            T, inl, from_pred = _pnp(kf.xyz[ia], feats.kpts[m0[ia]].astype(np.float64), K, T_guess, cfg)
             ms_pnp = 1e3 * (time.perf_counter() - t0)
+            if from_pred:
+                note = "PnP: the motion prediction refined on its inliers beat RANSAC"
         lost = T is None or len(inl) < cfg.min_inliers
         if lost:
             note = note or (f"PnP failed ({len(ia)} matches with depth)" if T is None
