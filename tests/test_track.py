@@ -269,19 +269,23 @@ def test_evo_accepts_slightly_non_orthogonal_rotations(rng):
     assert np.isfinite([e.ate_m, e.rpe_m, e.rpe_deg]).all()
 
 
-def _pnp_scene(rng, n_in, n_out):
-    """Keyframe points [M, 3] in front of a 640x480 camera, a true keyframe -> new pose and
-    observations uv [M, 2]: the first n_in exact, the rest random pixels (outliers)."""
+
+def _pose_scene(rng, n_in, n_out):
+    """M = n_in + n_out matches between a keyframe and a new 640x480 camera: keyframe points
+    X_kf [M, 3], new-camera points X_new [M, 3], pixels uv_kf / uv_new [M, 2], the true motion
+    T [4, 4]; the first n_in matches exact, the rest with a random new-frame pixel (outliers)."""
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
-    X = np.column_stack([rng.uniform(-1.5, 1.5, n_in + n_out), rng.uniform(-1, 1, n_in + n_out),
-                         rng.uniform(1.5, 4, n_in + n_out)])
+    M = n_in + n_out
+    X_kf = np.column_stack([rng.uniform(-1.5, 1.5, M), rng.uniform(-1, 1, M), rng.uniform(1.5, 4, M)])
     T = np.eye(4)
     T[:3, :3] = cv2.Rodrigues(np.array([0.02, -0.05, 0.01]))[0]
     T[:3, 3] = [0.05, -0.02, 0.03]
-    Xc = X @ T[:3, :3].T + T[:3, 3]
-    uv = Xc[:, :2] / Xc[:, 2:] * 500.0 + [320, 240]
-    uv[n_in:] = rng.uniform([0, 0], [640, 480], (n_out, 2))
-    return X, uv, K, T
+    X_new = X_kf @ T[:3, :3].T + T[:3, 3]
+    uv_kf = X_kf[:, :2] / X_kf[:, 2:] * 500.0 + [320, 240]
+    uv_new = X_new[:, :2] / X_new[:, 2:] * 500.0 + [320, 240]
+    uv_new[n_in:] = rng.uniform([0, 0], [640, 480], (n_out, 2))
+    X_new[n_in:] = np.nan                     # an outlier's new pixel has no depth of its own
+    return X_kf, X_new, uv_kf, uv_new, K, T
 
 
 def _perturbed(T, deg, m, rng):
@@ -292,28 +296,62 @@ def _perturbed(T, deg, m, rng):
     return D @ T
 
 
-def test_pnp_keeps_the_motion_prediction_when_ransac_cannot_find_the_pose(rng):
-    from jaxglue.track.odometry import _pnp
+def _angle_deg(R):
+    return np.degrees(np.linalg.norm(cv2.Rodrigues(np.ascontiguousarray(R))[0]))
+
+
+def test_pose_keeps_the_motion_prediction_when_ransac_cannot_find_it(rng):
+    from jaxglue.track.pose import PoseConfig, estimate_pose
 
     # 20 inliers among 220 matches (9 %): 50 random samples of RANSAC almost never hold only
     # inliers; a prediction 0.2 deg / 5 mm off lies within 3 px of most of them
-    X, uv, K, T = _pnp_scene(rng, 20, 200)
+    X_kf, X_new, uv_kf, uv_new, K, T = _pose_scene(rng, 20, 200)
+    X_new[:] = np.nan
     guess = _perturbed(T, 0.2, 0.005, rng)
-    cfg = TrackerConfig(ransac_iterations=50)
-    T_est, inl, from_pred = _pnp(X, uv, K, guess, cfg)
-    assert from_pred and set(range(20)) <= set(inl.tolist()) and len(inl) < 30
+    cfg = PoseConfig(ransac_iterations=50)
+    T_est, inl, won = estimate_pose(X_kf, X_new, uv_kf, uv_new, K, guess, cfg)
+    assert won == "prediction" and inl[:20].all() and inl.sum() < 30
     err = np.linalg.inv(T) @ T_est
-    assert np.degrees(np.linalg.norm(cv2.Rodrigues(np.ascontiguousarray(err[:3, :3]))[0])) < 0.05
-    assert np.linalg.norm(err[:3, 3]) < 0.003
-    _, inl_r, from_pred = _pnp(X, uv, K, guess, dataclasses.replace(cfg, prediction_hypothesis=False))
-    assert not from_pred and len(inl_r) < len(inl)
+    assert _angle_deg(err[:3, :3]) < 0.05 and np.linalg.norm(err[:3, 3]) < 0.003
+    _, inl_r, won = estimate_pose(X_kf, X_new, uv_kf, uv_new, K, guess,
+                                  dataclasses.replace(cfg, prediction_hypothesis=False))
+    assert won != "prediction" and inl_r.sum() < inl.sum()
 
 
-def test_pnp_prefers_ransac_over_a_wrong_prediction(rng):
-    from jaxglue.track.odometry import _pnp
+def test_pose_prefers_ransac_over_a_wrong_prediction(rng):
+    from jaxglue.track.pose import estimate_pose
 
-    X, uv, K, T = _pnp_scene(rng, 150, 50)
-    guess = _perturbed(T, 15.0, 0.3, rng)                      # far off: few px-level inliers
-    T_est, inl, from_pred = _pnp(X, uv, K, guess, TrackerConfig())
-    assert not from_pred and set(range(150)) <= set(inl.tolist())
-    np.testing.assert_allclose(T_est, T, atol=1e-4)
+    X_kf, X_new, uv_kf, uv_new, K, T = _pose_scene(rng, 150, 50)
+    guess = _perturbed(T, 15.0, 0.3, rng)                       # far off: no px-level inliers
+    T_est, inl, won = estimate_pose(X_kf, X_new, uv_kf, uv_new, K, guess)
+    assert won in ("forward", "reverse") and inl[:150].all() and inl[150:].sum() <= 2
+    np.testing.assert_allclose(T_est, T, atol=1e-6)
+
+
+def test_two_sided_pose_uses_matches_with_new_frame_depth_only(rng):
+    from jaxglue.track.pose import PoseConfig, estimate_pose
+
+    # 60 inliers: 20 with depth in the keyframe only, 40 in the new frame only; 20 outliers
+    X_kf, X_new, uv_kf, uv_new, K, T = _pose_scene(rng, 60, 20)
+    X_kf[20:60] = np.nan
+    X_new[:20] = np.nan
+    guess = _perturbed(T, 3.0, 0.05, rng)                        # too far for the prediction to win
+    T_est, inl, won = estimate_pose(X_kf, X_new, uv_kf, uv_new, K, guess)
+    # (the forward RANSAC, polished on both directions, may reach the same pose first)
+    assert won in ("forward", "reverse") and inl[:60].all() and inl[60:].sum() <= 2
+    np.testing.assert_allclose(T_est, T, atol=1e-6)
+    _, inl1, won1 = estimate_pose(X_kf, X_new, uv_kf, uv_new, K, guess, PoseConfig(two_sided=False))
+    assert won1 == "forward" and not inl1[20:60].any() and inl1[:20].all()
+
+
+def test_refine_pose_reaches_the_true_motion_from_both_directions(rng):
+    from jaxglue.track.pose import inlier_masks, refine_pose
+
+    X_kf, X_new, uv_kf, uv_new, K, T = _pose_scene(rng, 40, 0)
+    start = _perturbed(T, 1.0, 0.02, rng)
+    # forward pairs alone, reverse pairs alone, and both: each pins the 6-dof motion
+    for f, b in ((slice(0, 40), slice(0, 0)), (slice(0, 0), slice(0, 40)), (slice(0, 20), slice(20, 40))):
+        T_est = refine_pose(start, X_kf[f], uv_new[f], X_new[b], uv_kf[b], K)
+        np.testing.assert_allclose(T_est, T, atol=1e-7)
+    fwd, rev = inlier_masks(T, X_kf, X_new, uv_kf, uv_new, K, 1e-6)
+    assert fwd.all() and rev.all()

@@ -35,6 +35,7 @@ from jaxglue.data.common import DataError, Sequence
 from jaxglue.features import FeatureConfig, Features, extract
 from jaxglue.prior import prior_from_depth
 from jaxglue.track.motion import ImuModel, keyframe_pose_covariance, make_motion
+from jaxglue.track.pose import PoseConfig, estimate_pose
 from jaxglue.uncertainty import pose_covariance
 from jaxglue.track.trajectory import orthonormalized
 
@@ -59,6 +60,9 @@ class TrackerConfig:
     # an inlier ratio of ~10 % RANSAC's random samples rarely find the pose; a VIO's prediction
     # often lies within a few px of it
     prediction_hypothesis: bool = True
+    # also use matches whose depth is in the new frame only (their projection back into the
+    # keyframe): RGB-D sensors leave holes, and not in the same pixels of both frames
+    two_sided: bool = True
     keyframe_min_inliers: int = 100
     keyframe_max_parallax_px: float = 40.0
     # state the motion model's covariance to the prior (per-keypoint widths, jaxglue.uncertainty);
@@ -84,6 +88,12 @@ class TrackerConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @property
+    def pose(self) -> PoseConfig:
+        return PoseConfig(ransac_px=float(self.ransac_px), ransac_iterations=self.ransac_iterations,
+                          refine=self.refine, prediction_hypothesis=self.prediction_hypothesis,
+                          two_sided=self.two_sided)
 
     @property
     def features(self) -> FeatureConfig:
@@ -169,72 +179,6 @@ def _backproject(feats: Features, depth: np.ndarray, K: np.ndarray) -> np.ndarra
     xyz = np.stack([x, y, z], 1)
     xyz[~ok] = np.nan
     return xyz
-
-
-def _inliers(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T: np.ndarray, px: float) -> np.ndarray:
-    """Indices of the points X [M, 3] (keyframe camera, m) that T [4, 4] (keyframe -> new camera)
-    projects in front of the camera and within `px` of their observations uv [M, 2]."""
-    Xc = X @ T[:3, :3].T + T[:3, 3]
-    z = Xc[:, 2]
-    front = z > 1e-6
-    proj = Xc[:, :2] / np.where(front, z, 1.0)[:, None] * K[[0, 1], [0, 1]] + K[:2, 2]
-    return np.flatnonzero(front & (np.linalg.norm(proj - uv, axis=1) < px))
-
-
-def _rt(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return cv2.Rodrigues(np.ascontiguousarray(T[:3, :3]))[0], T[:3, 3].reshape(3, 1).copy()
-
-
-def _from_rt(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], np.asarray(tvec).ravel()
-    return T
-
-
-def _refine_hypothesis(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T: np.ndarray, px: float,
-                       rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """A pose hypothesis T [4, 4] refined by LM on its own inliers, re-counted after each round
-    (stops when they no longer grow): (T, inlier indices)."""
-    inl = _inliers(X, uv, K, T, px)
-    for _ in range(rounds):
-        if len(inl) < 6:
-            break
-        T_new = _from_rt(*cv2.solvePnPRefineLM(X[inl], uv[inl], K, None, *_rt(T)))
-        inl_new = _inliers(X, uv, K, T_new, px)
-        if len(inl_new) < len(inl):
-            break
-        done = np.array_equal(inl_new, inl)
-        T, inl = T_new, inl_new
-        if done:
-            break
-    return T, inl
-
-
-def _pnp(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_guess: np.ndarray, cfg: TrackerConfig
-         ) -> tuple[np.ndarray | None, np.ndarray, bool]:
-    """(T_kf_to_new [4, 4] or None, inlier indices, whether the prediction won) from 3D keyframe
-    points X [M, 3] and their 2D observations uv [M, 2].
-
-    Two hypotheses, the one with more inliers wins: OpenCV's RANSAC (started at the prediction,
-    then LM on its inliers with ``cfg.refine``), and, with ``cfg.prediction_hypothesis``, the
-    motion prediction T_guess (IMU, or constant velocity) refined on its own inliers."""
-    if len(X) < 6:
-        return None, np.zeros(0, int), False
-    T, inl = None, np.zeros(0, int)
-    rvec, tvec = _rt(T_guess)
-    ok, rvec, tvec, r_inl = cv2.solvePnPRansac(X, uv, K, None, rvec, tvec, useExtrinsicGuess=True,
-                                               iterationsCount=cfg.ransac_iterations, reprojectionError=cfg.ransac_px,
-                                               confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE)
-    if ok and r_inl is not None:
-        inl = r_inl.ravel()
-        if cfg.refine and len(inl) >= 6:
-            rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], K, None, rvec, tvec)
-        T = _from_rt(rvec, tvec)
-    if cfg.prediction_hypothesis:
-        T_p, inl_p = _refine_hypothesis(X, uv, K, T_guess, cfg.ransac_px, rounds=3 if cfg.refine else 0)
-        if len(inl_p) >= 6 and len(inl_p) > len(inl):
-            return T_p, inl_p, True
-    return T, inl, False
 
 
 def _parallax(kf: _Keyframe, feats: Features, ia_inl: np.ndarray, m0: np.ndarray) -> float:
@@ -330,14 +274,24 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
             m0 = np.asarray(matcher(kf.feats, feats, prior, (H, W)))
             t2 = time.perf_counter()
             ms_prior, ms_match = 1e3 * (t1 - t0), 1e3 * (t2 - t1)
-        ia = np.flatnonzero((m0 >= 0) & np.all(np.isfinite(kf.xyz), 1))
+        if cfg.two_sided and depth_new is None and len(feats.kpts):
+            depth_new = _depth_or_none(seq, k)      # with the image, as for the prior
+        xyz_new = (_backproject(feats, depth_new, K) if depth_new is not None and len(feats.kpts)
+                   else np.full((len(feats.kpts), 3), np.nan))
+        matched = np.flatnonzero(m0 >= 0)
+        has_depth = np.all(np.isfinite(kf.xyz[matched]), 1)
+        if cfg.two_sided:
+            has_depth |= np.all(np.isfinite(xyz_new[m0[matched]]), 1)
+        ia = matched[has_depth]                      # keyframe keypoints of the usable matches
         T, inl = None, np.zeros(0, int)
         if len(ia):
             t0 = time.perf_counter()
-            T, inl, from_pred = _pnp(kf.xyz[ia], feats.kpts[m0[ia]].astype(np.float64), K, T_guess, cfg)
+            T, inl_mask, won = estimate_pose(kf.xyz[ia], xyz_new[m0[ia]], kf.feats.kpts[ia].astype(np.float64),
+                                             feats.kpts[m0[ia]].astype(np.float64), K, T_guess, cfg.pose)
+            inl = np.flatnonzero(inl_mask)
             ms_pnp = 1e3 * (time.perf_counter() - t0)
-            if from_pred:
-                note = "PnP: the motion prediction refined on its inliers beat RANSAC"
+            if won == "prediction":
+                note = "pose from the motion prediction refined on its inliers (more than RANSAC's)"
         lost = T is None or len(inl) < cfg.min_inliers
         if lost:
             note = note or (f"PnP failed ({len(ia)} matches with depth)" if T is None
@@ -356,7 +310,7 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
         if lost or len(inl) < cfg.keyframe_min_inliers or _parallax(kf, feats, ia[inl], m0) > cfg.keyframe_max_parallax_px:
             depth = depth_new if depth_new is not None else _depth_or_none(seq, k)
             if depth is not None and len(feats.kpts):
-                xyz = _backproject(feats, depth, K)
+                xyz = xyz_new if depth_new is not None else _backproject(feats, depth, K)
                 if np.isfinite(xyz[:, 0]).sum() >= cfg.min_inliers:
                     kf, new_kf = _Keyframe(k, pose, feats, xyz, depth), True
             if lost and not new_kf:

@@ -1,0 +1,193 @@
+"""The tracker's pose step: keyframe -> new camera motion from matches with depth on either side.
+
+An RGB-D tracker has depth in both images. A match whose keyframe pixel has depth constrains the
+motion by its projection into the new image (PnP, the forward direction); one whose new-frame
+pixel has depth constrains it by its projection back into the keyframe (the reverse
+direction). Sensors like the HoloLens' leave ~40 % of pixels without depth, and which pixels
+differs between the frames, so using both directions recovers matches that a forward-only PnP
+drops.
+
+:func:`estimate_pose` scores up to three hypotheses over all matches (a match is an inlier when
+either of its directions reprojects within the threshold) and keeps the one with the most
+inliers, each polished by Levenberg-Marquardt on both directions' inliers:
+  1. OpenCV's ``solvePnPRansac`` on the forward matches (started at the prediction),
+  2. the same on the reverse matches (the inverse motion), with ``two_sided``,
+  3. the motion prediction itself (IMU or constant velocity), with ``prediction_hypothesis``:
+     at an inlier ratio of ~10 % RANSAC's random samples rarely hold only inliers, while a
+     VIO's prediction often lies within a few px of the pose.
+
+Shapes: M matches; ``X_kf`` [M, 3] keyframe-camera points (m, NaN where the keyframe pixel has
+no depth), ``X_new`` [M, 3] new-camera points (NaN: no depth), ``uv_kf`` / ``uv_new`` [M, 2]
+pixels; poses T [4, 4] map keyframe-camera points to the new camera.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseConfig:
+    """How :func:`estimate_pose` works (the tracker passes its own settings)."""
+
+    ransac_px: float = 3.0
+    ransac_iterations: int = 200
+    refine: bool = True               # LM on the inliers of both directions, re-counted
+    prediction_hypothesis: bool = True
+    two_sided: bool = True
+    min_points: int = 6               # fewest points for a RANSAC run or an LM step
+
+
+def project(T: np.ndarray, X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pixels [M, 2], in front [M] bool) of points X [M, 3] moved by T [4, 4] into a camera K.
+    Points behind the camera, or NaN, are not in front (their pixels are meaningless)."""
+    Xc = X @ T[:3, :3].T + T[:3, 3]
+    z = Xc[:, 2]
+    front = np.isfinite(z) & (z > 1e-6)
+    uv = Xc[:, :2] / np.where(front, z, 1.0)[:, None] * K[[0, 1], [0, 1]] + K[:2, 2]
+    return uv, front
+
+
+def _inverse(T: np.ndarray) -> np.ndarray:
+    Ti = np.eye(4)
+    Ti[:3, :3] = T[:3, :3].T
+    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return Ti
+
+
+def inlier_masks(T: np.ndarray, X_kf: np.ndarray, X_new: np.ndarray, uv_kf: np.ndarray, uv_new: np.ndarray,
+                 K: np.ndarray, px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(forward [M], reverse [M]) bool: the match's keyframe point reprojects into the new image
+    within `px` of uv_new under T, and its new-frame point into the keyframe within `px` of
+    uv_kf under T^-1."""
+    uv_f, ok_f = project(T, X_kf, K)
+    uv_b, ok_b = project(_inverse(T), X_new, K)
+    with np.errstate(invalid="ignore"):
+        fwd = ok_f & (np.linalg.norm(uv_f - uv_new, axis=1) < px)
+        rev = ok_b & (np.linalg.norm(uv_b - uv_kf, axis=1) < px)
+    return fwd, rev
+
+
+def _se3_update(xi: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """exp-like left update: rotation Rodrigues(xi[:3]), translation xi[3:], applied to T."""
+    D = np.eye(4)
+    D[:3, :3] = cv2.Rodrigues(np.ascontiguousarray(xi[:3]))[0]
+    D[:3, 3] = xi[3:]
+    return D @ T
+
+
+def _residuals(T, X_f, uv_f, X_b, uv_b, K) -> np.ndarray:
+    r_f = project(T, X_f, K)[0] - uv_f
+    r_b = project(_inverse(T), X_b, K)[0] - uv_b
+    return np.concatenate([r_f.ravel(), r_b.ravel()])
+
+
+def refine_pose(T: np.ndarray, X_f: np.ndarray, uv_f: np.ndarray, X_b: np.ndarray, uv_b: np.ndarray,
+                K: np.ndarray, iterations: int = 10) -> np.ndarray:
+    """T [4, 4] refined by Levenberg-Marquardt on the forward pairs (X_f [F, 3] keyframe points,
+    uv_f [F, 2] new pixels) and the reverse pairs (X_b [B, 3] new-frame points, uv_b [B, 2]
+    keyframe pixels), minimising the summed squared reprojection error in px^2. A numeric
+    Jacobian over 6 parameters: cheap for a few hundred points, and no derivation to get wrong."""
+    lam, eps = 1e-3, 1e-6
+    r = _residuals(T, X_f, uv_f, X_b, uv_b, K)
+    cost = float(r @ r)
+    for _ in range(iterations):
+        J = np.empty((len(r), 6))
+        for j in range(6):
+            d = np.zeros(6)
+            d[j] = eps
+            J[:, j] = (_residuals(_se3_update(d, T), X_f, uv_f, X_b, uv_b, K)
+                       - _residuals(_se3_update(-d, T), X_f, uv_f, X_b, uv_b, K)) / (2 * eps)
+        A, g = J.T @ J, J.T @ r
+        while lam < 1e8:
+            step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-9), -g)
+            T_new = _se3_update(step, T)
+            r_new = _residuals(T_new, X_f, uv_f, X_b, uv_b, K)
+            c_new = float(r_new @ r_new)
+            if np.isfinite(c_new) and c_new < cost:
+                T, r, lam = T_new, r_new, max(lam / 3, 1e-7)
+                done = cost - c_new < 1e-10 * max(cost, 1.0)
+                cost = c_new
+                break
+            lam *= 4
+        else:
+            break
+        if done:
+            break
+    return T
+
+
+def _polish(T, X_kf, X_new, uv_kf, uv_new, K, cfg: PoseConfig, rounds: int = 3):
+    """(T, forward mask, reverse mask): LM on both directions' inliers, re-counted after each
+    round, while the inliers do not shrink."""
+    fwd, rev = inlier_masks(T, X_kf, X_new, uv_kf, uv_new, K, cfg.ransac_px)
+    if not cfg.refine:
+        return T, fwd, rev
+    for _ in range(rounds):
+        if fwd.sum() + rev.sum() < cfg.min_points:
+            break
+        T_new = refine_pose(T, X_kf[fwd], uv_new[fwd], X_new[rev], uv_kf[rev], K)
+        f2, r2 = inlier_masks(T_new, X_kf, X_new, uv_kf, uv_new, K, cfg.ransac_px)
+        if (f2 | r2).sum() < (fwd | rev).sum():
+            break
+        same = np.array_equal(f2, fwd) and np.array_equal(r2, rev)
+        T, fwd, rev = T_new, f2, r2
+        if same:
+            break
+    return T, fwd, rev
+
+
+def _ransac(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_start: np.ndarray, cfg: PoseConfig
+            ) -> np.ndarray | None:
+    """OpenCV's PnP-RANSAC on the rows of X [M, 3] with depth, started at T_start; T or None."""
+    ok = np.all(np.isfinite(X), 1)
+    if ok.sum() < cfg.min_points:
+        return None
+    rvec = cv2.Rodrigues(np.ascontiguousarray(T_start[:3, :3]))[0]
+    tvec = T_start[:3, 3].reshape(3, 1).copy()
+    good, rvec, tvec, inl = cv2.solvePnPRansac(
+        np.ascontiguousarray(X[ok]), np.ascontiguousarray(uv[ok]), K, None, rvec, tvec, useExtrinsicGuess=True,
+        iterationsCount=cfg.ransac_iterations, reprojectionError=cfg.ransac_px, confidence=0.999,
+        flags=cv2.SOLVEPNP_ITERATIVE)
+    if not good or inl is None:
+        return None
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return T
+
+
+def estimate_pose(X_kf: np.ndarray, X_new: np.ndarray, uv_kf: np.ndarray, uv_new: np.ndarray, K: np.ndarray,
+                  T_guess: np.ndarray, cfg: PoseConfig = PoseConfig()
+                  ) -> tuple[np.ndarray | None, np.ndarray, str]:
+    """(T [4, 4] keyframe -> new camera or None, inlier mask [M] bool, which hypothesis won:
+    "forward" / "reverse" / "prediction" / "") from M matches (shapes in the module docstring).
+    A match is an inlier when either direction with depth reprojects within ``cfg.ransac_px``."""
+    X_kf, X_new = np.asarray(X_kf, np.float64), np.asarray(X_new, np.float64)
+    uv_kf, uv_new = np.asarray(uv_kf, np.float64), np.asarray(uv_new, np.float64)
+    K = np.asarray(K, np.float64)
+    M = len(uv_kf)
+    if not (X_kf.shape == X_new.shape == (M, 3) and uv_new.shape == (M, 2) and uv_kf.shape == (M, 2)):
+        raise ValueError(f"estimate_pose: expected X_kf, X_new [M, 3] and uv_kf, uv_new [M, 2], got "
+                         f"{X_kf.shape}, {X_new.shape}, {uv_kf.shape}, {uv_new.shape}")
+    if not cfg.two_sided:
+        X_new = np.full_like(X_new, np.nan)
+    hypotheses = []
+    T_f = _ransac(X_kf, uv_new, K, T_guess, cfg)
+    if T_f is not None:
+        hypotheses.append(("forward", T_f))
+    if cfg.two_sided:
+        T_b = _ransac(X_new, uv_kf, K, _inverse(T_guess), cfg)
+        if T_b is not None:
+            hypotheses.append(("reverse", _inverse(T_b)))
+    if cfg.prediction_hypothesis:
+        hypotheses.append(("prediction", np.asarray(T_guess, np.float64)))
+    best = (None, np.zeros(M, bool), "")
+    for name, T in hypotheses:
+        T, fwd, rev = _polish(T, X_kf, X_new, uv_kf, uv_new, K, cfg)
+        inl = fwd | rev
+        if inl.sum() >= cfg.min_points and inl.sum() > best[1].sum():
+            best = (T, inl, name)
+    return best
