@@ -355,3 +355,19 @@ def test_refine_pose_reaches_the_true_motion_from_both_directions(rng):
         np.testing.assert_allclose(T_est, T, atol=1e-7)
     fwd, rev = inlier_masks(T, X_kf, X_new, uv_kf, uv_new, K, 1e-6)
     assert fwd.all() and rev.all()
+
+
+def test_pose_jacobian_agrees_with_central_differences(rng):
+    from jaxglue.track.pose import _residuals, _se3_update, pose_jacobian
+
+    X_kf, X_new, uv_kf, uv_new, K, T = _pose_scene(rng, 12, 0)
+    T0 = _perturbed(T, 2.0, 0.05, rng)
+    f, b = slice(0, 7), slice(5, 12)
+    J = pose_jacobian(T0, X_kf[f], X_new[b], K)
+    num = np.empty_like(J)
+    for j in range(6):
+        d = np.zeros(6)
+        d[j] = 1e-6
+        num[:, j] = (_residuals(_se3_update(d, T0), X_kf[f], uv_new[f], X_new[b], uv_kf[b], K)
+                     - _residuals(_se3_update(-d, T0), X_kf[f], uv_new[f], X_new[b], uv_kf[b], K)) / 2e-6
+    np.testing.assert_allclose(J, num, rtol=1e-4, atol=1e-3)

@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-prediction-hypothesis", action="store_true",
                    help="PnP from RANSAC only (default: the motion prediction refined on its own inliers is one "
                         "more hypothesis, kept when it has more inliers)")
+    p.add_argument("--one-sided", action="store_true",
+                   help="PnP on matches with keyframe depth only (default: also those with depth in the new frame "
+                        "only, by their projection back into the keyframe)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-evo", action="store_true", help="compute ATE / RPE with jaxglue's own code even if evo is installed")
     p.add_argument("--out", default=None, help="run folder (default: runs/track-<sequence>-<time>)")
@@ -116,6 +119,7 @@ def _run(args) -> int:
                                      seed=args.seed),
                         step=args.step, min_inliers=args.min_inliers, keyframe_min_inliers=args.keyframe_min_inliers,
                         refine=not args.no_refine, prediction_hypothesis=not args.no_prediction_hypothesis,
+                        two_sided=not args.one_sided,
                         prior_covariance=args.prior_covariance)
     if args.prior_covariance and args.motion != "imu":
         raise ValueError("--prior-covariance: only motion 'imu' states a covariance (constant-velocity gives "

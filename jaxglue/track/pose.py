@@ -10,7 +10,7 @@ drops.
 :func:`estimate_pose` scores up to three hypotheses over all matches (a match is an inlier when
 either of its directions reprojects within the threshold) and keeps the one with the most
 inliers, each polished by Levenberg-Marquardt on both directions' inliers:
-  1. OpenCV's ``solvePnPRansac`` on the forward matches (started at the prediction),
+  1. OpenCV's ``solvePnPRansac`` (AP3P samples) on the forward matches,
   2. the same on the reverse matches (the inverse motion), with ``two_sided``,
   3. the motion prediction itself (IMU or constant velocity), with ``prediction_hypothesis``:
      at an inlier ratio of ~10 % RANSAC's random samples rarely hold only inliers, while a
@@ -85,37 +85,62 @@ def _residuals(T, X_f, uv_f, X_b, uv_b, K) -> np.ndarray:
     return np.concatenate([r_f.ravel(), r_b.ravel()])
 
 
+def _skew(P: np.ndarray) -> np.ndarray:
+    """[n, 3, 3] cross-product matrices of P [n, 3]."""
+    S = np.zeros((len(P), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -P[:, 2], P[:, 1], -P[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = P[:, 2], -P[:, 1], P[:, 0]
+    return S
+
+
+def _dproj(P: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """[n, 2, 3] derivative of the pinhole projection at camera points P [n, 3]."""
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    D = np.zeros((len(P), 2, 3))
+    D[:, 0, 0], D[:, 0, 2] = K[0, 0] / z, -K[0, 0] * x / z**2
+    D[:, 1, 1], D[:, 1, 2] = K[1, 1] / z, -K[1, 1] * y / z**2
+    return D
+
+
+def pose_jacobian(T: np.ndarray, X_f: np.ndarray, X_b: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """[2F + 2B, 6] derivative of :func:`_residuals` with respect to the left update
+    (rotation vector, translation) of :func:`_se3_update` at 0.
+
+    Forward: p = R X + t moves to p + w x p + v.  Reverse: q = R^T (Y - t) moves, to first
+    order, to q + R^T ([Y]x w - v)."""
+    R, t = T[:3, :3], T[:3, 3]
+    p = X_f @ R.T + t
+    dp = np.concatenate([-_skew(p), np.broadcast_to(np.eye(3), (len(p), 3, 3))], 2)       # [F, 3, 6]
+    q = (X_b - t) @ R
+    dq = np.concatenate([R.T @ _skew(X_b), np.broadcast_to(-R.T, (len(q), 3, 3))], 2)     # [B, 3, 6]
+    J_f = (_dproj(p, K) @ dp).reshape(-1, 6)
+    J_b = (_dproj(q, K) @ dq).reshape(-1, 6)
+    return np.concatenate([J_f, J_b])
+
+
 def refine_pose(T: np.ndarray, X_f: np.ndarray, uv_f: np.ndarray, X_b: np.ndarray, uv_b: np.ndarray,
                 K: np.ndarray, iterations: int = 10) -> np.ndarray:
     """T [4, 4] refined by Levenberg-Marquardt on the forward pairs (X_f [F, 3] keyframe points,
     uv_f [F, 2] new pixels) and the reverse pairs (X_b [B, 3] new-frame points, uv_b [B, 2]
-    keyframe pixels), minimising the summed squared reprojection error in px^2. A numeric
-    Jacobian over 6 parameters: cheap for a few hundred points, and no derivation to get wrong."""
-    lam, eps = 1e-3, 1e-6
+    keyframe pixels), minimising the summed squared reprojection error in px^2."""
+    lam = 1e-3
     r = _residuals(T, X_f, uv_f, X_b, uv_b, K)
     cost = float(r @ r)
     for _ in range(iterations):
-        J = np.empty((len(r), 6))
-        for j in range(6):
-            d = np.zeros(6)
-            d[j] = eps
-            J[:, j] = (_residuals(_se3_update(d, T), X_f, uv_f, X_b, uv_b, K)
-                       - _residuals(_se3_update(-d, T), X_f, uv_f, X_b, uv_b, K)) / (2 * eps)
+        J = pose_jacobian(T, X_f, X_b, K)
         A, g = J.T @ J, J.T @ r
+        improved = False
         while lam < 1e8:
             step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-9), -g)
             T_new = _se3_update(step, T)
             r_new = _residuals(T_new, X_f, uv_f, X_b, uv_b, K)
             c_new = float(r_new @ r_new)
             if np.isfinite(c_new) and c_new < cost:
-                T, r, lam = T_new, r_new, max(lam / 3, 1e-7)
-                done = cost - c_new < 1e-10 * max(cost, 1.0)
-                cost = c_new
+                improved, gain = True, cost - c_new
+                T, r, cost, lam = T_new, r_new, c_new, max(lam / 3, 1e-7)
                 break
             lam *= 4
-        else:
-            break
-        if done:
+        if not improved or gain < 1e-10 * max(cost, 1.0):
             break
     return T
 
@@ -140,18 +165,17 @@ def _polish(T, X_kf, X_new, uv_kf, uv_new, K, cfg: PoseConfig, rounds: int = 3):
     return T, fwd, rev
 
 
-def _ransac(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_start: np.ndarray, cfg: PoseConfig
-            ) -> np.ndarray | None:
-    """OpenCV's PnP-RANSAC on the rows of X [M, 3] with depth, started at T_start; T or None."""
+def _ransac(X: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: PoseConfig) -> np.ndarray | None:
+    """OpenCV's PnP-RANSAC on the rows of X [M, 3] with depth; T or None. The minimal solver is
+    AP3P (3-4 ms for 200 iterations on 300 matches, against 12-14 ms for the iterative solver
+    on 5-point samples); :func:`_polish` does the least squares."""
     ok = np.all(np.isfinite(X), 1)
     if ok.sum() < cfg.min_points:
         return None
-    rvec = cv2.Rodrigues(np.ascontiguousarray(T_start[:3, :3]))[0]
-    tvec = T_start[:3, 3].reshape(3, 1).copy()
     good, rvec, tvec, inl = cv2.solvePnPRansac(
-        np.ascontiguousarray(X[ok]), np.ascontiguousarray(uv[ok]), K, None, rvec, tvec, useExtrinsicGuess=True,
+        np.ascontiguousarray(X[ok]), np.ascontiguousarray(uv[ok]), K, None,
         iterationsCount=cfg.ransac_iterations, reprojectionError=cfg.ransac_px, confidence=0.999,
-        flags=cv2.SOLVEPNP_ITERATIVE)
+        flags=cv2.SOLVEPNP_AP3P)
     if not good or inl is None:
         return None
     T = np.eye(4)
@@ -175,11 +199,11 @@ def estimate_pose(X_kf: np.ndarray, X_new: np.ndarray, uv_kf: np.ndarray, uv_new
     if not cfg.two_sided:
         X_new = np.full_like(X_new, np.nan)
     hypotheses = []
-    T_f = _ransac(X_kf, uv_new, K, T_guess, cfg)
+    T_f = _ransac(X_kf, uv_new, K, cfg)
     if T_f is not None:
         hypotheses.append(("forward", T_f))
     if cfg.two_sided:
-        T_b = _ransac(X_new, uv_kf, K, _inverse(T_guess), cfg)
+        T_b = _ransac(X_new, uv_kf, K, cfg)
         if T_b is not None:
             hypotheses.append(("reverse", _inverse(T_b)))
     if cfg.prediction_hypothesis:
