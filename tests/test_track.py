@@ -371,3 +371,27 @@ def test_pose_jacobian_agrees_with_central_differences(rng):
         num[:, j] = (_residuals(_se3_update(d, T0), X_kf[f], uv_new[f], X_new[b], uv_kf[b], K)
                      - _residuals(_se3_update(-d, T0), X_kf[f], uv_new[f], X_new[b], uv_kf[b], K)) / 2e-6
     np.testing.assert_allclose(J, num, rtol=1e-4, atol=1e-3)
+
+
+def test_the_imu_gate_rejects_a_self_consistent_wrong_pose(rng):
+    from jaxglue.track.pose import deviation, estimate_pose
+
+    # 40 matches follow the true motion, 80 a motion 15 deg / 0.3 m away (a repeated structure
+    # matched wholesale): the most inliers point to the wrong pose unless the IMU rules it out
+    X_kf, X_new, uv_kf, uv_new, K, T = _pose_scene(rng, 120, 0)
+    wrong = _perturbed(T, 15.0, 0.3, rng)
+    Xw = X_kf[40:] @ wrong[:3, :3].T + wrong[:3, 3]
+    keep = Xw[:, 2] > 0.2
+    X_kf, X_new, uv_kf, uv_new = (a[np.r_[np.arange(40), 40 + np.flatnonzero(keep)]] for a in (X_kf, X_new, uv_kf, uv_new))
+    Xw = Xw[keep]
+    uv_new[40:] = Xw[:, :2] / Xw[:, 2:] * 500.0 + [320, 240]
+    X_new[40:] = np.nan
+    assert keep.sum() > 50
+    guess = _perturbed(T, 0.5, 0.01, rng)
+    T_free, _, _ = estimate_pose(X_kf, X_new, uv_kf, uv_new, K, guess)
+    assert deviation(T_free, T)[0] > 10                          # without the gate: the wrong pose
+    T_g, inl, won = estimate_pose(X_kf, X_new, uv_kf, uv_new, K, guess, gate=True)
+    assert deviation(T_g, T)[0] < 0.01 and inl[:40].all() and inl[40:].sum() <= 2
+    # nothing near the prediction: the frame is lost and says why
+    T_none, _, won = estimate_pose(X_kf[40:], X_new[40:], uv_kf[40:], uv_new[40:], K, guess, gate=True)
+    assert T_none is None and won == "gated"

@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-prediction-hypothesis", action="store_true",
                    help="PnP from RANSAC only (default: the motion prediction refined on its own inliers is one "
                         "more hypothesis, kept when it has more inliers)")
+    p.add_argument("--gate-deg", type=float, default=d.gate_deg,
+                   help="reject a pose further than this from the IMU prediction (0 = no gate)")
+    p.add_argument("--gate-m", type=float, default=d.gate_m, help="the same for the camera centre, metres")
     p.add_argument("--one-sided", action="store_true",
                    help="PnP on matches with keyframe depth only (default: also those with depth in the new frame "
                         "only, by their projection back into the keyframe)")
@@ -119,7 +122,7 @@ def _run(args) -> int:
                                      seed=args.seed),
                         step=args.step, min_inliers=args.min_inliers, keyframe_min_inliers=args.keyframe_min_inliers,
                         refine=not args.no_refine, prediction_hypothesis=not args.no_prediction_hypothesis,
-                        two_sided=not args.one_sided,
+                        two_sided=not args.one_sided, gate_deg=args.gate_deg, gate_m=args.gate_m,
                         prior_covariance=args.prior_covariance)
     if args.prior_covariance and args.motion != "imu":
         raise ValueError("--prior-covariance: only motion 'imu' states a covariance (constant-velocity gives "

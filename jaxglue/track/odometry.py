@@ -63,6 +63,10 @@ class TrackerConfig:
     # also use matches whose depth is in the new frame only (their projection back into the
     # keyframe): RGB-D sensors leave holes, and not in the same pixels of both frames
     two_sided: bool = True
+    # reject a pose further than this from the IMU prediction (motion "imu", outside gaps);
+    # 0 turns the gate off
+    gate_deg: float = 5.0
+    gate_m: float = 0.15
     keyframe_min_inliers: int = 100
     keyframe_max_parallax_px: float = 40.0
     # state the motion model's covariance to the prior (per-keypoint widths, jaxglue.uncertainty);
@@ -81,7 +85,8 @@ class TrackerConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"TrackerConfig.{name}: expected an int >= {lo}, got {v!r}")
-        for name in ("ransac_px", "keyframe_max_parallax_px", "nms_radius", "odometry_std_deg", "odometry_std_m"):
+        for name in ("ransac_px", "keyframe_max_parallax_px", "nms_radius", "odometry_std_deg", "odometry_std_m",
+                     "gate_deg", "gate_m"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (name == "ransac_px" and v == 0):
                 raise ValueError(f"TrackerConfig.{name}: expected a finite number >= 0 (> 0 for ransac_px), got {v!r}")
@@ -93,7 +98,8 @@ class TrackerConfig:
     def pose(self) -> PoseConfig:
         return PoseConfig(ransac_px=float(self.ransac_px), ransac_iterations=self.ransac_iterations,
                           refine=self.refine, prediction_hypothesis=self.prediction_hypothesis,
-                          two_sided=self.two_sided)
+                          two_sided=self.two_sided, gate_deg=self.gate_deg or math.inf,
+                          gate_m=self.gate_m or math.inf)
 
     @property
     def features(self) -> FeatureConfig:
@@ -283,17 +289,21 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
         if cfg.two_sided:
             has_depth |= np.all(np.isfinite(xyz_new[m0[matched]]), 1)
         ia = matched[has_depth]                      # keyframe keypoints of the usable matches
-        T, inl = None, np.zeros(0, int)
+        T, inl, won = None, np.zeros(0, int), ""
         if len(ia):
             t0 = time.perf_counter()
             T, inl_mask, won = estimate_pose(kf.xyz[ia], xyz_new[m0[ia]], kf.feats.kpts[ia].astype(np.float64),
-                                             feats.kpts[m0[ia]].astype(np.float64), K, T_guess, cfg.pose)
+                                             feats.kpts[m0[ia]].astype(np.float64), K, T_guess, cfg.pose,
+                                             gate=cfg.motion == "imu" and not gap)
             inl = np.flatnonzero(inl_mask)
             ms_pnp = 1e3 * (time.perf_counter() - t0)
             if won == "prediction":
                 note = "pose from the motion prediction refined on its inliers (more than RANSAC's)"
         lost = T is None or len(inl) < cfg.min_inliers
         if lost:
+            if T is None and won == "gated":
+                note = note or (f"every pose hypothesis lay more than {cfg.gate_deg:g} deg / {cfg.gate_m:g} m "
+                                f"from the IMU prediction")
             note = note or (f"PnP failed ({len(ia)} matches with depth)" if T is None
                             else f"{len(inl)} inliers < {cfg.min_inliers}")
             note += "; pose = motion prediction from the previous pose"

@@ -39,6 +39,11 @@ class PoseConfig:
     prediction_hypothesis: bool = True
     two_sided: bool = True
     min_points: int = 6               # fewest points for a RANSAC run or an LM step
+    # a hypothesis further than this from an IMU prediction is rejected (with gate=True): a
+    # chi-square-free sanity gate, ~100x the IMU model's stated error over 0.3 s (0.03 deg, 6 mm),
+    # that catches the RANSAC poses of a wrong, self-consistent set of matches
+    gate_deg: float = 5.0
+    gate_m: float = 0.15
 
 
 def project(T: np.ndarray, X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -183,12 +188,24 @@ def _ransac(X: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: PoseConfig) -> np
     return T
 
 
+def deviation(T: np.ndarray, T_ref: np.ndarray) -> tuple[float, float]:
+    """(rotation deg, camera-centre m) between two keyframe -> new motions [4, 4]."""
+    D = T[:3, :3] @ T_ref[:3, :3].T
+    deg = float(np.degrees(np.arccos(np.clip((np.trace(D) - 1) / 2, -1.0, 1.0))))
+    c, c_ref = -T[:3, :3].T @ T[:3, 3], -T_ref[:3, :3].T @ T_ref[:3, 3]
+    return deg, float(np.linalg.norm(c - c_ref))
+
+
 def estimate_pose(X_kf: np.ndarray, X_new: np.ndarray, uv_kf: np.ndarray, uv_new: np.ndarray, K: np.ndarray,
-                  T_guess: np.ndarray, cfg: PoseConfig = PoseConfig()
+                  T_guess: np.ndarray, cfg: PoseConfig = PoseConfig(), gate: bool = False
                   ) -> tuple[np.ndarray | None, np.ndarray, str]:
     """(T [4, 4] keyframe -> new camera or None, inlier mask [M] bool, which hypothesis won:
-    "forward" / "reverse" / "prediction" / "") from M matches (shapes in the module docstring).
-    A match is an inlier when either direction with depth reprojects within ``cfg.ransac_px``."""
+    "forward" / "reverse" / "prediction"; "gated" when the gate rejected every hypothesis that
+    had enough inliers; "" when none had) from M matches (shapes in the module docstring).
+    A match is an inlier when either direction with depth reprojects within ``cfg.ransac_px``.
+
+    gate: T_guess is a measurement (an IMU increment, not a constant-velocity guess): a
+    hypothesis more than ``cfg.gate_deg`` / ``cfg.gate_m`` away from it is rejected."""
     X_kf, X_new = np.asarray(X_kf, np.float64), np.asarray(X_new, np.float64)
     uv_kf, uv_new = np.asarray(uv_kf, np.float64), np.asarray(uv_new, np.float64)
     K = np.asarray(K, np.float64)
@@ -208,10 +225,17 @@ def estimate_pose(X_kf: np.ndarray, X_new: np.ndarray, uv_kf: np.ndarray, uv_new
             hypotheses.append(("reverse", _inverse(T_b)))
     if cfg.prediction_hypothesis:
         hypotheses.append(("prediction", np.asarray(T_guess, np.float64)))
-    best = (None, np.zeros(M, bool), "")
+    best, gated = (None, np.zeros(M, bool), ""), False
     for name, T in hypotheses:
         T, fwd, rev = _polish(T, X_kf, X_new, uv_kf, uv_new, K, cfg)
         inl = fwd | rev
+        if gate and inl.sum() >= cfg.min_points:
+            deg, m = deviation(T, T_guess)
+            if deg > cfg.gate_deg or m > cfg.gate_m:
+                gated = True
+                continue
         if inl.sum() >= cfg.min_points and inl.sum() > best[1].sum():
             best = (T, inl, name)
+    if best[0] is None and gated:
+        return None, best[1], "gated"
     return best
