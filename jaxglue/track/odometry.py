@@ -9,9 +9,10 @@ For each new frame (every ``step``-th frame of the sequence):
    keyframe-to-new motion, and the new frame's keypoints back with its own depth (no prior in
    an IMU gap); with ``prior_covariance`` the prior also states the motion's covariance,
 3. matching keyframe -> new frame with the chosen matcher,
-4. PnP-RANSAC (OpenCV ``solvePnPRansac``, started at the prediction) on the keyframe's
-   back-projected keypoints, then a motion-only Levenberg-Marquardt refinement on the inliers
-   (``refine``),
+4. the pose (:func:`jaxglue.track.pose.estimate_pose`): matches with depth in the keyframe
+   (PnP) or in the new frame (projected back), hypotheses from RANSAC in each direction and
+   the motion prediction, each refined by LM on its inliers; the most inliers wins, and a pose
+   far from an IMU prediction is rejected (``gate_deg`` / ``gate_m``),
 5. a new keyframe when the inliers fall below ``keyframe_min_inliers`` or the median image
    motion of the inliers exceeds ``keyframe_max_parallax_px``.
 
