@@ -41,6 +41,9 @@ PRETRAINED = {
     "orb-prior-l2": "orb-prior-l2",   # ORB-256 features (ORB-SLAM front ends)
     # SIFT raw top-N, a prior with a stated covariance, the prior also in the assignment scores
     "sift-cov-ap": "sift-cov-ap",
+    # sift-cov-ap's recipe after homography pre-training, with the descriptor skip: the full
+    # recipe the cross-scene runs chose (docs/cross_scene.md)
+    "sift-homog-skip": "sift-homog-skip",
 }
 
 
