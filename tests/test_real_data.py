@@ -235,38 +235,22 @@ def test_shipped_orb_model_matches_real_pairs_better_than_mutual_nn(shared_data)
     assert blind.f1 > mnn.f1, (blind, mnn)
 
 
-def test_shipped_cross_scene_recipe_model_loads_and_beats_mutual_nn_on_raw_keypoints(shared_data):
+@pytest.mark.parametrize("name, skip", [("sift-cov-ap", False), ("sift-homog-skip", True)])
+def test_shipped_cross_scene_recipe_models_load_and_beat_mutual_nn_on_raw_keypoints(shared_data, name, skip):
     """sift-cov-ap: raw SIFT top-N, a prior that states its covariance, the prior in the
-    assignment scores; on the TUM sample (test frames) it beats mutual NN with and without
+    assignment scores; sift-homog-skip: the same after homography pre-training, with the
+    descriptor skip. On the TUM sample (test frames) each beats mutual NN with and without
     its prior."""
     from jaxglue import checkpoint
     from jaxglue.uncertainty import pose_covariance_for_error
 
-    folder = checkpoint.resolve("sift-cov-ap")
+    folder = checkpoint.resolve(name)
     assert sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) < 15e6
-    c = jaxglue.load("sift-cov-ap").config
-    assert (c.descriptor_dim, c.layers, c.assignment_prior, c.match_threshold) == (128, 2, True, 0.5)
-    data = checkpoint.read_metadata("sift-cov-ap")["extra"]["configs"]["data"]
+    c = jaxglue.load(name).config
+    assert (c.descriptor_dim, c.layers, c.assignment_prior, c.descriptor_skip, c.match_threshold) == (128, 2, True, skip, 0.5)
+    data = checkpoint.read_metadata(name)["extra"]["configs"]["data"]
     assert data["nms_radius"] == 0.0 and data["prior_covariance"] and data["dataset"] == "tum,eth3d"
-    model, blind, mnn = _tum_sample_counts(shared_data, "sift-cov-ap", FeatureConfig(nms_radius=0.0),
-                                           pose_cov=pose_covariance_for_error(1.0, 0.01))
-    assert model.f1 > mnn.f1 + 0.05 and model.recall > mnn.recall, (model, mnn)
-    assert blind.f1 > mnn.f1, (blind, mnn)
-
-
-def test_shipped_full_recipe_model_loads_and_beats_mutual_nn_on_raw_keypoints(shared_data):
-    """sift-homog-skip: homography pre-training, then sift-cov-ap's stage with the descriptor
-    skip; on the TUM sample (test frames) it beats mutual NN with and without its prior."""
-    from jaxglue import checkpoint
-    from jaxglue.uncertainty import pose_covariance_for_error
-
-    folder = checkpoint.resolve("sift-homog-skip")
-    assert sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) < 15e6
-    c = jaxglue.load("sift-homog-skip").config
-    assert (c.layers, c.assignment_prior, c.descriptor_skip, c.match_threshold) == (2, True, True, 0.5)
-    data = checkpoint.read_metadata("sift-homog-skip")["extra"]["configs"]["data"]
-    assert data["nms_radius"] == 0.0 and data["prior_covariance"] and data["dataset"] == "tum,eth3d"
-    model, blind, mnn = _tum_sample_counts(shared_data, "sift-homog-skip", FeatureConfig(nms_radius=0.0),
+    model, blind, mnn = _tum_sample_counts(shared_data, name, FeatureConfig(nms_radius=0.0),
                                            pose_cov=pose_covariance_for_error(1.0, 0.01))
     assert model.f1 > mnn.f1 + 0.05 and model.recall > mnn.recall, (model, mnn)
     assert blind.f1 > mnn.f1, (blind, mnn)
