@@ -26,7 +26,7 @@ Entry points: ``jaxglue.init(config, key)``, ``jaxglue.load(path)`` (a model or 
 """
 
 from jaxglue import attention, checks, geometry, imu, losses, precision, prior, sinkhorn, uncertainty
-from jaxglue.api import BUCKETS, MatchResult, init, match, match_batch
+from jaxglue.api import BUCKETS, MatchResult, init, match, match_batch, warmup
 from jaxglue.checkpoint import load, save
 from jaxglue.convert import from_superglue
 from jaxglue.imu import Preintegrated, preintegrate, preintegrate_with_covariance, relative_pose_covariance
@@ -38,7 +38,7 @@ from jaxglue.version import __version__
 
 __all__ = [
     "attention", "checks", "geometry", "imu", "losses", "precision", "prior", "sinkhorn", "uncertainty",
-    "BUCKETS", "MatchResult", "init", "match", "match_batch", "load", "save", "from_superglue",
+    "BUCKETS", "MatchResult", "init", "match", "match_batch", "warmup", "load", "save", "from_superglue",
     "Matcher", "MatcherConfig", "MatcherParams", "PairBatch",
     "Preintegrated", "preintegrate", "preintegrate_with_covariance", "relative_pose_covariance",
     "Prior", "prior_from_depth", "prior_from_epipolar", "prior_from_homography", "prior_from_keypoint_depth",

@@ -406,6 +406,59 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
                         None if log_P is None else np.asarray(log_P)[0], nA, nB)
 
 
+WARMUP_PRIORS = (None, "point", "covariance")
+
+
+def warmup(params: MatcherParams, counts: Sequence[int] = (512,), *, image_size=(480, 640),
+           prior: str | None = "point") -> dict[tuple[int, int], float]:
+    """Compile :func:`match` ahead of time for every pair of keypoint buckets that `counts`
+    fall into, so that a SLAM front end does not stall mid-sequence when a frame's keypoint
+    count first reaches a new bucket (each compile takes seconds on a CPU).
+
+    Args:
+      params: the model that will be called.
+      counts: keypoint counts to expect in either image (e.g. ``range(32, 513, 32)``); each
+        maps to its bucket (:data:`BUCKETS`), and every (bucket_A, bucket_B) pair is compiled.
+      image_size: keyword, (H, W) of the camera images.
+      prior: the kind of prior the calls will pass, since each compiles separately: None,
+        "point" (``prior_from_depth`` without ``pose_cov``) or "covariance" (with it).
+    Returns:
+      {(bucket_A, bucket_B): seconds of that first call} (compile + one match).
+    """
+    import time
+
+    from jaxglue.prior import prior_from_depth
+    from jaxglue.uncertainty import pose_covariance
+
+    if prior not in WARMUP_PRIORS:
+        raise ValueError(f"prior: expected one of {WARMUP_PRIORS}, got {prior!r}")
+    counts = list(counts)
+    if not counts or any(isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1 for n in counts):
+        raise ValueError(f"counts: expected keypoint counts >= 1, got {counts!r}")
+    H, W = _pair("image_size", image_size)
+    cfg = params.config
+    rng = np.random.default_rng(0)
+    K = np.array([[W, 0.0, (W - 1) / 2], [0.0, W, (H - 1) / 2], [0.0, 0.0, 1.0]], np.float32)
+    depth = np.full((H, W), 2.0, np.float32)
+    buckets = sorted({bucket_size(int(n)) for n in counts})
+    times = {}
+    for nA in buckets:
+        for nB in buckets:
+            kpts = [rng.uniform([0, 0], [W - 1, H - 1], (n, 2)).astype(np.float32) for n in (nA, nB)]
+            desc = [rng.normal(size=(n, cfg.descriptor_dim)).astype(np.float32) for n in (nA, nB)]
+            scores = ([np.ones(n, np.float32) for n in (nA, nB)]
+                      if cfg.keypoint_encoder and cfg.keypoint_scores == "detector" else None)
+            pr = None
+            if prior is not None:
+                pr = prior_from_depth(kpts[0], kpts[1], depth, depth, K, K, np.eye(4, dtype=np.float32),
+                                      size_A=(H, W), size_B=(H, W),
+                                      pose_cov=pose_covariance(1.0, 0.01) if prior == "covariance" else None)
+            t0 = time.perf_counter()
+            match(params, kpts, desc, pr, image_size=(H, W), scores=scores)
+            times[(nA, nB)] = time.perf_counter() - t0
+    return times
+
+
 def _crop_result(m0, m1, s0, s1, lp, nA: int, nB: int) -> MatchResult:
     """One padded pair's outputs (NumPy) cropped to its N_A / N_B keypoints."""
     log_P = None

@@ -581,3 +581,33 @@ def test_descriptor_skip_adds_the_scaled_cosine_to_the_scores(rng):
     assert np.isfinite(gs) and abs(gs) > 0
     with pytest.raises(ValueError, match="MatcherConfig.descriptor_skip_init"):
         jaxglue.MatcherConfig(descriptor_skip=True, descriptor_skip_init=0.0)
+
+
+def test_warmup_compiles_every_bucket_pair_so_later_calls_do_not():
+    from jaxglue.api import _match_padded
+    from jaxglue.prior import prior_from_depth
+    from jaxglue.uncertainty import pose_covariance
+
+    params = jaxglue.init(jaxglue.MatcherConfig(descriptor_dim=16, model_dim=32, layers=1, sinkhorn_iterations=5))
+    times = jaxglue.warmup(params, counts=(20, 50), image_size=(60, 80), prior="covariance")
+    assert set(times) == {(32, 32), (32, 64), (64, 32), (64, 64)} and all(t > 0 for t in times.values())
+    compiled = _match_padded._cache_size()
+    rng = np.random.default_rng(1)
+    K = np.array([[80.0, 0, 39.5], [0, 80.0, 29.5], [0, 0, 1]], np.float32)
+    for nA, nB in ((17, 45), (60, 3), (33, 64)):
+        kA = rng.uniform([0, 0], [79, 59], (nA, 2)).astype(np.float32)
+        kB = rng.uniform([0, 0], [79, 59], (nB, 2)).astype(np.float32)
+        T = np.eye(4, dtype=np.float32)
+        T[0, 3] = 0.05
+        pr = prior_from_depth(kA, kB, np.full((60, 80), 1.5, np.float32), np.full((60, 80), 1.5, np.float32), K, K, T,
+                              pose_cov=pose_covariance(0.5, 0.02))
+        jaxglue.match(params, (kA, kB), (rng.normal(size=(nA, 16)), rng.normal(size=(nB, 16))), pr, image_size=(60, 80))
+    assert _match_padded._cache_size() == compiled
+    # the measure sees a compile: a call the warm-up did not cover (bucket 128, no prior) adds one
+    k = rng.uniform([0, 0], [79, 59], (100, 2)).astype(np.float32)
+    jaxglue.match(params, (k, k), (rng.normal(size=(100, 16)),) * 2, image_size=(60, 80))
+    assert _match_padded._cache_size() == compiled + 1
+    with pytest.raises(ValueError, match="prior"):
+        jaxglue.warmup(params, prior="homography")
+    with pytest.raises(ValueError, match="counts"):
+        jaxglue.warmup(params, counts=())
