@@ -8,6 +8,7 @@ and config, none on repeated calls.
 from __future__ import annotations
 
 import math
+import time
 from functools import partial
 from typing import NamedTuple, Sequence
 
@@ -19,7 +20,8 @@ from jaxglue import checks
 from jaxglue.model import (MatcherConfig, MatcherParams, PairBatch, extract_matches, forward,
                            init_variables)
 from jaxglue.padding import BUCKETS, bucket_size, pad_rows
-from jaxglue.prior import Prior, no_motion_prior, pad_prior
+from jaxglue.prior import Prior, no_motion_prior, pad_prior, prior_from_depth
+from jaxglue.uncertainty import pose_covariance
 
 __all__ = ["BUCKETS", "MatchResult", "bucket_size", "init", "match", "match_batch", "pad_pair"]
 # Keypoints may lie this fraction of the image size outside it (undistortion can push them
@@ -425,11 +427,6 @@ def warmup(params: MatcherParams, counts: Sequence[int] = (512,), *, image_size=
     Returns:
       {(bucket_A, bucket_B): seconds of that first call} (compile + one match).
     """
-    import time
-
-    from jaxglue.prior import prior_from_depth
-    from jaxglue.uncertainty import pose_covariance
-
     if prior not in WARMUP_PRIORS:
         raise ValueError(f"prior: expected one of {WARMUP_PRIORS}, got {prior!r}")
     counts = list(counts)

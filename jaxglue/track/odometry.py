@@ -262,29 +262,25 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
             if k_prev != kf.k:
                 pose_cov = pose_cov + pose_covariance(cfg.odometry_std_deg, cfg.odometry_std_m)
         note, prior, ms_prior, ms_match, ms_pnp = "", None, 0.0, 0.0, 0.0
-        depth_new = None
+        # the new frame's depth serves the prior's B -> A warp, the pose step's reverse
+        # matches and a new keyframe; loaded once, outside the timing, as a camera delivers
+        # it with the image
+        depth_new = _depth_or_none(seq, k) if len(feats.kpts) else None
+        xyz_new = (_backproject(feats, depth_new, K) if depth_new is not None
+                   else np.full((len(feats.kpts), 3), np.nan))
         m0 = np.full(len(kf.feats.kpts), -1, np.int64)
         if len(feats.kpts) == 0 or len(kf.feats.kpts) == 0:
             note = "no keypoints in the new frame"
         else:
             uses_prior = not gap and getattr(matcher, "uses_prior", True)   # a descriptor matcher skips the warp
-            if uses_prior:
-                # both directions, as the model was trained: the new RGB-D frame's depth warps
-                # its keypoints back into the keyframe (without it only A -> B carries a prior);
-                # loaded outside the timing, as a camera delivers it with the image
-                depth_new = _depth_or_none(seq, k)
             t0 = time.perf_counter()
-            if uses_prior:
+            if uses_prior:   # both directions, as the model was trained
                 prior = prior_from_depth(kf.feats.kpts, feats.kpts, kf.depth, depth_new, K, K, T_guess,
                                          size_A=(H, W), size_B=(H, W), depth_mode="nearest", pose_cov=pose_cov)
             t1 = time.perf_counter()
             m0 = np.asarray(matcher(kf.feats, feats, prior, (H, W)))
             t2 = time.perf_counter()
             ms_prior, ms_match = 1e3 * (t1 - t0), 1e3 * (t2 - t1)
-        if cfg.two_sided and depth_new is None and len(feats.kpts):
-            depth_new = _depth_or_none(seq, k)      # with the image, as for the prior
-        xyz_new = (_backproject(feats, depth_new, K) if depth_new is not None and len(feats.kpts)
-                   else np.full((len(feats.kpts), 3), np.nan))
         matched = np.flatnonzero(m0 >= 0)
         has_depth = np.all(np.isfinite(kf.xyz[matched]), 1)
         if cfg.two_sided:
@@ -319,11 +315,8 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
                      "matches0": m0, "inlier0": inlier0}
         kf_used, new_kf = kf.k, False
         if lost or len(inl) < cfg.keyframe_min_inliers or _parallax(kf, feats, ia[inl], m0) > cfg.keyframe_max_parallax_px:
-            depth = depth_new if depth_new is not None else _depth_or_none(seq, k)
-            if depth is not None and len(feats.kpts):
-                xyz = xyz_new if depth_new is not None else _backproject(feats, depth, K)
-                if np.isfinite(xyz[:, 0]).sum() >= cfg.min_inliers:
-                    kf, new_kf = _Keyframe(k, pose, feats, xyz, depth), True
+            if depth_new is not None and np.isfinite(xyz_new[:, 0]).sum() >= cfg.min_inliers:
+                kf, new_kf = _Keyframe(k, pose, feats, xyz_new, depth_new), True
             if lost and not new_kf:
                 note += "; keyframe kept (too few keypoints with depth)"
         poses.append(pose)
