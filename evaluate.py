@@ -80,6 +80,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     o.add_argument("--out", default=None, help="output folder (default: runs/eval-<time>)")
     m.add_argument("--without-prior", action=argparse.BooleanOptionalAction, default=True,
                    help="also run every prior model with prior=None (its own row)")
+    m.add_argument("--two-pass", action="store_true",
+                   help="also run every prior model without a motion estimate in two passes (its own row): a "
+                        "fundamental matrix from its prior=None matches (RANSAC), then a second pass with that "
+                        "epipolar prior (jaxglue.two_pass)")
     o.add_argument("--viz", type=int, default=0, help="pictures per method (match pictures; attention for prior models)")
     o.add_argument("--seed", type=int, default=0, help="FLANN / prior-noise / RANSAC-order (repeats) seed")
     o.add_argument("--no-progress", action="store_true")
@@ -94,7 +98,7 @@ def main(argv=None) -> int:
         cfg = EvalConfig(threshold=args.threshold, guided_radii=tuple(args.guided_radius),
                          prior_noise=tuple(parse_noise_levels(args.prior_noise)), gt_support_px=args.gt_support_px,
                          pose_estimator=args.pose_estimator, pose_repeats=args.pose_repeats, viz=args.viz,
-                         without_prior=args.without_prior, protocol=args.protocol, seed=args.seed,
+                         without_prior=args.without_prior, two_pass=args.two_pass, protocol=args.protocol, seed=args.seed,
                          prior_covariance=args.prior_covariance)
         if args.limit is not None and args.limit < 1:
             raise ValueError(f"--limit: expected at least 1 pair, got {args.limit}")

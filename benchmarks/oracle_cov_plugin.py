@@ -13,6 +13,11 @@ normalisation, ``JAXGLUE_CKPT`` / ``JAXGLUE_THRESHOLD``), whose helpers it reuse
         --matcher jaxglue_cov=oracle_cov_plugin:match_depth_cov
 
 ``JAXGLUE_COV_SCALE`` (default 1) multiplies the stated variance: a mis-stated covariance.
+
+``match_two_pass``: no motion estimate at all (the oracle's prior pose, intrinsics and depth are
+not read): ``jaxglue.match_two_pass``, a fundamental matrix from the model's ``prior=None``
+matches, then a second pass with its epipolar prior (``--matcher jaxglue_2pass=oracle_cov_plugin:match_two_pass``).
+Only the keypoints are undistorted, as in every jaxglue row.
 """
 
 from __future__ import annotations
@@ -52,4 +57,27 @@ def match_depth_cov(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior)
     s1 = oracle.normalise_scores(prior.get("scores1"), n1)
     r = jaxglue.match(params, (k0, k1), (oracle.normalise_descriptors(desc0), oracle.normalise_descriptors(desc1)),
                       pr, image_size=(size0, size1), scores=(s0, s1))
+    return np.asarray(r.matches0, np.int64)
+
+
+def match_two_pass(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior):
+    import jaxglue
+
+    n0, n1 = len(kpts0), len(kpts1)
+    if n0 == 0 or n1 == 0:
+        return np.full(n0, -1, np.int64)
+    params = oracle.get_params("float32")
+    prior = prior or {}
+    size0 = (int(image_size0[0]), int(image_size0[1]))
+    size1 = (int(image_size1[0]), int(image_size1[1]))
+    k0, k1 = np.asarray(kpts0, np.float32), np.asarray(kpts1, np.float32)
+    if np.any(prior.get("dist0", 0)):
+        k0 = oracle._undistort_points(k0, prior["K0"], prior["dist0"])
+    if np.any(prior.get("dist1", 0)):
+        k1 = oracle._undistort_points(k1, prior["K1"], prior["dist1"])
+    s0 = oracle.normalise_scores(prior.get("scores0"), n0)
+    s1 = oracle.normalise_scores(prior.get("scores1"), n1)
+    r, _ = jaxglue.match_two_pass(params, (k0, k1),
+                                  (oracle.normalise_descriptors(desc0), oracle.normalise_descriptors(desc1)),
+                                  image_size=(size0, size1), scores=(s0, s1))
     return np.asarray(r.matches0, np.int64)

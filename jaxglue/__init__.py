@@ -22,7 +22,8 @@ with :mod:`jaxglue.estimation` (RANSAC pose / homography and their errors, AUC),
 
 Entry points: ``jaxglue.init(config, key)``, ``jaxglue.load(path)`` (a model or run folder, or
 "pretrained"), ``jaxglue.save(params, path)``, ``jaxglue.from_superglue(state_dict)``,
-``jaxglue.match(params, kpts, desc, prior, image_size=...)``.
+``jaxglue.match(params, kpts, desc, prior, image_size=...)``, and without a motion estimate
+``jaxglue.match_two_pass(params, kpts, desc, image_size=...)`` (:mod:`jaxglue.two_pass`).
 """
 
 from jaxglue import attention, checks, geometry, imu, losses, precision, prior, sinkhorn, uncertainty
@@ -31,17 +32,20 @@ from jaxglue.checkpoint import load, save
 from jaxglue.convert import from_superglue
 from jaxglue.imu import Preintegrated, preintegrate, preintegrate_with_covariance, relative_pose_covariance
 from jaxglue.model import Matcher, MatcherConfig, MatcherParams, PairBatch
-from jaxglue.prior import (Prior, prior_from_depth, prior_from_epipolar, prior_from_homography,
-                           prior_from_keypoint_depth, prior_from_warps)
+from jaxglue.prior import (Prior, prior_from_depth, prior_from_epipolar, prior_from_fundamental,
+                           prior_from_homography, prior_from_keypoint_depth, prior_from_warps)
+from jaxglue.two_pass import TwoPassConfig, TwoPassInfo, match_two_pass
 from jaxglue.uncertainty import pose_covariance
 from jaxglue.version import __version__
 
 __all__ = [
     "attention", "checks", "geometry", "imu", "losses", "precision", "prior", "sinkhorn", "uncertainty",
-    "BUCKETS", "MatchResult", "init", "match", "match_batch", "warmup", "load", "save", "from_superglue",
+    "BUCKETS", "MatchResult", "init", "match", "match_batch", "match_two_pass", "TwoPassConfig", "TwoPassInfo",
+    "warmup", "load", "save", "from_superglue",
     "Matcher", "MatcherConfig", "MatcherParams", "PairBatch",
     "Preintegrated", "preintegrate", "preintegrate_with_covariance", "relative_pose_covariance",
-    "Prior", "prior_from_depth", "prior_from_epipolar", "prior_from_homography", "prior_from_keypoint_depth",
+    "Prior", "prior_from_depth", "prior_from_epipolar", "prior_from_fundamental", "prior_from_homography",
+    "prior_from_keypoint_depth",
     "prior_from_warps", "pose_covariance",
     "__version__",
 ]

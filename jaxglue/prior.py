@@ -28,6 +28,7 @@ recompile.
 
 from __future__ import annotations
 
+import math
 from functools import partial
 from typing import NamedTuple
 
@@ -219,6 +220,40 @@ def assignment_log_prior(d2_AB: Array, valid_A: Array, d2_BA: Array, valid_B: Ar
     return -weight * total / jnp.maximum(vA + vB, 1.0)
 
 
+def fundamental_lines(kpts_A: Array, F_AB: Array, size_B) -> tuple[Array, Array, Array]:
+    """The line F_AB p_A in B of each keypoint of A, as a point and a metric (see :class:`Prior`).
+
+    Args:
+      kpts_A: [N, 2] pixels.  F_AB: [3, 3] with p_B^T F_AB p_A = 0 for corresponding pixels
+        (homogeneous; any scale, e.g. ``cv2.findFundamentalMat(p_A, p_B)``).
+      size_B: (H, W) of image B; the line distance is measured in B's normalised coordinates.
+
+    Returns:
+      pred: [N, 2] pixels, the point of each line closest to B's image centre; metric:
+      [N, 2, 2] rows [n; 0] with n the line's unit normal in normalised coordinates (so
+      d2 = (n . (x - pred))^2 is the squared normalised distance to the line); valid: [N] bool
+      (False: a degenerate line, e.g. a keypoint at the epipole; pred 0, metric identity).
+    """
+    kpts_A = jnp.asarray(kpts_A)
+    dtype = kpts_A.dtype
+    F_AB = jnp.asarray(F_AB, dtype)
+    wh = jnp.asarray(size_B, dtype)[::-1]
+    pA = jnp.concatenate([kpts_A, jnp.ones_like(kpts_A[:, :1])], -1)
+    lines = pA @ F_AB.T  # [N, 3]: a u + b v + c = 0 in B's pixels
+    # in normalised coordinates u = W x, v = H y: (a W) x + (b H) y + c = 0
+    ln = lines * jnp.concatenate([wh, jnp.ones((1,), dtype)])
+    nrm2 = jnp.sum(ln[:, :2] ** 2, -1)
+    ok = nrm2 > 1e-12 * jnp.maximum(jnp.sum(ln**2, -1), jnp.finfo(dtype).tiny)
+    inv = jax.lax.rsqrt(jnp.where(ok, nrm2, 1.0))
+    n, c = ln[:, :2] * inv[:, None], ln[:, 2] * inv                    # unit normal, offset
+    centre = jnp.full((2,), 0.5, dtype)
+    foot = centre - (n @ centre + c)[:, None] * n                       # [N, 2] normalised
+    metric = jnp.stack([n, jnp.zeros_like(n)], -2)                      # rows [n; 0]
+    ok = ok & jnp.all(jnp.isfinite(foot), -1) & jnp.all(jnp.isfinite(metric), (-2, -1))
+    eye = jnp.broadcast_to(jnp.eye(2, dtype=dtype), metric.shape)
+    return (jnp.where(ok[:, None], foot * wh, 0.0), jnp.where(ok[:, None, None], metric, eye), ok)
+
+
 def epipolar_lines(kpts_A: Array, K_A: Array, K_B: Array, T_AB: Array, size_B,
                    min_baseline: float = 1e-6) -> tuple[Array, Array, Array]:
     """The epipolar line in B of each keypoint of A, as a point and a metric (see :class:`Prior`).
@@ -237,25 +272,13 @@ def epipolar_lines(kpts_A: Array, K_A: Array, K_B: Array, T_AB: Array, size_B,
     kpts_A = jnp.asarray(kpts_A)
     dtype = kpts_A.dtype
     K_A, K_B, T_AB = (jnp.asarray(v, dtype) for v in (K_A, K_B, T_AB))
-    wh = jnp.asarray(size_B, dtype)[::-1]
-    F = fundamental_matrix(K_A, K_B, T_AB)
-    pA = jnp.concatenate([kpts_A, jnp.ones_like(kpts_A[:, :1])], -1)
-    lines = pA @ F.T  # [N, 3]: a u + b v + c = 0 in B's pixels
-    # in normalised coordinates u = W x, v = H y: (a W) x + (b H) y + c = 0
-    ln = lines * jnp.concatenate([wh, jnp.ones((1,), dtype)])
-    nrm2 = jnp.sum(ln[:, :2] ** 2, -1)
-    ok_line = nrm2 > 1e-12 * jnp.maximum(jnp.sum(ln**2, -1), jnp.finfo(dtype).tiny)
-    inv = jax.lax.rsqrt(jnp.where(ok_line, nrm2, 1.0))
-    n, c = ln[:, :2] * inv[:, None], ln[:, 2] * inv                    # unit normal, offset
-    centre = jnp.full((2,), 0.5, dtype)
-    foot = centre - (n @ centre + c)[:, None] * n                       # [N, 2] normalised
-    metric_line = jnp.stack([n, jnp.zeros_like(n)], -2)                 # rows [n; 0]
+    foot, metric_line, ok_line = fundamental_lines(kpts_A, fundamental_matrix(K_A, K_B, T_AB), size_B)
     # degenerate baseline: pure-rotation homography, a point prediction
     H_inf = K_B @ T_AB[:3, :3] @ jnp.linalg.inv(K_A)
     pred_h, ok_h = warp_points_homography(kpts_A, H_inf)
     rot_only = jnp.linalg.norm(T_AB[:3, 3]) <= min_baseline
     eye = jnp.broadcast_to(jnp.eye(2, dtype=dtype), metric_line.shape)
-    pred = jnp.where(rot_only, pred_h, foot * wh)
+    pred = jnp.where(rot_only, pred_h, foot)
     metric = jnp.where(rot_only, eye, metric_line)
     valid = (jnp.where(rot_only, ok_h, ok_line) & jnp.all(jnp.isfinite(pred), -1)
              & jnp.all(jnp.isfinite(metric), (-2, -1)))
@@ -572,6 +595,54 @@ def prior_from_epipolar(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_
     width = None if width is None else (width[0], width[2])
     shared = _as_arrays(dtype, K_A, K_B, T_AB, size_A, size_B) + (width,)
     out = _run_bucketed(_epipolar_core, (kpts_A,), (kpts_B,), shared, min_baseline=float(min_baseline))
+    return _make(kpts_A, kpts_B, out, size_A, size_B)
+
+
+@jax.jit
+def _fundamental_core(kpts_A, kpts_B, F_AB, size_A, size_B, band_px):
+    def side(kpts, F, size):
+        pred, metric, valid = fundamental_lines(kpts, F, size)
+        # band_px across the line, in the normalised units the metric measures: |n / (W, H)| per px
+        std = band_px * jnp.linalg.norm(metric[:, 0, :] / jnp.asarray(size, kpts.dtype)[::-1], axis=-1)
+        metric = jnp.where(valid[:, None, None], _band_metric(metric, std, jnp.asarray(False)), metric)
+        return pred, valid, metric
+
+    pred_AB, valid_A, metric_AB = side(kpts_A, F_AB, size_B)
+    pred_BA, valid_B, metric_BA = side(kpts_B, F_AB.T, size_A)
+    return pred_AB, valid_A, pred_BA, valid_B, metric_AB, metric_BA
+
+
+def prior_from_fundamental(kpts_A: Array, kpts_B: Array, F_AB: Array, size_A, size_B,
+                           band_px: float = 2.0) -> Prior:
+    """Prior from a fundamental matrix alone (no intrinsics, pose or depth): each keypoint's
+    epipolar line in the other image, as a band `band_px` pixels wide (one standard deviation
+    across the line).
+
+    kpts_A: [N_A, 2], kpts_B: [N_B, 2] pixels; F_AB: [3, 3] with p_B^T F_AB p_A = 0 (e.g.
+    ``cv2.findFundamentalMat(p_A, p_B)``, any scale); sizes (H, W). B's keypoints get the lines
+    F_AB^T p_B in A. :func:`jaxglue.two_pass.match_two_pass` builds it from the matches of a
+    first pass without a prior. A keypoint at the epipole gets an uninformative row.
+    """
+    dims: dict = {}
+    kpts_A = _check_kpts("kpts_A", kpts_A, dims, "N_A")
+    kpts_B = _check_kpts("kpts_B", kpts_B, dims, "N_B")
+    if checks.is_concrete(F_AB):
+        F = np.asarray(F_AB, np.float64)
+        if F.shape != (3, 3):
+            raise ValueError(f"F_AB: expected a [3, 3] fundamental matrix, got shape {F.shape}")
+        if not np.all(np.isfinite(F)):
+            raise ValueError("F_AB: contains NaN or inf")
+        if not np.any(F):
+            raise ValueError("F_AB: is all zeros (no epipolar geometry)")
+    if not (math.isfinite(band_px) and band_px > 0):
+        raise ValueError(f"band_px: expected a positive width in pixels, got {band_px!r}")
+    _check_size("size_A", size_A)
+    _check_size("size_B", size_B)
+    dtype = kpts_A.dtype
+    if checks.is_concrete(F_AB):  # scale-free: unit Frobenius norm keeps float32 well inside range
+        F_AB = np.asarray(F_AB, np.float64) / np.linalg.norm(np.asarray(F_AB, np.float64))
+    shared = _as_arrays(dtype, F_AB, size_A, size_B, band_px)
+    out = _run_bucketed(_fundamental_core, (kpts_A,), (kpts_B,), shared)
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 

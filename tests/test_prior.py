@@ -161,6 +161,48 @@ def test_epipolar_prior_zero_for_true_correspondences(rng, x64):
     np.testing.assert_allclose(pr.d2_AB[0], ref, rtol=1e-9, atol=1e-20)
 
 
+def test_fundamental_prior_is_the_epipolar_prior_as_a_band(rng, x64):
+    """From F alone (any scale), the same lines as prior_from_epipolar; the metric is scaled so
+    that a keypoint band_px pixels across its line has d2 = METRIC_SCALE (one standard deviation,
+    as a covariance metric encodes it)."""
+    from jaxglue.uncertainty import METRIC_SCALE
+    T_AB = np.asarray(g.se3(g.so3_exp(np.array([0.05, 0.1, -0.03])), [0.3, 0.05, 0.1]))
+    kpts_A, kpts_B = synthetic_scene(rng, T_AB)
+    F = -7.5 * np.asarray(g.fundamental_matrix(K, K, T_AB))  # the scale must not matter
+    band = 3.0
+    fp = P.prior_from_fundamental(kpts_A, kpts_B, F, SIZE, SIZE, band_px=band)
+    ep = P.prior_from_epipolar(kpts_A, kpts_B, K, K, T_AB, SIZE, SIZE)
+    assert fp.valid_A.all() and fp.valid_B.all()
+    np.testing.assert_allclose(fp.pred_AB, ep.pred_AB, atol=1e-6)
+    np.testing.assert_allclose(fp.pred_BA, ep.pred_BA, atol=1e-6)
+    assert np.diag(fp.d2_AB).max() < 1e-14 and np.diag(fp.d2_BA).max() < 1e-14
+    # move B's keypoint 0 band_px pixels along the pixel-space normal of A's keypoint 0's line
+    l = np.asarray(F) @ np.array([*kpts_A[0], 1.0])
+    m = l[:2] / np.linalg.norm(l[:2])
+    moved = kpts_B.copy()
+    moved[0] = kpts_B[0] + band * m
+    fp2 = P.prior_from_fundamental(kpts_A, moved, F, SIZE, SIZE, band_px=band)
+    np.testing.assert_allclose(fp2.d2_AB[0, 0], METRIC_SCALE, rtol=1e-6)
+    # d2 of the band is the epipolar d2 over (std in normalised units)^2, times METRIC_SCALE
+    ratio = np.asarray(fp.d2_AB)[0] / np.maximum(np.asarray(ep.d2_AB)[0], 1e-30)
+    assert np.ptp(ratio[np.asarray(ep.d2_AB)[0] > 1e-8]) < 1e-6 * ratio.max()
+
+
+def test_fundamental_prior_bad_input():
+    kp = np.array([[10.0, 10.0], [100.0, 50.0]])
+    F = np.asarray(g.fundamental_matrix(K, K, g.se3(np.eye(3), [0.2, 0, 0])))
+    with pytest.raises(ValueError, match=r"F_AB: expected a \[3, 3\]"):
+        P.prior_from_fundamental(kp, kp, F[:2], SIZE, SIZE)
+    with pytest.raises(ValueError, match="F_AB: contains NaN"):
+        P.prior_from_fundamental(kp, kp, np.full((3, 3), np.nan), SIZE, SIZE)
+    with pytest.raises(ValueError, match="F_AB: is all zeros"):
+        P.prior_from_fundamental(kp, kp, np.zeros((3, 3)), SIZE, SIZE)
+    with pytest.raises(ValueError, match="band_px"):
+        P.prior_from_fundamental(kp, kp, F, SIZE, SIZE, band_px=0.0)
+    with pytest.raises(ValueError, match="kpts_B"):
+        P.prior_from_fundamental(kp, kp[:, :1], F, SIZE, SIZE)
+
+
 def test_epipolar_prior_pure_rotation_falls_back_to_homography(rng, x64):
     T_AB = np.asarray(g.se3(g.so3_exp(np.array([0.05, 0.1, -0.03])), np.zeros(3)))
     kpts_A, kpts_B = synthetic_scene(rng, T_AB)

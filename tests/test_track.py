@@ -199,6 +199,16 @@ def test_tracker_with_the_shipped_model_and_its_prior(syn):
     assert all(r.with_prior for r in res.records[1:])
     none = track(syn, make_matcher("jaxglue-noprior", params), TrackerConfig(step=3))
     assert not any(r.with_prior for r in none.records[1:])
+    # without any motion prior, two passes (geometry from the first) keep the track as well
+    two = track(syn, make_matcher("jaxglue-2pass", params), TrackerConfig(step=3))
+    assert not any(r.with_prior for r in two.records[1:])
+    assert two.losses == 0 and ate_rmse(two.poses, two.gt) < 0.02
+    # an IMU gap: the jaxglue matcher falls back to two passes and does not lose the frames
+    gaps = {6, 9}
+    gapped = track(syn, make_matcher("jaxglue", params), TrackerConfig(step=3), imu_gaps=gaps)
+    by_frame = {r.frame: r for r in gapped.records}
+    assert all(not by_frame[k].with_prior and not by_frame[k].lost for k in gaps)
+    assert gapped.losses == 0 and ate_rmse(gapped.poses, gapped.gt) < 0.02
 
 
 def test_a_blank_frame_is_lost_and_an_imu_gap_is_survived(syn_dir, tmp_path):

@@ -14,7 +14,7 @@ from jaxglue.data import DataError
 from jaxglue.data.splits import DATASETS, ConcatDataset, DataConfig, Subset, build_splits
 from jaxglue.evaluation.config import EvalConfig, EvaluationError
 from jaxglue.evaluation.report import write_outputs
-from jaxglue.evaluation.run import baseline_methods, evaluate, model_method
+from jaxglue.evaluation.run import baseline_methods, evaluate, model_method, two_pass_method
 from jaxglue.features import DESCRIPTOR_DIM
 from jaxglue.model import MatcherParams
 from jaxglue.precision import cpu_info, describe_compute_dtype, resolve_compute_dtype
@@ -152,6 +152,8 @@ def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, lim
     if cfg.without_prior:
         methods += [model_method(f"{n} prior=None", p, use_prior=False)
                     for n, (_, p, _) in zip(names, loaded) if p.config.uses_prior]
+    if cfg.two_pass:
+        methods += [two_pass_method(f"{n} two-pass", p) for n, (_, p, _) in zip(names, loaded) if p.config.uses_prior]
     methods += baseline_methods(cfg)
     res = evaluate(methods, ds, cfg, out_dir, progress, log)
     meta = {"jaxglue_version": __version__, "dataset": dcfg.dataset, "split": split, "protocol": cfg.protocol,

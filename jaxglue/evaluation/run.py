@@ -25,6 +25,7 @@ from jaxglue.model import MatcherParams
 from jaxglue.prior import Prior, prior_from_homography, prior_from_keypoint_depth
 from jaxglue.uncertainty import pose_covariance_for_error
 from jaxglue.protocol import Protocol
+from jaxglue.two_pass import TwoPassConfig, match_two_pass
 
 
 # ----------------------------------------------------------------------------- methods
@@ -53,6 +54,21 @@ def model_method(name: str, params: MatcherParams, use_prior: bool = True) -> Me
         return r.matches0, r.matching_scores0
 
     return Method(name, run, with_prior, params)
+
+
+def two_pass_method(name: str, params: MatcherParams, config: TwoPassConfig | None = None) -> Method:
+    """A prior model without a motion estimate, matched in two passes
+    (:func:`jaxglue.two_pass.match_two_pass`: F from the first pass's matches at the model's
+    threshold, then its epipolar prior); the evaluation's prior is not used."""
+    config = config or TwoPassConfig(first_threshold=params.config.match_threshold)
+
+    def run(pair: EvalPair, pp: Prior | None):
+        r, _ = match_two_pass(params, (pair.feats0.kpts, pair.feats1.kpts), (pair.feats0.desc, pair.feats1.desc),
+                              image_size=(pair.size0, pair.size1), scores=(pair.feats0.scores, pair.feats1.scores),
+                              threshold=0.0, config=config)
+        return r.matches0, r.matching_scores0
+
+    return Method(name, run, False, params)
 
 
 def method_threshold(m: Method, cfg: EvalConfig) -> float | None:

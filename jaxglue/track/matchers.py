@@ -5,8 +5,12 @@ motion prior for the pair (a :class:`~jaxglue.prior.Prior` or None when the moti
 missing, e.g. an IMU gap) and the image size (H, W), and returns ``matches0 [N_A]`` int (-1 =
 unmatched). Names (``MATCHERS``):
 
-* ``jaxglue``: :func:`jaxglue.match` with the prior (``prior=None`` when it is missing).
-* ``jaxglue-noprior``: the same model, always ``prior=None``.
+* ``jaxglue``: :func:`jaxglue.match` with the prior; when it is missing (an IMU gap),
+  :func:`jaxglue.match_two_pass` (geometry from a first pass without a prior, then its
+  epipolar prior).
+* ``jaxglue-2pass``: the same model, never the motion prior: always
+  :func:`jaxglue.match_two_pass` (tracking without an IMU).
+* ``jaxglue-noprior``: the same model, always ``prior=None`` in one pass.
 * ``mnn``: mutual nearest neighbour in descriptor space.
 * ``flann``: FLANN 2-NN with Lowe's ratio test at 0.7 (not one-to-one).
 * ``guided7`` / ``guided15``: nearest descriptor within 7 / 15 px of the prior's prediction
@@ -24,27 +28,36 @@ from jaxglue.api import match as jaxglue_match
 from jaxglue.features import Features
 from jaxglue.model import MatcherParams
 from jaxglue.prior import Prior
+from jaxglue.two_pass import match_two_pass
 
-MATCHERS = ("jaxglue", "jaxglue-noprior", "mnn", "flann", "guided7", "guided15")
-NEEDS_MODEL = ("jaxglue", "jaxglue-noprior")
+MATCHERS = ("jaxglue", "jaxglue-2pass", "jaxglue-noprior", "mnn", "flann", "guided7", "guided15")
+NEEDS_MODEL = ("jaxglue", "jaxglue-2pass", "jaxglue-noprior")
 
 
 @dataclasses.dataclass(frozen=True)
 class JaxglueMatcher:
-    """The learned matcher; ``use_prior=False`` is ``prior=None`` on every pair."""
+    """The learned matcher. ``use_prior=False`` ignores the motion prior on every pair; a pair
+    without one is matched in two passes (:func:`jaxglue.match_two_pass`) when ``two_pass``,
+    else with ``prior=None``."""
 
     params: MatcherParams
     use_prior: bool = True
     threshold: float | None = None   # None: the model's match_threshold
     name: str = "jaxglue"
+    two_pass: bool = True
 
     @property
     def uses_prior(self) -> bool:
         return self.use_prior
 
     def __call__(self, fa: Features, fb: Features, prior: Prior | None, size: tuple[int, int]) -> np.ndarray:
-        res = jaxglue_match(self.params, (fa.kpts, fb.kpts), (fa.desc, fb.desc),
-                            prior if self.use_prior else None, image_size=size, threshold=self.threshold)
+        prior = prior if self.use_prior else None
+        if prior is None and self.two_pass and self.params.config.uses_prior:
+            res, _ = match_two_pass(self.params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), image_size=size,
+                                    threshold=self.threshold)
+        else:
+            res = jaxglue_match(self.params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), prior, image_size=size,
+                                threshold=self.threshold)
         return np.asarray(res.matches0, np.int64)
 
 
@@ -84,7 +97,8 @@ def make_matcher(name: str, params: MatcherParams | None = None, threshold: floa
     if name in NEEDS_MODEL:
         if params is None:
             raise ValueError(f"matcher {name!r}: needs model params (jaxglue.load(...))")
-        return JaxglueMatcher(params, use_prior=name == "jaxglue", threshold=threshold, name=name)
+        return JaxglueMatcher(params, use_prior=name == "jaxglue", threshold=threshold, name=name,
+                              two_pass=name != "jaxglue-noprior")
     if name in ("mnn", "flann"):
         return DescriptorMatcher(name, name=name)
     return GuidedMatcher(float(name.removeprefix("guided")), name=name)

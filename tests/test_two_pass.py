@@ -1,0 +1,103 @@
+"""Two-pass matching without a motion estimate (jaxglue.two_pass): geometry from the first
+pass's matches, then its epipolar prior."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import jaxglue
+from jaxglue import geometry as g
+from jaxglue.two_pass import TwoPassConfig, fit_fundamental, match_two_pass
+
+SIZE = (480, 640)
+K = np.array([[520.0, 0, 320.0], [0, 515.0, 240.0], [0, 0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def params():
+    return jaxglue.load("sift-homog-skip").with_compute_dtype("float32")
+
+
+def scene(rng, n=150, twins=60, noise=0.35):
+    """A 3D scene seen by two cameras (known F), SIFT-like descriptors that differ between the
+    views by `noise`, and `twins` look-alikes in B: copies of the descriptor of one of B's true
+    keypoints at a random place (repeated texture), which descriptors alone cannot tell apart."""
+    T_AB = np.asarray(g.se3(g.so3_exp(np.array([0.02, -0.08, 0.01])), [0.25, 0.02, 0.05]))
+    X = rng.uniform([-2, -1.5, 2.5], [2, 1.5, 7], size=(4 * n, 3))
+    pA, _ = g.project(K, X)
+    pB, _ = g.project(K, g.se3_apply(T_AB, X))
+    pA, pB = np.asarray(pA), np.asarray(pB)
+    inside = np.all((pA > 5) & (pA < [635, 475]) & (pB > 5) & (pB < [635, 475]), 1)
+    pA, pB = pA[inside][:n], pB[inside][:n]
+    d = rng.gamma(0.6, size=(n, 128))
+    dA = d + noise * rng.gamma(0.6, size=d.shape)
+    dB = d + noise * rng.gamma(0.6, size=d.shape)
+    src = rng.choice(n, twins, replace=False)
+    # each look-alike sits 15-30 px from its original, across the original's epipolar line:
+    # as close as repeated texture is, and far from the line
+    F = np.asarray(g.fundamental_matrix(K, K, T_AB))
+    lines = np.concatenate([pA[src], np.ones((twins, 1))], 1) @ F.T
+    normal = lines[:, :2] / np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+    twin_at = np.clip(pB[src] + rng.choice([-1, 1], (twins, 1)) * rng.uniform(15, 30, (twins, 1)) * normal,
+                      2, [637, 477])
+    kB = np.concatenate([pB, twin_at]).astype(np.float32)
+    eB = np.concatenate([dB, dB[src]]).astype(np.float32)
+    # shuffle B so that index i of A is not index i of B
+    perm = rng.permutation(len(kB))
+    truth = np.argsort(perm)[:n]
+    return pA.astype(np.float32), kB[perm], dA.astype(np.float32), eB[perm], truth, src, F
+
+
+def line_distance_px(F, pA, pB):
+    """|p_B^T F p_A| / |(F p_A)_{1,2}|: pixels from B's point to A's epipolar line."""
+    l = np.concatenate([pA, np.ones((len(pA), 1))], 1) @ np.asarray(F, np.float64).T
+    return np.abs(np.sum(l[:, :2] * pB, 1) + l[:, 2]) / np.linalg.norm(l[:, :2], axis=1)
+
+
+def test_two_pass_recovers_the_geometry_and_resolves_look_alikes(params, rng):
+    kA, kB, dA, dB, truth, twinned, _ = scene(rng)
+    res, info = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE)
+    assert info.second_pass and info.reason == ""
+    assert info.inliers >= 15 and info.first_matches >= info.inliers
+    # the fitted F explains the true correspondences to ~1 px
+    assert np.median(line_distance_px(info.F_AB, kA, kB[truth])) < 1.0
+    correct = lambda m, idx: int(np.sum(m[idx] == truth[idx]))  # noqa: E731
+    wrong = lambda m: int(np.sum((m >= 0) & (m != truth)))  # noqa: E731
+    first, second = info.first.matches0, res.matches0
+    # keypoints with a look-alike: the first pass cannot tell them apart, the line can
+    # (measured: 34-40 of 60 right in the first pass, 60 in the second, over 4 seeds)
+    assert correct(first, twinned) <= 0.8 * len(twinned)
+    assert correct(second, twinned) >= 0.95 * len(twinned)
+    assert correct(second, np.arange(len(kA))) > correct(first, np.arange(len(kA)))
+    assert wrong(second) <= 3 < wrong(first)
+    # the same call twice: the same answer (RANSAC is seeded)
+    res2, info2 = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE)
+    np.testing.assert_array_equal(res.matches0, res2.matches0)
+    np.testing.assert_allclose(info.F_AB, info2.F_AB)
+
+
+def test_two_pass_falls_back_to_the_first_pass_and_says_why(params, rng):
+    kA, kB, dA, dB, *_ = scene(rng, n=10, twins=5)
+    res, info = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE)
+    assert not info.second_pass and info.F_AB is None
+    assert "min_inliers=15" in info.reason
+    np.testing.assert_array_equal(res.matches0, info.first.matches0)
+    np.testing.assert_array_equal(res.matches0, jaxglue.match(params, (kA, kB), (dA, dB), image_size=SIZE).matches0)
+
+
+def test_two_pass_bad_input(params, rng):
+    kA, kB, dA, dB, *_ = scene(rng, n=20, twins=0)
+    with pytest.raises(ValueError, match="TwoPassConfig.min_inliers"):
+        TwoPassConfig(min_inliers=5)
+    with pytest.raises(ValueError, match="TwoPassConfig.band_px"):
+        TwoPassConfig(band_px=0)
+    with pytest.raises(TypeError, match="params"):
+        match_two_pass({}, (kA, kB), (dA, dB), image_size=SIZE)
+    no_prior = jaxglue.init(jaxglue.MatcherConfig(attention="none"))
+    with pytest.raises(ValueError, match="no prior"):
+        match_two_pass(no_prior, (kA, kB), (dA, dB), image_size=SIZE)
+    with pytest.raises(ValueError, match="pts_A, pts_B"):
+        fit_fundamental(kA, kB[:-1])
+    F, inl = fit_fundamental(kA[:5], kB[:5])
+    assert F is None and not inl.any()
