@@ -193,16 +193,18 @@ def test_shipped_orb_model_loads_and_fits_the_size_budget():
     assert checkpoint.read_metadata("orb-prior-l2")["extra"]["configs"]["data"]["extractor"] == "orb"
 
 
-def _tum_sample_counts(shared_data, name: str, fcfg: FeatureConfig, pose_cov=None):
+def _tum_sample_counts(shared_data, name: str, fcfg: FeatureConfig, pose_cov=None, two_pass: bool = False):
     """(with prior, prior=None, mutual NN) match counts of the shipped model `name` on five pairs
     of the TUM sample (test frames, never trained on), labelled with the refined GT pose as in the
     evaluation, at a 1 deg / 1 cm prior error: the README's quick start (`pose_cov`: the prior
-    states that covariance)."""
+    states that covariance). `two_pass`: also the counts of jaxglue.match_two_pass (no motion
+    estimate) and each pair's median distance (px) of GT matches to the lines of its F."""
     from jaxglue.metrics import MatchCounts, match_counts
 
     seq = read_tum(shared_data / "tum_fr1_rpy")[0]
     params = jaxglue.load(name)
-    model, blind, mnn = MatchCounts(0, 0, 0), MatchCounts(0, 0, 0), MatchCounts(0, 0, 0)
+    model, blind, mnn, two = MatchCounts(0, 0, 0), MatchCounts(0, 0, 0), MatchCounts(0, 0, 0), MatchCounts(0, 0, 0)
+    line_px = []
     rng = np.random.default_rng(0)
     for i, j in ((5, 6), (20, 23), (40, 45), (60, 62), (75, 80)):
         fa, fb = extract(seq.image(i), fcfg), extract(seq.image(j), fcfg)
@@ -220,6 +222,17 @@ def _tum_sample_counts(shared_data, name: str, fcfg: FeatureConfig, pose_cov=Non
         r = jaxglue.match(params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), None, image_size=seq.image_size)
         blind = blind + match_counts(r.matches0, gt.matches0)
         mnn = mnn + match_counts(m_nn, gt.matches0)
+        if two_pass:
+            r, info = jaxglue.match_two_pass(params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), image_size=seq.image_size)
+            assert info.second_pass, info.reason
+            two = two + match_counts(r.matches0, gt.matches0)
+            ok = gt.matches0 >= 0
+            lines = np.concatenate([fa.kpts[ok], np.ones((ok.sum(), 1))], 1) @ info.F_AB.T
+            pb = fb.kpts[gt.matches0[ok]]
+            line_px.append(float(np.median(np.abs(np.sum(lines[:, :2] * pb, 1) + lines[:, 2])
+                                           / np.linalg.norm(lines[:, :2], axis=1))))
+    if two_pass:
+        return model, blind, mnn, two, line_px
     return model, blind, mnn
 
 
@@ -254,3 +267,16 @@ def test_shipped_cross_scene_recipe_models_load_and_beat_mutual_nn_on_raw_keypoi
                                            pose_cov=pose_covariance_for_error(1.0, 0.01))
     assert model.f1 > mnn.f1 + 0.05 and model.recall > mnn.recall, (model, mnn)
     assert blind.f1 > mnn.f1, (blind, mnn)
+
+
+def test_two_passes_without_a_motion_estimate_beat_one_pass_and_mutual_nn(shared_data):
+    """jaxglue.match_two_pass on the TUM sample's real pairs (test frames): the F it fits to the
+    first pass's matches holds the GT matches within ~1 px of their lines, and the second pass,
+    with nothing but keypoints and descriptors, beats prior=None and mutual NN."""
+    model, blind, mnn, two, line_px = _tum_sample_counts(shared_data, "sift-homog-skip", FeatureConfig(nms_radius=0.0),
+                                                         two_pass=True)
+    assert max(line_px) < 1.5, line_px
+    # measured: F1 0.820 vs 0.803, recall 0.889 vs 0.821 (these labels count every wrong match as
+    # an FP; on the 200 TUM test pairs under the standard protocol it is 88.1 vs 84.2)
+    assert two.f1 > blind.f1 + 0.01 and two.recall > blind.recall + 0.05, (two, blind)
+    assert two.f1 > mnn.f1 + 0.05, (two, mnn)
