@@ -81,9 +81,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     m.add_argument("--without-prior", action=argparse.BooleanOptionalAction, default=True,
                    help="also run every prior model with prior=None (its own row)")
     m.add_argument("--two-pass", action="store_true",
-                   help="also run every prior model without a motion estimate in two passes (its own row): a "
-                        "fundamental matrix from its prior=None matches (RANSAC), then a second pass with that "
-                        "epipolar prior (jaxglue.two_pass)")
+                   help="also run every prior model without a motion estimate in two passes (jaxglue.two_pass), two "
+                        "rows: 'two-pass', a fundamental matrix from its prior=None matches (RANSAC), then a second "
+                        "pass with that epipolar prior; 'two-pass +depth', a PnP pose from them with the keypoints' "
+                        "depths (RGB-D pairs; F elsewhere), then that point prior")
     o.add_argument("--viz", type=int, default=0, help="pictures per method (match pictures; attention for prior models)")
     o.add_argument("--seed", type=int, default=0, help="FLANN / prior-noise / RANSAC-order (repeats) seed")
     o.add_argument("--no-progress", action="store_true")

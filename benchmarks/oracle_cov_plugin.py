@@ -17,7 +17,10 @@ normalisation, ``JAXGLUE_CKPT`` / ``JAXGLUE_THRESHOLD``), whose helpers it reuse
 ``match_two_pass``: no motion estimate at all (the oracle's prior pose, intrinsics and depth are
 not read): ``jaxglue.match_two_pass``, a fundamental matrix from the model's ``prior=None``
 matches, then a second pass with its epipolar prior (``--matcher jaxglue_2pass=oracle_cov_plugin:match_two_pass``).
-Only the keypoints are undistorted, as in every jaxglue row.
+Only the keypoints are undistorted, as in every jaxglue row. ``match_two_pass_depth``: the same
+with the oracle's depth maps (undistorted, sampled at the keypoints, nearest) and intrinsics, so
+the geometry is a PnP pose and the second pass gets a point prior; the oracle's prior pose is
+still not read (``--matcher jaxglue_2pass_d=oracle_cov_plugin:match_two_pass_depth``).
 """
 
 from __future__ import annotations
@@ -61,7 +64,16 @@ def match_depth_cov(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior)
 
 
 def match_two_pass(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior):
+    return _two_pass(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior, with_depth=False)
+
+
+def match_two_pass_depth(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior):
+    return _two_pass(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior, with_depth=True)
+
+
+def _two_pass(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior, with_depth):
     import jaxglue
+    from jaxglue.geometry import sample_depth
 
     n0, n1 = len(kpts0), len(kpts1)
     if n0 == 0 or n1 == 0:
@@ -71,13 +83,22 @@ def match_two_pass(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior):
     size0 = (int(image_size0[0]), int(image_size0[1]))
     size1 = (int(image_size1[0]), int(image_size1[1]))
     k0, k1 = np.asarray(kpts0, np.float32), np.asarray(kpts1, np.float32)
+    d0, d1 = prior.get("depth0"), prior.get("depth1")
     if np.any(prior.get("dist0", 0)):
         k0 = oracle._undistort_points(k0, prior["K0"], prior["dist0"])
+        d0 = None if d0 is None else oracle._undistort_depth(d0, prior["K0"], prior["dist0"])
     if np.any(prior.get("dist1", 0)):
         k1 = oracle._undistort_points(k1, prior["K1"], prior["dist1"])
+        d1 = None if d1 is None else oracle._undistort_depth(d1, prior["K1"], prior["dist1"])
+    geo = {}
+    if with_depth:
+        z0 = np.asarray(sample_depth(np.asarray(d0, np.float32), k0, "nearest")[0], np.float32)
+        z1 = np.asarray(sample_depth(np.asarray(d1, np.float32), k1, "nearest")[0], np.float32)
+        geo = dict(depth=(np.nan_to_num(z0), np.nan_to_num(z1)),
+                   K=(np.asarray(prior["K0"], np.float32), np.asarray(prior["K1"], np.float32)))
     s0 = oracle.normalise_scores(prior.get("scores0"), n0)
     s1 = oracle.normalise_scores(prior.get("scores1"), n1)
     r, _ = jaxglue.match_two_pass(params, (k0, k1),
                                   (oracle.normalise_descriptors(desc0), oracle.normalise_descriptors(desc1)),
-                                  image_size=(size0, size1), scores=(s0, s1))
+                                  image_size=(size0, size1), scores=(s0, s1), **geo)
     return np.asarray(r.matches0, np.int64)

@@ -6,14 +6,21 @@ and the model is little better than its descriptors. Geometry does not depend on
 so the classical remedy (guided matching, Hartley & Zisserman 11.8) carries over:
 
 1. match without a prior (``jaxglue.match(..., prior=None)``);
-2. fit a fundamental matrix to those matches with RANSAC (OpenCV's MAGSAC++);
-3. match again with the epipolar prior of that F (:func:`jaxglue.prior.prior_from_fundamental`):
-   each keypoint's line in the other image, as a band a few pixels wide.
+2. fit the geometry to those matches with RANSAC:
+   - keypoints and descriptors only: a fundamental matrix (OpenCV's MAGSAC++);
+   - with depth at the keypoints and intrinsics (RGB-D, stereo, SLAM map points): the motion
+     itself, by PnP (OpenCV's AP3P RANSAC, then Levenberg-Marquardt on the inliers);
+3. match again with that geometry as the prior:
+   - F: :func:`jaxglue.prior.prior_from_fundamental`, each keypoint's epipolar line in the
+     other image as a band a few pixels wide;
+   - a pose: :func:`jaxglue.prior.prior_from_keypoint_depth`, each keypoint's predicted
+     position, with the width a small stated pose error gives it. A point is a stronger prior
+     than a line.
 
-Nothing but the keypoints and descriptors is needed (no intrinsics, pose or depth). When the
-first pass gives too few matches or RANSAC too few inliers, the first pass's result is returned
-and :class:`TwoPassInfo` says why. The second pass costs one more ``match`` call (the same
-compiled code as a call with an epipolar prior) plus ~1-5 ms of RANSAC.
+When the first pass gives too few matches or RANSAC too few inliers, the first pass's result is
+returned and :class:`TwoPassInfo` says why (with depth, PnP failing falls back to F first). The
+second pass costs one more ``match`` call (the compiled code of a call with that kind of prior)
+plus a few ms of RANSAC.
 """
 
 from __future__ import annotations
@@ -26,7 +33,9 @@ import numpy as np
 
 from jaxglue.api import MatchResult, _image_sizes, match
 from jaxglue.model import MatcherParams
-from jaxglue.prior import prior_from_fundamental
+from jaxglue import checks
+from jaxglue.prior import prior_from_fundamental, prior_from_keypoint_depth
+from jaxglue.uncertainty import pose_covariance
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +51,11 @@ class TwoPassConfig:
     # fewer first-pass matches or RANSAC inliers than this: the first pass is the answer
     min_inliers: int = 15
     band_px: float = 2.0            # the epipolar band's standard deviation across the line (px)
+    # with depth: PnP inlier threshold (px), and the pose error per axis the second pass's prior
+    # states (pose_cov): PnP on 100+ inliers is good to a few tenths of a degree
+    pnp_px: float = 3.0
+    pose_std_deg: float = 0.2
+    pose_std_m: float = 0.005
 
     def __post_init__(self):
         def need(cond, field, what):
@@ -55,22 +69,29 @@ class TwoPassConfig:
         need(self.ransac_iterations >= 1, "ransac_iterations", "at least 1")
         need(self.min_inliers >= 8, "min_inliers", "at least 8 (a fundamental matrix needs 7-8 matches)")
         need(self.band_px > 0, "band_px", "a positive width in pixels")
+        need(self.pnp_px > 0, "pnp_px", "a positive distance in pixels")
+        need(self.pose_std_deg > 0, "pose_std_deg", "a positive angle in degrees")
+        need(self.pose_std_m > 0, "pose_std_m", "a positive distance in metres")
 
 
 class TwoPassInfo(NamedTuple):
     """What the two passes did.
 
     second_pass: whether the returned matches are the second pass's.
+    geometry: "pose" (PnP with depth), "fundamental" or "" (no second pass).
     F_AB: [3, 3] the fundamental matrix (p_B^T F p_A = 0) that built the second pass's prior,
-      None if there was no second pass.
+      None otherwise.
+    T_AB: [4, 4] the PnP motion (X_B = R X_A + t) that built it, None otherwise.
     first_matches: the first pass's match count (above ``first_threshold``).
     inliers: RANSAC inliers among them (0 if RANSAC did not run).
-    reason: why there was no second pass ("" if there was one).
+    reason: why there was no second pass, or why PnP gave way to F ("" otherwise).
     first: the first pass's :class:`~jaxglue.api.MatchResult`.
     """
 
     second_pass: bool
+    geometry: str
     F_AB: np.ndarray | None
+    T_AB: np.ndarray | None
     first_matches: int
     inliers: int
     reason: str
@@ -97,15 +118,61 @@ def fit_fundamental(pts_A: np.ndarray, pts_B: np.ndarray, config: TwoPassConfig 
     return F, mask.ravel().astype(bool)
 
 
+def fit_pose(pts_A: np.ndarray, z_A: np.ndarray, pts_B: np.ndarray, K_A: np.ndarray, K_B: np.ndarray,
+             config: TwoPassConfig = TwoPassConfig()) -> tuple[np.ndarray | None, np.ndarray]:
+    """RANSAC PnP motion T_AB [4, 4] (X_B = R X_A + t) from matched pixels pts_A, pts_B [K, 2]
+    with A's z-depth z_A [K] (metres, 0 = unknown: not used): AP3P samples, then
+    Levenberg-Marquardt on the inliers. Returns (T_AB or None, inlier mask [K] bool)."""
+    pts_A = np.asarray(pts_A, np.float64).reshape(-1, 2)
+    pts_B = np.asarray(pts_B, np.float64).reshape(-1, 2)
+    z_A = np.asarray(z_A, np.float64).reshape(-1)
+    inl = np.zeros(len(pts_A), bool)
+    has = np.isfinite(z_A) & (z_A > 0)
+    if has.sum() < 6:
+        return None, inl
+    K_A, K_B = np.asarray(K_A, np.float64), np.asarray(K_B, np.float64)
+    idx = np.flatnonzero(has)
+    uv1 = np.concatenate([pts_A[idx], np.ones((len(idx), 1))], 1)
+    X = (uv1 @ np.linalg.inv(K_A).T) * z_A[idx, None]
+    img = np.ascontiguousarray(pts_B[idx])
+    # OpenCV's RANSAC draws from cv::theRNG: seeded, so that a call gives the same answer twice
+    cv2.setRNGSeed(0)
+    ok, rvec, tvec, sel = cv2.solvePnPRansac(X, img, K_B, None, iterationsCount=200, reprojectionError=config.pnp_px,
+                                             confidence=0.999, flags=cv2.SOLVEPNP_AP3P)
+    if not ok or sel is None or len(sel) < 6:
+        return None, inl
+    sel = sel.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(X[sel], img[sel], K_B, None, rvec, tvec)
+    R, _ = cv2.Rodrigues(rvec)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, tvec.ravel()
+    if not np.all(np.isfinite(T)):
+        return None, inl
+    # inliers of the refined motion
+    Xb = X @ R.T + T[:3, 3]
+    front = Xb[:, 2] > 1e-6
+    proj = (Xb @ K_B.T)[:, :2] / np.where(front, Xb[:, 2], 1.0)[:, None]
+    inl[idx] = front & (np.linalg.norm(proj - img, axis=1) < config.pnp_px)
+    return T, inl
+
+
 def match_two_pass(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.ndarray], *,
                    image_size, scores: Sequence[np.ndarray] | None = None, threshold: float | None = None,
+                   depth: Sequence[np.ndarray | None] | None = None, K: Sequence[np.ndarray] | None = None,
                    config: TwoPassConfig = TwoPassConfig()) -> tuple[MatchResult, TwoPassInfo]:
     """Match two images without a motion estimate: a first pass with ``prior=None``, then a
-    second with the epipolar prior of the fundamental matrix RANSAC fits to the first's matches.
+    second with the prior of the geometry RANSAC fits to the first's matches.
 
-    Args: as :func:`jaxglue.match` (``prior`` is what this function makes); `config` sets the
-    RANSAC and the band (:class:`TwoPassConfig`). The model must use a prior
-    (``params.config.uses_prior``): a model without one would match the same way twice.
+    Args: as :func:`jaxglue.match` (``prior`` is what this function makes), and
+      depth: optional (z_A [N_A], z_B [N_B] or None) z-depth at the keypoints in metres,
+        0 = unknown (RGB-D: ``jaxglue.geometry.sample_depth``; stereo; SLAM map points), with
+      K: (K_A, K_B) [3, 3] intrinsics. Both given: the geometry is the motion, by PnP, and the
+        second pass gets a point prior (falls back to F when PnP fails). Neither: a
+        fundamental matrix and its epipolar prior.
+      config: RANSAC and prior widths (:class:`TwoPassConfig`).
+
+    The model must use a prior (``params.config.uses_prior``): a model without one would match
+    the same way twice.
 
     Returns:
       (result, info): the second pass's :class:`~jaxglue.api.MatchResult` (or the first's,
@@ -116,8 +183,13 @@ def match_two_pass(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequ
     if not params.config.uses_prior:
         raise ValueError("params: this model has no prior (attention='none'); a second pass would repeat the "
                          "first, use jaxglue.match")
-    first = match(params, kpts, desc, None, image_size=image_size, scores=scores, threshold=threshold)
+    if (depth is None) != (K is None):
+        raise ValueError("depth, K: give both (keypoint depths and intrinsics, for a PnP pose) or neither "
+                         "(a fundamental matrix)")
     kA, kB = (np.asarray(k, np.float32) for k in kpts)
+    if depth is not None:
+        z_A, z_B, K_A, K_B = _check_depth(depth, K, len(kA), len(kB))
+    first = match(params, kpts, desc, None, image_size=image_size, scores=scores, threshold=threshold)
     t_first = config.first_threshold
     if t_first is None:
         t_first = params.config.match_threshold if threshold is None else threshold
@@ -125,16 +197,52 @@ def match_two_pass(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequ
     idx = np.flatnonzero(keep)
     n_first = len(idx)
     if n_first < config.min_inliers:
-        return first, TwoPassInfo(False, None, n_first, 0, f"{n_first} first-pass matches < "
+        return first, TwoPassInfo(False, "", None, None, n_first, 0, f"{n_first} first-pass matches < "
                                   f"min_inliers={config.min_inliers}", first)
+    size_A, size_B = _image_sizes(image_size)
+    why_not_pose = ""
+    if depth is not None:
+        T, inl = fit_pose(kA[idx], z_A[idx], kB[first.matches0[idx]], K_A, K_B, config)
+        n_inl = int(inl.sum())
+        if T is not None and n_inl >= config.min_inliers:
+            prior = prior_from_keypoint_depth(kA, z_A, kB, z_B, K_A, K_B, T.astype(np.float32), size_A, size_B,
+                                              pose_cov=pose_covariance(config.pose_std_deg, config.pose_std_m))
+            second = match(params, kpts, desc, prior, image_size=image_size, scores=scores, threshold=threshold)
+            return second, TwoPassInfo(True, "pose", None, T, n_first, n_inl, "", first)
+        why_not_pose = ("PnP found no pose" if T is None else
+                        f"{n_inl} PnP inliers < min_inliers={config.min_inliers}") + "; "
     F, inl = fit_fundamental(kA[idx], kB[first.matches0[idx]], config)
     n_inl = int(inl.sum())
     if F is None or n_inl < config.min_inliers:
         why = "RANSAC found no fundamental matrix" if F is None else \
             f"{n_inl} RANSAC inliers < min_inliers={config.min_inliers}"
-        return first, TwoPassInfo(False, None, n_first, n_inl, why, first)
-    size_A, size_B = _image_sizes(image_size)
+        return first, TwoPassInfo(False, "", None, None, n_first, n_inl, why_not_pose + why, first)
     prior = prior_from_fundamental(kA, kB, F, size_A, size_B, config.band_px)
     second = match(params, kpts, desc, prior, image_size=image_size, scores=scores, threshold=threshold)
-    return second, TwoPassInfo(True, F, n_first, n_inl, "", first)
+    return second, TwoPassInfo(True, "fundamental", F, None, n_first, n_inl, why_not_pose.rstrip("; "), first)
 
+
+def _check_depth(depth, K, nA: int, nB: int):
+    """(z_A [N_A], z_B [N_B] or None, K_A, K_B) as float32, checked."""
+    if not isinstance(depth, (tuple, list)) or len(depth) != 2:
+        raise ValueError("depth: expected (z_A [N_A], z_B [N_B] or None)")
+    if not isinstance(K, (tuple, list)) or len(K) != 2:
+        raise ValueError("K: expected (K_A, K_B), each [3, 3]")
+    out = []
+    for name, z, n in (("depth[0]", depth[0], nA), ("depth[1]", depth[1], nB)):
+        if z is None:
+            if name == "depth[0]":
+                raise ValueError("depth[0]: A's keypoint depths are needed for PnP (None only for B)")
+            out.append(None)
+            continue
+        z = np.asarray(z, np.float32)
+        if z.shape != (n,):
+            raise ValueError(f"{name}: expected one z-depth per keypoint, shape ({n},), got {z.shape}")
+        if not np.all(np.isfinite(z)) or np.any(z < 0):
+            raise ValueError(f"{name}: expected finite depths >= 0 (0 = unknown), got NaN, inf or negative values")
+        out.append(z)
+    Ks = []
+    for name, k in (("K[0]", K[0]), ("K[1]", K[1])):
+        checks.check_intrinsics(name, k)
+        Ks.append(np.asarray(k, np.float32))
+    return out[0], out[1], Ks[0], Ks[1]

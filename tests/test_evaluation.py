@@ -369,7 +369,7 @@ def test_evaluate_end_to_end_on_a_tiny_synthetic_run(tmp_path):
     assert len((out / "pairs.jsonl").read_text().splitlines()) == 8
 
 
-@pytest.mark.slow  # ~45 s (two evaluate.py runs with SIFT on real images); python -m pytest -m slow
+@pytest.mark.slow  # ~90 s (three evaluate.py runs with SIFT on real images); python -m pytest -m slow
 def test_evaluate_on_real_tum_and_hpatches_samples(tmp_path, shared_data):
     ckpt = jaxglue.save(jaxglue.init(jaxglue.MatcherConfig(model_dim=32, layers=1, sinkhorn_iterations=20)),
                         tmp_path / "untrained")
@@ -396,6 +396,14 @@ def test_evaluate_on_real_tum_and_hpatches_samples(tmp_path, shared_data):
     h = res["methods"]["mutual NN"]["homography"]
     assert h["median_corner_error_px"] < 5 and h["acc@5px"] >= 0.6
     assert "Acc_H@3px" in (tmp_path / "hp" / "results.md").read_text()
+    # --two-pass: the shipped model without a motion estimate, in two passes, has its own row
+    # (measured 2026-12-22: F1 82.6 against 72.2 for one pass; a planar scene, F is degenerate)
+    r = cli("evaluate.py", "--ckpt", "sift-homog-skip", "--dataset", "hpatches", "--protocol", "standard",
+            "--data-root", str(shared_data / "hpatches_v_churchill"), "--split", "all", "--two-pass",
+            "--cache-dir", str(tmp_path / "cache"), "--out", str(tmp_path / "hp2"), "--no-progress")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((tmp_path / "hp2" / "results.json").read_text())["methods"]
+    assert res["sift-homog-skip two-pass"]["f1"] > res["sift-homog-skip prior=None"]["f1"] + 0.05
 
 
 def test_evaluate_bad_input(tmp_path, shared_data):

@@ -29,7 +29,7 @@ def scene(rng, n=150, twins=60, noise=0.35):
     pB, _ = g.project(K, g.se3_apply(T_AB, X))
     pA, pB = np.asarray(pA), np.asarray(pB)
     inside = np.all((pA > 5) & (pA < [635, 475]) & (pB > 5) & (pB < [635, 475]), 1)
-    pA, pB = pA[inside][:n], pB[inside][:n]
+    pA, pB, zA = pA[inside][:n], pB[inside][:n], X[inside][:n, 2]
     d = rng.gamma(0.6, size=(n, 128))
     dA = d + noise * rng.gamma(0.6, size=d.shape)
     dB = d + noise * rng.gamma(0.6, size=d.shape)
@@ -46,7 +46,7 @@ def scene(rng, n=150, twins=60, noise=0.35):
     # shuffle B so that index i of A is not index i of B
     perm = rng.permutation(len(kB))
     truth = np.argsort(perm)[:n]
-    return pA.astype(np.float32), kB[perm], dA.astype(np.float32), eB[perm], truth, src, F
+    return pA.astype(np.float32), kB[perm], dA.astype(np.float32), eB[perm], truth, src, F, zA.astype(np.float32), T_AB
 
 
 def line_distance_px(F, pA, pB):
@@ -56,9 +56,9 @@ def line_distance_px(F, pA, pB):
 
 
 def test_two_pass_recovers_the_geometry_and_resolves_look_alikes(params, rng):
-    kA, kB, dA, dB, truth, twinned, _ = scene(rng)
+    kA, kB, dA, dB, truth, twinned, *_ = scene(rng)
     res, info = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE)
-    assert info.second_pass and info.reason == ""
+    assert info.second_pass and info.reason == "" and info.geometry == "fundamental" and info.T_AB is None
     assert info.inliers >= 15 and info.first_matches >= info.inliers
     # the fitted F explains the true correspondences to ~1 px
     assert np.median(line_distance_px(info.F_AB, kA, kB[truth])) < 1.0
@@ -75,6 +75,30 @@ def test_two_pass_recovers_the_geometry_and_resolves_look_alikes(params, rng):
     res2, info2 = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE)
     np.testing.assert_array_equal(res.matches0, res2.matches0)
     np.testing.assert_allclose(info.F_AB, info2.F_AB)
+
+
+def test_two_pass_with_depth_recovers_the_motion_and_gives_a_point_prior(params, rng):
+    kA, kB, dA, dB, truth, twinned, _, zA, T_true = scene(rng)
+    zB = np.zeros(len(kB), np.float32)  # B's depths unknown: A's are enough for PnP
+    res, info = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, depth=(zA, zB), K=(K, K))
+    assert info.second_pass and info.geometry == "pose" and info.F_AB is None and info.reason == ""
+    dR = info.T_AB[:3, :3] @ T_true[:3, :3].T
+    assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.1
+    assert np.linalg.norm(info.T_AB[:3, 3] - T_true[:3, 3]) < 0.01
+    assert np.sum(res.matches0[twinned] == truth[twinned]) >= 0.95 * len(twinned)
+    assert np.sum((res.matches0 >= 0) & (res.matches0 != truth)) <= 3
+    # no depth anywhere: PnP cannot run, F takes over and the reason says so
+    res0, info0 = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, depth=(0 * zA, None), K=(K, K))
+    assert info0.geometry == "fundamental" and "PnP found no pose" in info0.reason
+    # the depth arguments are checked
+    with pytest.raises(ValueError, match="depth, K: give both"):
+        match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, depth=(zA, None))
+    with pytest.raises(ValueError, match=r"depth\[0\]: expected one z-depth per keypoint"):
+        match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, depth=(zA[:-1], None), K=(K, K))
+    with pytest.raises(ValueError, match=r"depth\[1\]: expected finite depths"):
+        match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, depth=(zA, zB - 1), K=(K, K))
+    with pytest.raises(ValueError, match=r"K\[1\]"):
+        match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, depth=(zA, None), K=(K, np.eye(2)))
 
 
 def test_two_pass_falls_back_to_the_first_pass_and_says_why(params, rng):

@@ -71,8 +71,9 @@ class EvalConfig:
     gt_support_px: float = 1.5             # a gap's GT is "supported" below this proxy error
     viz: int = 0                           # pictures per method
     without_prior: bool = True             # also run every prior model with prior=None (own row)
-    # also run every prior model without a motion estimate in two passes (jaxglue.two_pass:
-    # F from its prior=None matches, then that epipolar prior; own row)
+    # also run every prior model without a motion estimate in two passes (jaxglue.two_pass),
+    # two rows: F from its prior=None matches, then that epipolar prior; and (RGB-D pairs)
+    # a PnP pose from them with the keypoints' depths, then that point prior
     two_pass: bool = False
     timing_pairs: int = 10                 # pairs re-timed back to back (see evaluate)
     pose_repeats: int = 1                  # pose estimates per pair and method (see evaluate)

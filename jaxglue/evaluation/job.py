@@ -153,7 +153,11 @@ def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, lim
         methods += [model_method(f"{n} prior=None", p, use_prior=False)
                     for n, (_, p, _) in zip(names, loaded) if p.config.uses_prior]
     if cfg.two_pass:
-        methods += [two_pass_method(f"{n} two-pass", p) for n, (_, p, _) in zip(names, loaded) if p.config.uses_prior]
+        # the first pass's matches that feed RANSAC: those the evaluation counts (--threshold, else the model's)
+        for n, (_, p, _) in zip(names, loaded):
+            if p.config.uses_prior:
+                methods.append(two_pass_method(f"{n} two-pass", p, cfg.threshold))
+                methods.append(two_pass_method(f"{n} two-pass +depth", p, cfg.threshold, with_depth=True))
     methods += baseline_methods(cfg)
     res = evaluate(methods, ds, cfg, out_dir, progress, log)
     meta = {"jaxglue_version": __version__, "dataset": dcfg.dataset, "split": split, "protocol": cfg.protocol,

@@ -56,16 +56,24 @@ def model_method(name: str, params: MatcherParams, use_prior: bool = True) -> Me
     return Method(name, run, with_prior, params)
 
 
-def two_pass_method(name: str, params: MatcherParams, config: TwoPassConfig | None = None) -> Method:
+def two_pass_method(name: str, params: MatcherParams, first_threshold: float | None = None,
+                    with_depth: bool = False) -> Method:
     """A prior model without a motion estimate, matched in two passes
-    (:func:`jaxglue.two_pass.match_two_pass`: F from the first pass's matches at the model's
-    threshold, then its epipolar prior); the evaluation's prior is not used."""
-    config = config or TwoPassConfig(first_threshold=params.config.match_threshold)
+    (:func:`jaxglue.two_pass.match_two_pass`): the geometry from the first pass's matches above
+    `first_threshold` (default: the model's threshold), then its prior. `with_depth`: RGB-D
+    pairs give the keypoints' depths and intrinsics, so the geometry is a PnP pose (a point
+    prior); otherwise, and on homography pairs, a fundamental matrix (an epipolar prior). The
+    evaluation's prior is not used."""
+    t = params.config.match_threshold if first_threshold is None else first_threshold
+    config = TwoPassConfig(first_threshold=t)
 
     def run(pair: EvalPair, pp: Prior | None):
+        geo = {}
+        if with_depth and pair.z0 is not None and pair.K0 is not None:
+            geo = dict(depth=(pair.z0, pair.z1), K=(pair.K0, pair.K1))
         r, _ = match_two_pass(params, (pair.feats0.kpts, pair.feats1.kpts), (pair.feats0.desc, pair.feats1.desc),
                               image_size=(pair.size0, pair.size1), scores=(pair.feats0.scores, pair.feats1.scores),
-                              threshold=0.0, config=config)
+                              threshold=0.0, config=config, **geo)
         return r.matches0, r.matching_scores0
 
     return Method(name, run, False, params)
