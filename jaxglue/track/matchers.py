@@ -3,11 +3,13 @@
 A matcher takes the keyframe's and the new frame's :class:`~jaxglue.features.Features`, the
 motion prior for the pair (a :class:`~jaxglue.prior.Prior` or None when the motion estimate is
 missing, e.g. an IMU gap) and the image size (H, W), and returns ``matches0 [N_A]`` int (-1 =
-unmatched). Names (``MATCHERS``):
+unmatched). A matcher with ``takes_depth = True`` also gets ``depth=(z_A [N_A], z_B [N_B])``
+(keypoint z-depths, 0 = none) and ``K`` [3, 3], so that its two passes fit a PnP pose. Names
+(``MATCHERS``):
 
 * ``jaxglue``: :func:`jaxglue.match` with the prior; when it is missing (an IMU gap),
-  :func:`jaxglue.match_two_pass` (geometry from a first pass without a prior, then its
-  epipolar prior).
+  :func:`jaxglue.match_two_pass` (a PnP pose from a first pass without a prior, with the
+  keypoints' depths, then its point prior; a fundamental matrix without depth).
 * ``jaxglue-2pass``: the same model, never the motion prior: always
   :func:`jaxglue.match_two_pass` (tracking without an IMU).
 * ``jaxglue-noprior``: the same model, always ``prior=None`` in one pass.
@@ -45,16 +47,19 @@ class JaxglueMatcher:
     threshold: float | None = None   # None: the model's match_threshold
     name: str = "jaxglue"
     two_pass: bool = True
+    takes_depth = True
 
     @property
     def uses_prior(self) -> bool:
         return self.use_prior
 
-    def __call__(self, fa: Features, fb: Features, prior: Prior | None, size: tuple[int, int]) -> np.ndarray:
+    def __call__(self, fa: Features, fb: Features, prior: Prior | None, size: tuple[int, int],
+                 depth: tuple[np.ndarray, np.ndarray] | None = None, K: np.ndarray | None = None) -> np.ndarray:
         prior = prior if self.use_prior else None
         if prior is None and self.two_pass and self.params.config.uses_prior:
+            geo = {} if depth is None or K is None else dict(depth=depth, K=(K, K))
             res, _ = match_two_pass(self.params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), image_size=size,
-                                    threshold=self.threshold)
+                                    threshold=self.threshold, **geo)
         else:
             res = jaxglue_match(self.params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), prior, image_size=size,
                                 threshold=self.threshold)

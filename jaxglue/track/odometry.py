@@ -278,7 +278,11 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
                 prior = prior_from_depth(kf.feats.kpts, feats.kpts, kf.depth, depth_new, K, K, T_guess,
                                          size_A=(H, W), size_B=(H, W), depth_mode="nearest", pose_cov=pose_cov)
             t1 = time.perf_counter()
-            m0 = np.asarray(matcher(kf.feats, feats, prior, (H, W)))
+            geo = {}
+            if getattr(matcher, "takes_depth", False):   # it fits a pose itself (two passes)
+                geo = dict(depth=tuple(np.nan_to_num(x[:, 2], nan=0.0).astype(np.float32) for x in (kf.xyz, xyz_new)),
+                           K=K)
+            m0 = np.asarray(matcher(kf.feats, feats, prior, (H, W), **geo))
             t2 = time.perf_counter()
             ms_prior, ms_match = 1e3 * (t1 - t0), 1e3 * (t2 - t1)
         matched = np.flatnonzero(m0 >= 0)
