@@ -71,7 +71,24 @@ def match_two_pass_depth(kpts0, kpts1, desc0, desc1, image_size0, image_size1, p
     return _two_pass(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior, with_depth=True)
 
 
-def _two_pass(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior, with_depth):
+def _variant(with_depth: bool, **fields):
+    """A two-pass matcher with other TwoPassConfig fields (for A/B runs in one oracle call)."""
+    def fn(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior):
+        return _two_pass(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior, with_depth, fields)
+    return fn
+
+
+# first-pass matches above 0.2 feed RANSAC (default: the model's threshold); wider bands / widths
+match_two_pass_t02 = _variant(False, first_threshold=0.2)
+match_two_pass_t02_b4 = _variant(False, first_threshold=0.2, band_px=4.0)
+match_two_pass_b4 = _variant(False, band_px=4.0)
+match_two_pass_nn = _variant(False, with_mutual_nn=True)
+match_two_pass_depth_nn = _variant(True, with_mutual_nn=True)
+match_two_pass_depth_t02 = _variant(True, first_threshold=0.2)
+match_two_pass_depth_t02_wide = _variant(True, first_threshold=0.2, pose_std_deg=0.5, pose_std_m=0.01)
+
+
+def _two_pass(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior, with_depth, fields=None):
     import jaxglue
     from jaxglue.geometry import sample_depth
 
@@ -100,5 +117,6 @@ def _two_pass(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior, with_
     s1 = oracle.normalise_scores(prior.get("scores1"), n1)
     r, _ = jaxglue.match_two_pass(params, (k0, k1),
                                   (oracle.normalise_descriptors(desc0), oracle.normalise_descriptors(desc1)),
-                                  image_size=(size0, size1), scores=(s0, s1), **geo)
+                                  image_size=(size0, size1), scores=(s0, s1),
+                                  config=jaxglue.TwoPassConfig(**(fields or {})), **geo)
     return np.asarray(r.matches0, np.int64)

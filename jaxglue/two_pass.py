@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from jaxglue.api import MatchResult, _image_sizes, match
+from jaxglue.baselines import mutual_nearest_neighbour
 from jaxglue.model import MatcherParams
 from jaxglue import checks
 from jaxglue.prior import prior_from_fundamental, prior_from_keypoint_depth
@@ -51,6 +52,9 @@ class TwoPassConfig:
     # fewer first-pass matches or RANSAC inliers than this: the first pass is the answer
     min_inliers: int = 15
     band_px: float = 2.0            # the epipolar band's standard deviation across the line (px)
+    # RANSAC also sees the descriptors' mutual nearest neighbours (unit descriptors), so the
+    # geometry rests on more, and more widely spread, correct matches than the first pass's
+    with_mutual_nn: bool = True
     # with depth: PnP inlier threshold (px), and the pose error per axis the second pass's prior
     # states (pose_cov): PnP on 100+ inliers is good to a few tenths of a degree
     pnp_px: float = 3.0
@@ -189,20 +193,27 @@ def match_two_pass(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequ
     kA, kB = (np.asarray(k, np.float32) for k in kpts)
     if depth is not None:
         z_A, z_B, K_A, K_B = _check_depth(depth, K, len(kA), len(kB))
-    first = match(params, kpts, desc, None, image_size=image_size, scores=scores, threshold=threshold)
-    t_first = config.first_threshold
-    if t_first is None:
-        t_first = params.config.match_threshold if threshold is None else threshold
-    keep = (first.matches0 >= 0) & (first.matching_scores0 > t_first)
-    idx = np.flatnonzero(keep)
+    t_call = params.config.match_threshold if threshold is None else float(threshold)
+    t_first = t_call if config.first_threshold is None else config.first_threshold
+    # one first pass serves both thresholds: RANSAC's matches and, if it is the answer, the call's
+    low = match(params, kpts, desc, None, image_size=image_size, scores=scores, threshold=min(t_first, t_call))
+    first = _at_threshold(low, t_call)
+    idx = np.flatnonzero((low.matches0 >= 0) & (low.matching_scores0 > t_first))
     n_first = len(idx)
+    pairs_A, pairs_B = idx, low.matches0[idx]
+    if config.with_mutual_nn:
+        unit = [np.asarray(d, np.float32) / np.maximum(np.linalg.norm(np.asarray(d, np.float32), axis=1,
+                                                                      keepdims=True), 1e-12) for d in desc]
+        nn = mutual_nearest_neighbour(unit[0], unit[1])
+        extra = np.flatnonzero((nn >= 0) & ((low.matches0 < 0) | (low.matching_scores0 <= t_first)))
+        pairs_A, pairs_B = np.concatenate([pairs_A, extra]), np.concatenate([pairs_B, nn[extra]])
     if n_first < config.min_inliers:
         return first, TwoPassInfo(False, "", None, None, n_first, 0, f"{n_first} first-pass matches < "
                                   f"min_inliers={config.min_inliers}", first)
     size_A, size_B = _image_sizes(image_size)
     why_not_pose = ""
     if depth is not None:
-        T, inl = fit_pose(kA[idx], z_A[idx], kB[first.matches0[idx]], K_A, K_B, config)
+        T, inl = fit_pose(kA[pairs_A], z_A[pairs_A], kB[pairs_B], K_A, K_B, config)
         n_inl = int(inl.sum())
         if T is not None and n_inl >= config.min_inliers:
             prior = prior_from_keypoint_depth(kA, z_A, kB, z_B, K_A, K_B, T.astype(np.float32), size_A, size_B,
@@ -211,7 +222,7 @@ def match_two_pass(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequ
             return second, TwoPassInfo(True, "pose", None, T, n_first, n_inl, "", first)
         why_not_pose = ("PnP found no pose" if T is None else
                         f"{n_inl} PnP inliers < min_inliers={config.min_inliers}") + "; "
-    F, inl = fit_fundamental(kA[idx], kB[first.matches0[idx]], config)
+    F, inl = fit_fundamental(kA[pairs_A], kB[pairs_B], config)
     n_inl = int(inl.sum())
     if F is None or n_inl < config.min_inliers:
         why = "RANSAC found no fundamental matrix" if F is None else \
@@ -220,6 +231,16 @@ def match_two_pass(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequ
     prior = prior_from_fundamental(kA, kB, F, size_A, size_B, config.band_px)
     second = match(params, kpts, desc, prior, image_size=image_size, scores=scores, threshold=threshold)
     return second, TwoPassInfo(True, "fundamental", F, None, n_first, n_inl, why_not_pose.rstrip("; "), first)
+
+
+def _at_threshold(r: MatchResult, t: float) -> MatchResult:
+    """`r` (matched at a threshold <= t) with only the mutual matches whose probability exceeds
+    t, as ``match(..., threshold=t)`` returns them (scores are before the threshold in both)."""
+    m0 = np.where(r.matching_scores0 > t, r.matches0, -1).astype(np.int32)
+    m1 = np.where(r.matching_scores1 > t, r.matches1, -1).astype(np.int32)
+    i = np.flatnonzero(m0 >= 0)
+    return r._replace(matches0=m0, matches1=m1, matches=np.stack([i, m0[i]], 1).astype(np.int32),
+                      scores=r.matching_scores0[i])
 
 
 def _check_depth(depth, K, nA: int, nB: int):

@@ -125,3 +125,22 @@ def test_two_pass_bad_input(params, rng):
         fit_fundamental(kA, kB[:-1])
     F, inl = fit_fundamental(kA[:5], kB[:5])
     assert F is None and not inl.any()
+
+
+def test_a_lower_first_threshold_feeds_ransac_without_changing_the_fallback(params, rng):
+    """The first pass runs once at the lower of the two thresholds; re-thresholded, it is what
+    jaxglue.match returns at the call's threshold (what a fallback hands back)."""
+    from jaxglue.two_pass import _at_threshold
+
+    kA, kB, dA, dB, *_ = scene(rng, n=60, twins=20)
+    low = jaxglue.match(params, (kA, kB), (dA, dB), image_size=SIZE, threshold=0.05)
+    high = jaxglue.match(params, (kA, kB), (dA, dB), image_size=SIZE, threshold=0.6)
+    cut = _at_threshold(low, 0.6)
+    for name in ("matches0", "matches1", "matching_scores0", "matching_scores1", "matches", "scores"):
+        np.testing.assert_array_equal(getattr(cut, name), getattr(high, name), err_msg=name)
+    assert (low.matches0 >= 0).sum() > (high.matches0 >= 0).sum()
+    # RANSAC sees the matches above first_threshold; too few at the call's threshold alone
+    cfg = TwoPassConfig(first_threshold=0.05, min_inliers=int((high.matches0 >= 0).sum()) + 1)
+    _, info = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, threshold=0.6, config=cfg)
+    assert info.first_matches == int((low.matches0 >= 0).sum())
+    np.testing.assert_array_equal(info.first.matches0, high.matches0)
