@@ -82,10 +82,16 @@ def _variant(with_depth: bool, **fields):
 match_two_pass_t02 = _variant(False, first_threshold=0.2)
 match_two_pass_t02_b4 = _variant(False, first_threshold=0.2, band_px=4.0)
 match_two_pass_b4 = _variant(False, band_px=4.0)
-match_two_pass_nn = _variant(False, with_mutual_nn=True)
-match_two_pass_depth_nn = _variant(True, with_mutual_nn=True)
+# without the descriptors' mutual NN in RANSAC (the first version; default: with)
+match_two_pass_no_nn = _variant(False, with_mutual_nn=False)
+match_two_pass_depth_no_nn = _variant(True, with_mutual_nn=False)
 match_two_pass_depth_t02 = _variant(True, first_threshold=0.2)
 match_two_pass_depth_t02_wide = _variant(True, first_threshold=0.2, pose_std_deg=0.5, pose_std_m=0.01)
+# the epipolar band with once to four times F's own line uncertainty (default: without)
+match_two_pass_ls1 = _variant(False, line_std_scale=1.0)
+match_two_pass_ls2 = _variant(False, line_std_scale=2.0)
+match_two_pass_ls3 = _variant(False, line_std_scale=3.0)
+match_two_pass_ls4 = _variant(False, line_std_scale=4.0)
 
 
 def _two_pass(kpts0, kpts1, desc0, desc1, image_size0, image_size1, prior, with_depth, fields=None):

@@ -599,24 +599,30 @@ def prior_from_epipolar(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_
 
 
 @jax.jit
-def _fundamental_core(kpts_A, kpts_B, F_AB, size_A, size_B, band_px):
-    def side(kpts, F, size):
+def _fundamental_core(kpts_A, line_std_A, kpts_B, line_std_B, F_AB, size_A, size_B, band_px):
+    def side(kpts, line_std, F, size):
         pred, metric, valid = fundamental_lines(kpts, F, size)
-        # band_px across the line, in the normalised units the metric measures: |n / (W, H)| per px
-        std = band_px * jnp.linalg.norm(metric[:, 0, :] / jnp.asarray(size, kpts.dtype)[::-1], axis=-1)
+        # the band (px, with the line's own uncertainty in quadrature), in the normalised units
+        # the metric measures: |n / (W, H)| per px
+        px = jnp.sqrt(band_px**2 + line_std**2)
+        std = px * jnp.linalg.norm(metric[:, 0, :] / jnp.asarray(size, kpts.dtype)[::-1], axis=-1)
         metric = jnp.where(valid[:, None, None], _band_metric(metric, std, jnp.asarray(False)), metric)
         return pred, valid, metric
 
-    pred_AB, valid_A, metric_AB = side(kpts_A, F_AB, size_B)
-    pred_BA, valid_B, metric_BA = side(kpts_B, F_AB.T, size_A)
+    pred_AB, valid_A, metric_AB = side(kpts_A, line_std_A, F_AB, size_B)
+    pred_BA, valid_B, metric_BA = side(kpts_B, line_std_B, F_AB.T, size_A)
     return pred_AB, valid_A, pred_BA, valid_B, metric_AB, metric_BA
 
 
 def prior_from_fundamental(kpts_A: Array, kpts_B: Array, F_AB: Array, size_A, size_B,
-                           band_px: float = 2.0) -> Prior:
+                           band_px: float = 2.0, line_std_px=None) -> Prior:
     """Prior from a fundamental matrix alone (no intrinsics, pose or depth): each keypoint's
     epipolar line in the other image, as a band `band_px` pixels wide (one standard deviation
     across the line).
+
+    line_std_px: optional (std_A [N_A], std_B [N_B]) pixels, how uncertain each keypoint's line
+    itself is (an estimated F: :func:`jaxglue.two_pass.epipolar_line_std`); added to `band_px`
+    in quadrature, so a poorly constrained line gets a wider band.
 
     kpts_A: [N_A, 2], kpts_B: [N_B, 2] pixels; F_AB: [3, 3] with p_B^T F_AB p_A = 0 (e.g.
     ``cv2.findFundamentalMat(p_A, p_B)``, any scale); sizes (H, W). B's keypoints get the lines
@@ -639,10 +645,22 @@ def prior_from_fundamental(kpts_A: Array, kpts_B: Array, F_AB: Array, size_A, si
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
     dtype = kpts_A.dtype
+    if line_std_px is None:
+        std_A, std_B = np.zeros(kpts_A.shape[:1], dtype), np.zeros(kpts_B.shape[:1], dtype)
+    else:
+        if not isinstance(line_std_px, (tuple, list)) or len(line_std_px) != 2:
+            raise ValueError("line_std_px: expected (std_A [N_A], std_B [N_B]) in pixels, or None")
+        # NumPy on the host (padded to the bucket before the compiled core), JAX under a trace
+        std_A, std_B = _as_arrays(dtype, *line_std_px)
+        for name, x, n in (("line_std_px[0]", std_A, "N_A"), ("line_std_px[1]", std_B, "N_B")):
+            checks.check_shape(name, x, (n,), dims)
+            checks.check_finite(name, x)
+            if checks.is_concrete(x) and np.any(np.asarray(x) < 0):
+                raise ValueError(f"{name}: expected standard deviations >= 0 pixels")
     if checks.is_concrete(F_AB):  # scale-free: unit Frobenius norm keeps float32 well inside range
         F_AB = np.asarray(F_AB, np.float64) / np.linalg.norm(np.asarray(F_AB, np.float64))
     shared = _as_arrays(dtype, F_AB, size_A, size_B, band_px)
-    out = _run_bucketed(_fundamental_core, (kpts_A,), (kpts_B,), shared)
+    out = _run_bucketed(_fundamental_core, (kpts_A, std_A), (kpts_B, std_B), shared)
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 

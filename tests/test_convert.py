@@ -124,6 +124,7 @@ def test_imported_superglue_matches_numpy_forward(rng, D, L, tmp_path):
     assert np.abs(out.log_assignment - ref).max() < 1e-4, np.abs(out.log_assignment - ref).max()
 
 
+@pytest.mark.slow  # ~15 s (fine-tuning steps); python -m pytest -m slow
 def test_imported_model_fine_tunes_with_prior(rng, tmp_path):
     sd = random_superglue_state(rng, 64, 1)
     params = convert.with_prior(convert.from_superglue(sd), "probabilistic", sigma_init=0.05)

@@ -168,6 +168,7 @@ def log_rows(wd):
     return [json.loads(x) for x in (wd / "log.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow  # ~70 s (train.py runs); python -m pytest -m slow
 def test_max_steps_is_exact_and_resuming_a_finished_run_adds_nothing(tmp_path, cache):
     quiet = dict(progress=False, log=lambda *_: None)
     s = train(MODEL, data_cfg(cache), TrainConfig(batch_size=2, max_steps=0, val_pairs=4), tmp_path / "zero", **quiet)

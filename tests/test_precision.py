@@ -185,6 +185,7 @@ def test_bf16_model_agrees_with_float32_model(rng):
     assert 1e-5 < diff.max() < 0.5
 
 
+@pytest.mark.slow  # ~20 s (bf16 and float32 gradients compiled); python -m pytest -m slow
 def test_bf16_training_gradient_points_like_float32(rng):
     """Mixed-precision gradients of the projection loss: cosine > 0.99 with the float32 ones."""
     from jaxglue.data.pairs import TrainingBatch

@@ -186,6 +186,13 @@ def test_fundamental_prior_is_the_epipolar_prior_as_a_band(rng, x64):
     # d2 of the band is the epipolar d2 over (std in normalised units)^2, times METRIC_SCALE
     ratio = np.asarray(fp.d2_AB)[0] / np.maximum(np.asarray(ep.d2_AB)[0], 1e-30)
     assert np.ptp(ratio[np.asarray(ep.d2_AB)[0] > 1e-8]) < 1e-6 * ratio.max()
+    # a line's own uncertainty adds in quadrature: band 3 px with line std 4 px is a 5-px band
+    std_A = np.zeros(len(kpts_A))
+    std_A[0] = 4.0
+    fp3 = P.prior_from_fundamental(kpts_A, moved, F, SIZE, SIZE, band_px=band,
+                                   line_std_px=(std_A, np.zeros(len(kpts_B))))
+    np.testing.assert_allclose(fp3.d2_AB[0, 0], METRIC_SCALE * (band / 5.0) ** 2, rtol=1e-6)
+    np.testing.assert_allclose(fp3.d2_AB[1:], fp2.d2_AB[1:], rtol=1e-6)
 
 
 def test_fundamental_prior_bad_input():
@@ -201,6 +208,12 @@ def test_fundamental_prior_bad_input():
         P.prior_from_fundamental(kp, kp, F, SIZE, SIZE, band_px=0.0)
     with pytest.raises(ValueError, match="kpts_B"):
         P.prior_from_fundamental(kp, kp[:, :1], F, SIZE, SIZE)
+    with pytest.raises(ValueError, match=r"line_std_px\[1\]: expected shape"):
+        P.prior_from_fundamental(kp, kp, F, SIZE, SIZE, line_std_px=(np.zeros(2), np.zeros(3)))
+    with pytest.raises(ValueError, match=r"line_std_px\[0\]: expected standard deviations >= 0"):
+        P.prior_from_fundamental(kp, kp, F, SIZE, SIZE, line_std_px=(-np.ones(2), np.zeros(2)))
+    with pytest.raises(ValueError, match="line_std_px: expected"):
+        P.prior_from_fundamental(kp, kp, F, SIZE, SIZE, line_std_px=np.zeros(2))
 
 
 def test_epipolar_prior_pure_rotation_falls_back_to_homography(rng, x64):
@@ -363,3 +376,4 @@ def test_assignment_log_prior_matches_numpy_reference(rng):
     assert -far[1] < 3 * -far[0]  # 100x the squared distance costs < 3x the log-likelihood
     with pytest.raises(AssertionError):
         P.assignment_log_prior(d2_AB, vA, d2_AB, vB, w, nu)  # d2_BA must be [B, M, N]
+

@@ -411,6 +411,7 @@ def test_mining_respects_frame_ranges(seq, tmp_path):
         PairConfig(frames=((5, 5),))
 
 
+@pytest.mark.slow  # ~25 s (renders with every camera effect); python -m pytest -m slow
 def test_camera_effects(tmp_path):
     """Default synthetic frames carry exposure changes, noise and JPEG; they stay deterministic."""
     cfg = S.SyntheticConfig(sequences=1, duration_s=0.2, seed=5)
@@ -459,6 +460,7 @@ print(json.dumps([[r.i, r.j, r.num_matches] for r in ds.records]))
 """
 
 
+@pytest.mark.slow  # ~30 s (two rendering processes); python -m pytest -m slow
 def test_two_processes_sharing_a_cache_render_and_mine_the_same_data(tmp_path):
     """Two processes that render the same synthetic sequence and mine the same pairs into one
     cache at the same moment both succeed, agree, and leave no temporaries behind."""

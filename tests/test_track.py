@@ -190,6 +190,7 @@ def test_tracker_recovers_the_generated_trajectory(syn):
     assert all(r.keyframe >= 0 for r in res.records[1:])
 
 
+@pytest.mark.slow  # ~30 s (the shipped model over a synthetic sequence); python -m pytest -m slow
 def test_tracker_with_the_shipped_model_and_its_prior(syn):
     import jaxglue
 

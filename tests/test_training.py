@@ -171,6 +171,7 @@ def test_cli_reports_bad_dataset():
     assert r.returncode == 2 and "unknown dataset 'imagenet'" in r.stderr
 
 
+@pytest.mark.slow  # ~50 s (two training runs, the second from the first's weights); python -m pytest -m slow
 def test_init_from_checkpoint_switches_on_the_prior(tmp_path, cache):
     plain = MatcherConfig(descriptor_dim=128, model_dim=32, layers=1, heads=4, attention="none",
                           sinkhorn_iterations=10)
@@ -272,6 +273,7 @@ def test_two_processes_match_one_process(cache, tmp_path):
     np.testing.assert_allclose(rows[0]["val_loss"], single["val_loss"], rtol=1e-4)
 
 
+@pytest.mark.slow  # ~25 s (whole-batch and chunked gradients compiled); python -m pytest -m slow
 def test_chunked_gradient_equals_whole_batch_gradient(cache):
     """TrainConfig.microbatch changes the schedule, not the numbers."""
     from jaxglue.data.pairs import iterate_batches

@@ -3,6 +3,8 @@ pass's matches, then its epipolar prior."""
 
 from __future__ import annotations
 
+import cv2
+import jax
 import numpy as np
 import pytest
 
@@ -75,6 +77,11 @@ def test_two_pass_recovers_the_geometry_and_resolves_look_alikes(params, rng):
     res2, info2 = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE)
     np.testing.assert_array_equal(res.matches0, res2.matches0)
     np.testing.assert_allclose(info.F_AB, info2.F_AB)
+    # with F's own line uncertainty in the band: exact keypoints constrain F to well under a
+    # pixel, so the band and the answer stay as they were
+    res3, info3 = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE,
+                                 config=TwoPassConfig(line_std_scale=2.0))
+    assert info3.second_pass and correct(res3.matches0, twinned) >= 0.95 * len(twinned)
 
 
 def test_two_pass_with_depth_recovers_the_motion_and_gives_a_point_prior(params, rng):
@@ -93,10 +100,13 @@ def test_two_pass_with_depth_recovers_the_motion_and_gives_a_point_prior(params,
     # the depth arguments are checked
     with pytest.raises(ValueError, match="depth, K: give both"):
         match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, depth=(zA, None))
-    with pytest.raises(ValueError, match=r"depth\[0\]: expected one z-depth per keypoint"):
+    with pytest.raises(ValueError, match=r"depth\[0\]: expected shape \[\d+\], got \[\d+\]"):
         match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, depth=(zA[:-1], None), K=(K, K))
-    with pytest.raises(ValueError, match=r"depth\[1\]: expected finite depths"):
+    with pytest.raises(ValueError, match=r"depth\[1\]: expected depths >= 0"):
         match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, depth=(zA, zB - 1), K=(K, K))
+    with pytest.raises(ValueError, match=r"depth\[1\]: contains 1 non-finite"):
+        match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, depth=(zA, np.where(np.arange(len(zB)) == 3,
+                                                                                       np.nan, zB)), K=(K, K))
     with pytest.raises(ValueError, match=r"K\[1\]"):
         match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, depth=(zA, None), K=(K, np.eye(2)))
 
@@ -108,6 +118,63 @@ def test_two_pass_falls_back_to_the_first_pass_and_says_why(params, rng):
     assert "min_inliers=15" in info.reason
     np.testing.assert_array_equal(res.matches0, info.first.matches0)
     np.testing.assert_array_equal(res.matches0, jaxglue.match(params, (kA, kB), (dA, dB), image_size=SIZE).matches0)
+
+
+def test_mutual_nn_alone_can_carry_the_geometry(params, rng):
+    """RANSAC runs on the first pass's matches and mutual NN together: with no first-pass match
+    above first_threshold, mutual NN still gives the second pass its geometry (and without it
+    the first pass is the answer, saying why)."""
+    kA, kB, dA, dB, *_ = scene(rng, n=60, twins=0)
+    strict = dict(first_threshold=0.999)
+    _, info = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, config=TwoPassConfig(**strict))
+    assert info.first_matches < 15 and info.second_pass and info.geometry == "fundamental"
+    assert info.inliers >= 15
+    _, alone = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE,
+                              config=TwoPassConfig(**strict, with_mutual_nn=False))
+    assert not alone.second_pass and "first-pass matches < min_inliers=15" in alone.reason
+
+
+def test_fundamental_covariance_predicts_the_spread_of_estimated_lines():
+    """epipolar_line_std from one estimate's covariance agrees with the spread, over repeated
+    noisy draws, of where the estimated lines lie (Monte Carlo; 1 px noise, 40 matches)."""
+    from jaxglue.two_pass import epipolar_line_std, fundamental_covariance, transpose_covariance
+
+    rng = np.random.default_rng(3)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    R = cv2.Rodrigues(np.array([0.02, 0.1, 0.01]))[0]
+    t = np.array([0.3, 0.02, 0.05])
+    X = np.c_[rng.uniform(-1.5, 1.5, 40), rng.uniform(-1, 1, 40), rng.uniform(2, 5, 40)]
+
+    def proj(P):
+        p = P @ K.T
+        return p[:, :2] / p[:, 2:]
+
+    xa, xb = proj(X), proj(X @ R.T + t)
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F_true = np.linalg.inv(K).T @ tx @ R @ np.linalg.inv(K)
+    q = np.c_[rng.uniform(0, 640, 20), rng.uniform(0, 480, 20)]
+    probes = np.array([[0, 0], [639, 0], [0, 479], [639, 479], [319.5, 239.5]])
+    xq = np.c_[q, np.ones(len(q))]
+    l0 = xq @ F_true.T
+    n0 = np.hypot(l0[:, 0], l0[:, 1])
+    off = (probes @ l0[:, :2].T + l0[:, 2]).T
+    feet = probes[None] - (off / n0[:, None] ** 2)[..., None] * l0[:, None, :2]
+    offsets, pred = [], []
+    for trial in range(150):
+        a, b = xa + rng.normal(0, 1.0, xa.shape), xb + rng.normal(0, 1.0, xb.shape)
+        F = cv2.findFundamentalMat(a, b, cv2.FM_8POINT)[0]
+        cov = fundamental_covariance(F, a, b)
+        if trial < 10:
+            pred.append(epipolar_line_std(F, cov, q, (480, 640)))
+        l = xq @ F.T
+        offsets.append((np.einsum("npk,nk->np", feet, l[:, :2]) + l[:, 2:3]) / np.hypot(l[:, 0], l[:, 1])[:, None])
+        if trial == 0:  # B's lines use the transposed covariance: the same formula on F^T
+            assert np.all(np.isfinite(epipolar_line_std(F.T, transpose_covariance(cov), q, (480, 640))))
+    spread = np.std(np.array(offsets), 0).max(1)
+    ratio = np.median(np.array(pred) / spread[None])
+    assert 0.75 < ratio < 1.35, ratio
+    assert spread.min() > 3.0  # the test means something: these lines are far from exact
+    assert fundamental_covariance(F, a[:8], b[:8]) is None
 
 
 def test_two_pass_bad_input(params, rng):
@@ -144,3 +211,39 @@ def test_a_lower_first_threshold_feeds_ransac_without_changing_the_fallback(para
     _, info = match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, threshold=0.6, config=cfg)
     assert info.first_matches == int((low.matches0 >= 0).sum())
     np.testing.assert_array_equal(info.first.matches0, high.matches0)
+
+
+def test_a_new_keypoint_count_in_the_same_bucket_compiles_nothing(params):
+    """The host-side steps (unit descriptors, back-projection, RANSAC, F's covariance) stay
+    NumPy: eager JAX would compile anew for every keypoint and candidate count (~0.3 s each),
+    which a SLAM front end pays on every frame."""
+    import logging
+
+    class Compiles(logging.Handler):
+        def __init__(self):
+            super().__init__(logging.DEBUG)
+            self.seen = []
+
+        def emit(self, record):
+            msg = record.getMessage()
+            if msg.startswith("Compiling"):
+                self.seen.append(msg[:120])
+
+    def call(pair):
+        kA, kB, dA, dB, _, _, _, zA, _ = pair
+        match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, config=TwoPassConfig(line_std_scale=1.0))
+        match_two_pass(params, (kA, kB), (dA, dB), image_size=SIZE, depth=(zA, None), K=(K, K))
+
+    first, second = (scene(np.random.default_rng(seed), n=n, twins=0) for seed, n in ((0, 60), (1, 53)))
+    call(first)  # compiles the bucket's match and priors
+    handler, logger = Compiles(), logging.getLogger("jax")
+    level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.DEBUG)
+    try:
+        with jax.log_compiles():
+            call(second)
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
+    assert handler.seen == []
