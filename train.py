@@ -59,6 +59,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     d.add_argument("--fill", action=argparse.BooleanOptionalAction, default=DataConfig.fill_random,
                    help="fill images with fewer detections up to --keypoints with random points (--no-fill: pad "
                         "with masked rows instead, as jaxglue.match does)")
+    d.add_argument("--train-scales", default=None, metavar="F1,F2",
+                   help="the training split also sees every RGB-D sequence as cameras with these scale factors "
+                        "(e.g. 0.5,2: half and twice the pixels per side; K adjusted, own pairs and labels), so "
+                        "the model meets more than one resolution; validation and test stay native")
     d.add_argument("--max-pairs", type=int, default=None, help="pairs per sequence (default: the paper's per dataset)")
     d.add_argument("--max-eval-pairs", type=int, default=None,
                    help="pairs per sequence in the validation and test splits (default: as --max-pairs)")
@@ -192,7 +196,7 @@ def main(argv=None) -> int:
                           covariance_misstated=args.covariance_misstated,
                           prior_dropout=args.prior_dropout, test_frames=args.test_frames,
                           guard_frames=args.guard_frames, refine_gt=args.refine_gt,
-                          epipolar_labels=args.epipolar_labels, seed=args.seed)
+                          epipolar_labels=args.epipolar_labels, train_scales=args.train_scales, seed=args.seed)
         budget = args.max_minutes if args.max_minutes is not None else (10.0 if args.dataset == "synthetic" else None)
         tcfg = TrainConfig(loss=args.loss, lr=args.lr, batch_size=args.batch_size, epochs=args.epochs,
                            patience=args.patience, max_minutes=budget, max_steps=args.max_steps,

@@ -582,6 +582,37 @@ def test_resized_sequence_keeps_rays_depth_and_the_gt_warp(seq, size):
         DataConfig(resize="12x9")
 
 
+def test_train_scales_add_scaled_cameras_to_the_training_split_only(syn_dir, tmp_path):
+    """--train-scales: each factor adds the sequence as a camera with that many times the pixels
+    per side (K scaled with it) to the training split, with its own features and labels, while
+    validation and test keep the native camera alone."""
+    from jaxglue.data.common import parse_scales
+    from jaxglue.data.splits import DataConfig, build_splits
+
+    kw = dict(dataset="eth3d", data_root=str(syn_dir), cache_dir=str(tmp_path), keypoints=256, max_pairs=6, guard_frames=0, test_frames="eth3d=26:30",
+              nms_radius=0.0, fill_random=False)
+    plain = build_splits(DataConfig(**kw), log=lambda *_: None)
+    multi = build_splits(DataConfig(**kw, train_scales="0.5,2"), log=lambda *_: None)
+    cams = [next(iter(p.seqs.values())) for p in multi["train"].parts]
+    assert [c.image_size for c in cams] == [(480, 640), (240, 320), (960, 1280)]
+    assert cams[1].name.endswith("@320x240") and cams[2].name.endswith("@1280x960")
+    np.testing.assert_allclose(cams[2].K[0, 0], 2 * cams[0].K[0, 0])
+    assert len(multi["train"]) == 3 * len(plain["train"]) > 0   # the same frames mine the same pairs here
+    for split in ("val", "test"):
+        assert len(multi[split]) == len(plain[split])
+        assert all(s.image_size == (480, 640) for p in multi[split].parts for s in p.seqs.values())
+    # each scaled camera's examples carry its own image size and keypoints inside it
+    big = multi["train"].parts[2]
+    b = big.example(0, 256)[0]
+    assert tuple(np.asarray(b.size0)) == (960, 1280)
+    assert parse_scales("0.5, 2") == (0.5, 2.0)
+    for bad in ("1", "0.1", "2,2", "x", ""):
+        with pytest.raises(ValueError, match="train-scales"):
+            DataConfig(train_scales=bad)
+    with pytest.raises(ValueError, match="resize"):
+        DataConfig(train_scales="2", resize="320x240")
+
+
 def test_nms_is_greedy_suppression_strongest_first(rng):
     """features.nms against a brute-force greedy reference: strongest first (stable order for
     equal responses), a point survives when no kept point lies strictly within the radius;

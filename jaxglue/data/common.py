@@ -122,6 +122,25 @@ def parse_size(text: str, name: str = "--resize") -> tuple[int, int]:
     return size
 
 
+def parse_scales(text: str, name: str = "--train-scales") -> tuple[float, ...]:
+    """'0.5,2' -> (0.5, 2.0): comma-separated image scale factors, each in [0.25, 4] and not 1."""
+    try:
+        scales = tuple(float(x) for x in str(text).split(",") if x.strip())
+    except ValueError:
+        scales = ()
+    if not scales or any(not (0.25 <= f <= 4.0) or f == 1.0 for f in scales) or len(set(scales)) != len(scales):
+        raise ValueError(f"{name}: expected distinct scale factors in [0.25, 4] other than 1, comma-separated "
+                         f"(e.g. 0.5,2), got {text!r}")
+    return scales
+
+
+def scaled(seq: Sequence, factor: float) -> ResizedSequence:
+    """`seq` as a camera with the same optics and `factor` times as many pixels along each side
+    (:func:`resized` to round(factor W) x round(factor H), so the crop is at most a pixel)."""
+    H, W = seq.image_size
+    return resized(seq, max(16, int(round(W * factor))), max(16, int(round(H * factor))))
+
+
 @dataclasses.dataclass
 class ResizedSequence(Sequence):
     """A sequence as a camera of another resolution sees it (see :func:`resized`)."""

@@ -20,7 +20,7 @@ import numpy as np
 
 from jaxglue.data import motion
 from jaxglue.data import synthetic as syn
-from jaxglue.data.common import DataError, estimate_gravity, parse_size, resized
+from jaxglue.data.common import DataError, estimate_gravity, parse_scales, parse_size, resized, scaled
 from jaxglue.data.homography import HomographyDataset, random_pairs_from_folder, read_hpatches
 from jaxglue.data.interiornet import read_interiornet
 from jaxglue.data.pairs import PairConfig, PairDataset, frame_splits, split_sequences
@@ -91,6 +91,11 @@ class DataConfig:
     # "WIDTHxHEIGHT": every RGB-D sequence as a camera of that resolution sees it (scaled,
     # centre-cropped, K adjusted; common.resized), e.g. to test a model on an unseen resolution
     resize: str | None = None
+    # "F1,F2,...": the training split also sees every RGB-D sequence as cameras with these
+    # scale factors (e.g. "0.5,2": half and twice the pixels along each side; common.scaled),
+    # each with its own pairs, features and labels, so the model learns more than one
+    # resolution's keypoint density and pixel tolerance; validation and test stay native
+    train_scales: str | None = None
     seed: int = 0
 
     def __post_init__(self):
@@ -101,6 +106,11 @@ class DataConfig:
                              f"expected one of {', '.join(DATASETS)}, or several joined by commas")
         if self.resize is not None:
             parse_size(self.resize, "DataConfig.resize (--resize)")
+        if self.train_scales is not None:
+            parse_scales(self.train_scales, "DataConfig.train_scales (--train-scales)")
+            if self.resize is not None:
+                raise ValueError("DataConfig.train_scales (--train-scales): scales a native camera; "
+                                 "not together with DataConfig.resize (--resize)")
         if self.extractor not in ("sift", "orb"):
             raise ValueError(f"DataConfig.extractor (--extractor): expected 'sift' or 'orb', got {self.extractor!r}")
         for field, flag, lo in (("keypoints", "--keypoints", 1), ("synthetic_sequences", "--synthetic-sequences", 1),
@@ -282,6 +292,7 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
         test_frames = parse_test_frames(dcfg.test_frames)
         by_frames = len(seqs) < 3 or name in test_frames
         sp = split_sequences([s.name for s in seqs]) if not by_frames else None
+        scales = parse_scales(dcfg.train_scales) if dcfg.train_scales is not None else ()
         for s in seqs:
             base = _default_pairs(name, s)
             if dcfg.max_pairs is not None:
@@ -298,18 +309,19 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
                     kw["frames"] = ranges[split]
                 elif s.name not in sp[split]:
                     continue
-                t0 = time.perf_counter()
                 noise = dcfg.prior_noise if split != "test" else None
                 drop = dcfg.prior_dropout if split != "test" else 0.0
                 pcfg = PairConfig(seed=dcfg.seed, refine_gt=dcfg.refine_gt,
                                   epipolar_labels=dcfg.epipolar_labels and split != "test",
                                   max_rel_depth_error=float(dcfg.depth_tolerance),
                                   occluded_unmatched=dcfg.occluded_unmatched, **kw)
-                ds = PairDataset([s], name, feat, pcfg, cache, prior_noise=noise, prior_dropout=drop)
-                if time.perf_counter() - t0 > 2 or by_frames:
-                    where = f" (frames {', '.join(f'{a}-{b - 1}' for a, b in kw['frames'])})" if by_frames else ""
-                    log(f"{name}/{s.name}: {len(ds)} {split} pairs{where} ({time.perf_counter() - t0:.0f} s)")
-                splits[split].append(ds)
+                for cam in [s] + ([scaled(s, f) for f in scales] if split == "train" else []):
+                    t0 = time.perf_counter()
+                    ds = PairDataset([cam], name, feat, pcfg, cache, prior_noise=noise, prior_dropout=drop)
+                    if time.perf_counter() - t0 > 2 or by_frames:
+                        where = f" (frames {', '.join(f'{a}-{b - 1}' for a, b in kw['frames'])})" if by_frames else ""
+                        log(f"{name}/{cam.name}: {len(ds)} {split} pairs{where} ({time.perf_counter() - t0:.0f} s)")
+                    splits[split].append(ds)
     out = {k: ConcatDataset(v) for k, v in splits.items()}
     if require_train and len(out["train"]) == 0:
         raise DataError(f"no training pairs passed the filters for {dcfg.dataset} "
