@@ -19,6 +19,7 @@ Forward pass for a batch of B pairs padded to N (image 0 = A) and M (image 1 = B
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from typing import Any, Sequence
@@ -456,7 +457,16 @@ def extract_matches(log_P: Array, mask0: Array, mask1: Array, threshold: float):
 
 
 def init_variables(config: MatcherConfig, key: Array) -> Any:
-    """Fresh weights for `config` (shapes do not depend on the keypoint count)."""
+    """Fresh weights for `config` (shapes do not depend on the keypoint count).
+
+    Compiled once per config (the key is traced, so every seed reuses it): flax's init runs the
+    whole forward pass on a dummy pair, which op by op costs ~15 s on a 2-core CPU against ~6 s
+    compiled, with the same values to the bit."""
+    return _init_compiled(config, key)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _init_compiled(config: MatcherConfig, key: Array) -> Any:
     n, C = 4, config.descriptor_dim
     k, v, size = jnp.zeros((1, n, 2)), jnp.ones((1, n), bool), jnp.array([[480.0, 640.0]])
     prior = Prior(k, k, k, v, k, v, size, size) if config.uses_prior else None

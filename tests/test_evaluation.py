@@ -406,20 +406,36 @@ def test_evaluate_on_real_tum_and_hpatches_samples(tmp_path, shared_data):
     assert res["sift-homog-skip two-pass"]["f1"] > res["sift-homog-skip prior=None"]["f1"] + 0.05
 
 
-def test_evaluate_bad_input(tmp_path, shared_data):
-    r = cli("evaluate.py", "--ckpt", str(tmp_path / "nope"))
+def _evaluate_in_process(capsys, *args: str) -> tuple[int, str]:
+    """(exit status, stderr) of evaluate.py's main(args) in this process: the argument and
+    checkpoint errors need no fresh interpreter (each costs ~3 s of imports)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("evaluate_cli", REPO / "evaluate.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    capsys.readouterr()
+    try:
+        rc = mod.main(list(args))
+    except SystemExit as e:   # argparse's own errors
+        rc = e.code
+    return rc, capsys.readouterr().err
+
+
+def test_evaluate_bad_input(tmp_path, shared_data, capsys):
+    r = cli("evaluate.py", "--ckpt", str(tmp_path / "nope"))   # the script itself, once
     assert r.returncode == 2 and "--ckpt" in r.stderr and "does not exist" in r.stderr
     (tmp_path / "notackpt").mkdir()
-    r = cli("evaluate.py", "--ckpt", str(tmp_path / "notackpt"))
-    assert r.returncode == 2 and "neither a jaxglue model folder" in r.stderr
+    rc, err = _evaluate_in_process(capsys, "--ckpt", str(tmp_path / "notackpt"))
+    assert rc == 2 and "neither a jaxglue model folder" in err
     ck = jaxglue.save(jaxglue.init(jaxglue.MatcherConfig(model_dim=32, layers=1)), tmp_path / "old")
     meta = json.loads((ck / "jaxglue.json").read_text())
     meta["format"] = 99
     (ck / "jaxglue.json").write_text(json.dumps(meta))
-    r = cli("evaluate.py", "--ckpt", str(ck), "--dataset", "tum", "--data-root", str(tmp_path))
-    assert r.returncode == 2 and "format 99" in r.stderr
-    r = cli("evaluate.py", "--dataset", "tum")
-    assert r.returncode == 2 and "--data-root: required" in r.stderr
+    rc, err = _evaluate_in_process(capsys, "--ckpt", str(ck), "--dataset", "tum", "--data-root", str(tmp_path))
+    assert rc == 2 and "format 99" in err
+    rc, err = _evaluate_in_process(capsys, "--dataset", "tum")
+    assert rc == 2 and "--data-root: required" in err
     # a TUM sequence without groundtruth.txt has no pairs to evaluate
     seq = tmp_path / "nogt" / "seq"
     seq.mkdir(parents=True)
@@ -427,15 +443,16 @@ def test_evaluate_bad_input(tmp_path, shared_data):
     for name in ("rgb", "depth", "rgb.txt", "depth.txt", "associated.txt", "calibration.txt"):
         if (src / name).exists():
             (seq / name).symlink_to(src / name)
-    r = cli("evaluate.py", "--dataset", "tum", "--data-root", str(tmp_path / "nogt"), "--split", "all",
-            "--cache-dir", str(tmp_path / "cache"), "--out", str(tmp_path / "o"), "--no-progress")
-    assert r.returncode == 2 and "no pairs with ground truth in the all split" in r.stderr, r.stderr[-1000:]
+    rc, err = _evaluate_in_process(capsys, "--dataset", "tum", "--data-root", str(tmp_path / "nogt"), "--split", "all",
+                                   "--cache-dir", str(tmp_path / "cache"), "--out", str(tmp_path / "o"), "--no-progress")
+    assert rc == 2 and "no pairs with ground truth in the all split" in err, err[-1000:]
     # one sequence is split by frames: its test split is the last 20 % of the 90 frames (72-89)
     r = cli("evaluate.py", "--dataset", "tum", "--data-root", str(src), "--cache-dir", str(tmp_path / "cache"),
             "--out", str(tmp_path / "o2"), "--no-progress", "--max-pairs-per-sequence", "2", "--prior-noise", "dataset")
     assert r.returncode == 0, r.stderr[-1000:]
     names = [json.loads(line)["name"] for line in (tmp_path / "o2" / "pairs.jsonl").read_text().splitlines()]
     assert len(names) == 2 and all(int(n.split("/")[1][:6]) >= 72 for n in names), names
-    r = cli("evaluate.py", "--dataset", "tum", "--data-root", str(src), "--cache-dir", str(tmp_path / "cache"),
-            "--out", str(tmp_path / "o3"), "--no-progress", "--test-frames", "tum=80:80")
-    assert r.returncode == 2 and "--test-frames" in r.stderr
+    rc, err = _evaluate_in_process(capsys, "--dataset", "tum", "--data-root", str(src), "--cache-dir",
+                                   str(tmp_path / "cache"), "--out", str(tmp_path / "o3"), "--no-progress",
+                                   "--test-frames", "tum=80:80")
+    assert rc == 2 and "--test-frames" in err

@@ -56,6 +56,27 @@ def test_config_validation():
     assert jaxglue.MatcherConfig.from_dict(__import__("json").loads(cfg.to_json())) == cfg
 
 
+def test_init_is_compiled_once_per_config_with_the_eager_values():
+    """init_variables compiles flax's init once per config; its weights equal the op-by-op
+    init's to the bit (saved models and seeded runs keep their values), and another seed reuses the compiled init (no new compilation)."""
+    cfg = model.MatcherConfig(descriptor_dim=8, model_dim=16, layers=1, sinkhorn_iterations=3,
+                              assignment_prior=True, descriptor_skip=True)
+    key = jax.random.PRNGKey(7)
+    n = 4
+    k, v, size = jnp.zeros((1, n, 2)), jnp.ones((1, n), bool), jnp.array([[480.0, 640.0]])
+    dummy = model.PairBatch(k, k, jnp.zeros((1, n, 8)), jnp.zeros((1, n, 8)), jnp.ones((1, n)), jnp.ones((1, n)),
+                            v, v, size, size, Prior(k, k, k, v, k, v, size, size))
+    eager = model.Matcher(cfg).init(key, dummy)   # op by op
+    got = model.init_variables(cfg, key)
+    assert jax.tree.structure(got) == jax.tree.structure(eager)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(eager)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    before = model._init_compiled._cache_size()
+    other = model.init_variables(cfg, jax.random.PRNGKey(8))
+    assert model._init_compiled._cache_size() == before
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(other), jax.tree.leaves(got)))
+
+
 def test_match_returns_typed_numpy_result(params, rng):
     kA, kB, dA, dB, pr = make_pair(rng)
     r = jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
@@ -314,7 +335,7 @@ def test_capture_attention(params, rng):
     batch = model.PairBatch(f32(kA), f32(kB), f32(dA), f32(dB), jnp.ones((1, 20)), jnp.ones((1, 20)),
                             jnp.ones((1, 20), bool), jnp.ones((1, 20), bool), f32(SIZE), f32(SIZE),
                             jax.tree.map(lambda x: jnp.asarray(x)[None], pr))
-    _, inter = model.forward(params, batch, capture_attention=True)
+    _, inter = jax.jit(model.forward, static_argnames="capture_attention")(params, batch, capture_attention=True)
     a = inter["layers_1"]["attention0"][0]  # cross step of layer 1: A's queries over B
     assert a.shape == (1, 1, 20, 20)
     np.testing.assert_allclose(np.asarray(a).sum(-1), 1.0, atol=1e-5)
@@ -558,7 +579,7 @@ def test_descriptor_skip_adds_the_scaled_cosine_to_the_scores(rng):
     batch = model.PairBatch(f32(kA), f32(kB), f32(dA), f32(dB), jnp.ones((1, 40)), jnp.ones((1, 35)),
                             jnp.ones((1, 40), bool), jnp.ones((1, 35), bool), f32(SIZE), f32(SIZE),
                             jax.tree.map(lambda x: jnp.asarray(x)[None], pr))
-    got = model.forward(zeroed, batch)   # the fixed iteration count, as in training
+    got = jax.jit(model.forward)(zeroed, batch)   # the fixed iteration count, as in training
     np.testing.assert_allclose(np.asarray(got)[0, :-1, :-1], np.asarray(want)[0, :-1, :-1], atol=1e-3)
     r = jaxglue.match(zeroed, (kA, kB), (dA, dB), pr, image_size=SIZE, threshold=0.0)
     assert np.mean(r.matches0[:30] == np.arange(30)) > 0.9   # the cosine alone ranks the common points first
