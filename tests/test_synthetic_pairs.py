@@ -236,6 +236,10 @@ def test_pair_cache_keys_survive_new_fields_and_evaluation_keeps_depth_only_labe
     assert PairConfig(epipolar_labels=True).key() != PairConfig().key()
     meta = {"extra": {"configs": {"data": {"dataset": "synthetic", "epipolar_labels": True}}}}
     assert data_config_for([meta], {}).epipolar_labels is False   # scored as every other model
+    # a model trained with extra resolutions is scored on the native cameras, or --resize's
+    meta["extra"]["configs"]["data"]["train_scales"] = "0.5,2"
+    assert data_config_for([meta], {}).train_scales is None
+    assert data_config_for([meta], {"resize": "320x240"}).resize == "320x240"
 
 
 def test_gt_from_homography(rng):

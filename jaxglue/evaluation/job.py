@@ -61,6 +61,9 @@ def data_config_for(metas: list[dict], overrides: dict):
         base.pop("data_root", None)  # the training data's folder belongs to the other dataset
     # every split is scored with SuperGlue's depth-only labels, whatever a model trained with
     base["epipolar_labels"] = False
+    # and on the native cameras (or --resize's): a model's extra training resolutions would
+    # otherwise add scaled copies to the train split that --split train / all score
+    base["train_scales"] = None
     base.update({k: v for k, v in overrides.items() if v is not None})
     if "dataset" not in base:
         raise EvaluationError("--dataset: required when no checkpoint records its training data")
