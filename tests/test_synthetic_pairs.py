@@ -586,6 +586,39 @@ def test_resized_sequence_keeps_rays_depth_and_the_gt_warp(seq, size):
         DataConfig(resize="12x9")
 
 
+def test_a_resized_camera_scores_the_native_pairs_relabelled_at_its_resolution(seq, tmp_path):
+    """--resize / --train-scales: a resized camera takes the source's pairs (same frames, prior
+    and GT pose) instead of mining its own, so a pixel threshold cannot change which pairs a
+    resolution is scored on; its labels are its own keypoints under that pose, a pair under
+    min_matches there is kept, and a pair list of the old per-resolution rule is not read."""
+    from jaxglue.data.common import resized
+    from jaxglue.data.pairs import _gt_path
+
+    cfg = PairConfig(max_pairs=8)
+    feat = F.FeatureConfig(max_keypoints=128, fill_random=False, nms_radius=0.0)
+    small = resized(seq, 40, 30)     # a camera with few keypoints: fewer GT matches than min_matches
+    stale = _gt_path(tmp_path, "synthetic", feat, cfg, small.name) / "pairs.json"
+    stale.parent.mkdir(parents=True)
+    stale.write_text(json.dumps({"pairs": [], "failures": []}))
+    native = PairDataset([seq], "synthetic", feat, cfg, tmp_path)
+    for cam in (resized(seq, 1280, 720), small):
+        ds = PairDataset([cam], "synthetic", feat, cfg, tmp_path)
+        assert [(r.i, r.j) for r in ds.records] == [(r.i, r.j) for r in native.records] and len(ds) == 8
+        for r, n in zip(ds.records, native.records):
+            assert r.seq == cam.name
+            np.testing.assert_array_equal(r.T_gt, n.T_gt)
+            np.testing.assert_array_equal(r.T_prior, n.T_prior)
+        r = ds.records[0]
+        (fa, _), (fb, _) = ds.features.get(cam, r.i), ds.features.get(cam, r.j)
+        ref = GT.gt_from_depth(fa.kpts, fb.kpts, cam.depth(r.i), cam.depth(r.j), cam.K, cam.K, r.T_gt,
+                               cfg.pos_th, cfg.neg_th, cfg.max_rel_depth_error)
+        np.testing.assert_array_equal(ds.eval_pair(0).gt_matches0, ref.matches0)
+        assert r.num_matches == ref.num_matches
+    assert min(r.num_matches for r in ds.records) < cfg.min_matches   # the small crop's pairs stay
+    again = PairDataset([small], "synthetic", feat, cfg, tmp_path)  # from its own cache file
+    assert [(r.i, r.j, r.num_matches) for r in again.records] == [(r.i, r.j, r.num_matches) for r in ds.records]
+
+
 def test_train_scales_add_scaled_cameras_to_the_training_split_only(syn_dir, tmp_path):
     """--train-scales: each factor adds the sequence as a camera with that many times the pixels
     per side (K scaled with it) to the training split, with its own features and labels, while
@@ -601,7 +634,7 @@ def test_train_scales_add_scaled_cameras_to_the_training_split_only(syn_dir, tmp
     assert [c.image_size for c in cams] == [(480, 640), (240, 320), (960, 1280)]
     assert cams[1].name.endswith("@320x240") and cams[2].name.endswith("@1280x960")
     np.testing.assert_allclose(cams[2].K[0, 0], 2 * cams[0].K[0, 0])
-    assert len(multi["train"]) == 3 * len(plain["train"]) > 0   # the same frames mine the same pairs here
+    assert len(multi["train"]) == 3 * len(plain["train"]) > 0   # each scaled camera takes the native pairs
     for split in ("val", "test"):
         assert len(multi[split]) == len(plain[split])
         assert all(s.image_size == (480, 640) for p in multi[split].parts for s in p.seqs.values())

@@ -5,7 +5,9 @@ Selection (per sequence, ``PairConfig``): frames i < j with j - i <= max_gap, bo
 test by frames, see :func:`frame_splits`); overlap >= 0.3;
 at least 50 GT matches (3 px); the initial motion estimate (IMU or perturbed GT) within
 0.1 m and 8 degrees of the truth; at most ``max_pairs`` pairs, drawn in a seeded random order
-of the candidates so that long sequences need not be scanned completely.
+of the candidates so that long sequences need not be scanned completely. A resized camera
+(``--resize``, ``--train-scales``) takes its source sequence's pairs and only relabels them
+(:func:`mine_pairs`), so every resolution is scored on the same frame pairs.
 
 Overlap of two RGB-D frames (jaxglue's definition): the fraction of A's valid-depth pixels
 (on a grid of every ``overlap_step``-th pixel) that land inside B, in front of it, on valid
@@ -188,6 +190,30 @@ def _prior_pose(seq: Sequence, i: int, j: int, T_gt: np.ndarray, cfg: PairConfig
     raise ValueError(f"PairConfig.motion: expected 'imu', 'perturbed' or 'gt', got {cfg.motion!r}")
 
 
+def _read_index(index: Path, seq_name: str, failures: list | None) -> list[PairRecord]:
+    data = json.loads(index.read_text())
+    rows, failed = (data, []) if isinstance(data, list) else (data["pairs"], data.get("failures", []))
+    if failures is not None:
+        failures += [(f"{seq_name}/{f['i']:06d}_{f['j']:06d}", f["reason"]) for f in failed]
+    return [PairRecord(seq_name, r["i"], r["j"], np.array(r["T_prior"]), np.array(r["T_gt"]),
+                       r["overlap"], r["num_matches"], r["err_deg"], r["err_m"],
+                       None if r.get("T_gt_raw") is None else np.array(r["T_gt_raw"])) for r in rows]
+
+
+def _write_index(index: Path, records: list[PairRecord], failed: list[dict]) -> None:
+    index.parent.mkdir(parents=True, exist_ok=True)
+    rows = [{"i": r.i, "j": r.j, "T_prior": r.T_prior.tolist(), "T_gt": r.T_gt.tolist(), "overlap": r.overlap,
+             "num_matches": r.num_matches, "err_deg": r.err_deg, "err_m": r.err_m,
+             "T_gt_raw": None if r.T_gt_raw is None else r.T_gt_raw.tolist()} for r in records]
+    # a unique temporary per writer: processes sharing a cache may mine the same sequence
+    write_atomic(index, json.dumps({"pairs": rows, "failures": failed}))
+
+
+# A resized camera's pair list (its own file name: the lists written before this rule, which
+# mined each resolution separately, are not read as if they followed it)
+_RESIZED_INDEX = "pairs.native-frames.json"
+
+
 def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig,
                cache_dir: Path, failures: list | None = None) -> list[PairRecord]:
     """Select the pairs of one sequence (cached): see the module docstring for the rules.
@@ -195,17 +221,23 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
     A candidate whose image or depth map cannot be read is not selected; it is appended to
     `failures` as (name, reason) (and stored with the pair list) so that evaluation counts it
     as a failed pair instead of dropping it silently.
+
+    A resized camera (:class:`~jaxglue.data.common.ResizedSequence`: ``--resize``,
+    ``--train-scales``) does not select its own pairs: it takes its source sequence's pairs
+    (the same frames i, j, motion prior and GT pose, refined at the source resolution) and
+    labels them with its own keypoints, depth and K at pos_th / neg_th of its own pixels. So a
+    score at 1280x720 and one at the native resolution come from the same frame pairs, and a
+    pixel threshold (min_matches, the refinement's acceptance) cannot shift the selection
+    towards small motion at one resolution. ``overlap`` stays the source's; ``num_matches`` is
+    the resized labels' count (it may fall under min_matches: the pair is kept).
     """
+    source = getattr(seq, "source", None)
+    if source is not None:
+        return _relabel_resized(seq, source, dataset, feats, cfg, cache_dir, failures)
     out_dir = _gt_path(cache_dir, dataset, feats.cfg, cfg, seq.name)
     index = out_dir / "pairs.json"
     if index.is_file():
-        data = json.loads(index.read_text())
-        rows, failed = (data, []) if isinstance(data, list) else (data["pairs"], data.get("failures", []))
-        if failures is not None:
-            failures += [(f"{seq.name}/{f['i']:06d}_{f['j']:06d}", f["reason"]) for f in failed]
-        return [PairRecord(seq.name, r["i"], r["j"], np.array(r["T_prior"]), np.array(r["T_gt"]),
-                           r["overlap"], r["num_matches"], r["err_deg"], r["err_m"],
-                           None if r.get("T_gt_raw") is None else np.array(r["T_gt_raw"])) for r in rows]
+        return _read_index(index, seq.name, failures)
     rng = np.random.default_rng([cfg.seed, int(hashlib.sha1(seq.name.encode()).hexdigest()[:8], 16)])
     cands = [(i, j) for i in range(len(seq)) for j in range(i + 1, min(len(seq), i + cfg.max_gap + 1))
              if seq.frames[i].pose is not None and seq.frames[j].pose is not None and cfg.allows(i) and cfg.allows(j)]
@@ -246,20 +278,46 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
                                                    seq.K, seq.K, T_gt)
             if ref.accepted:
                 T_gt, refined = ref.T_01, T_raw
-        gt = groundtruth.gt_from_depth(fa.kpts, fb.kpts, depth(i), depth(j), seq.K, seq.K, T_gt,
-                                       cfg.pos_th, cfg.neg_th, cfg.max_rel_depth_error, epipolar=cfg.epipolar_labels,
-                                       occluded_unmatched=cfg.occluded_unmatched)
+        gt = _labels(seq, fa, fb, depth(i), depth(j), T_gt, cfg)
         if gt.num_matches < cfg.min_matches:
             continue
         save_gt(out_dir / f"{i:06d}_{j:06d}.npz", gt)
         records.append(PairRecord(seq.name, i, j, T_prior, T_gt, ov, gt.num_matches, e_R, e_t, refined))
     records.sort(key=lambda r: (r.i, r.j))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    rows = [{"i": r.i, "j": r.j, "T_prior": r.T_prior.tolist(), "T_gt": r.T_gt.tolist(), "overlap": r.overlap,
-             "num_matches": r.num_matches, "err_deg": r.err_deg, "err_m": r.err_m,
-             "T_gt_raw": None if r.T_gt_raw is None else r.T_gt_raw.tolist()} for r in records]
-    # a unique temporary per writer: processes sharing a cache may mine the same sequence
-    write_atomic(index, json.dumps({"pairs": rows, "failures": failed}))
+    _write_index(index, records, failed)
+    if failures is not None:
+        failures += [(f"{seq.name}/{f['i']:06d}_{f['j']:06d}", f["reason"]) for f in failed]
+    return records
+
+
+def _labels(seq: Sequence, fa: Features, fb: Features, depth_a, depth_b, T_gt, cfg: PairConfig):
+    return groundtruth.gt_from_depth(fa.kpts, fb.kpts, depth_a, depth_b, seq.K, seq.K, T_gt,
+                                     cfg.pos_th, cfg.neg_th, cfg.max_rel_depth_error, epipolar=cfg.epipolar_labels,
+                                     occluded_unmatched=cfg.occluded_unmatched)
+
+
+def _relabel_resized(seq: Sequence, source: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig,
+                     cache_dir: Path, failures: list | None) -> list[PairRecord]:
+    """The source sequence's pairs, labelled at `seq`'s resolution (see :func:`mine_pairs`)."""
+    out_dir = _gt_path(cache_dir, dataset, feats.cfg, cfg, seq.name)
+    index = out_dir / _RESIZED_INDEX
+    if index.is_file():
+        return _read_index(index, seq.name, failures)
+    src_failed: list = []
+    native = mine_pairs(source, dataset, feats, cfg, cache_dir, src_failed)
+    failed = [dict(zip(("i", "j"), map(int, name.rsplit("/", 1)[1].split("_"))), reason=reason)
+              for name, reason in src_failed]
+    records = []
+    for r in native:
+        try:
+            (fa, _), (fb, _) = feats.get(seq, r.i), feats.get(seq, r.j)
+            gt = _labels(seq, fa, fb, seq.depth(r.i), seq.depth(r.j), r.T_gt, cfg)
+        except DataError as e:
+            failed.append({"i": r.i, "j": r.j, "reason": str(e)})
+            continue
+        save_gt(out_dir / f"{r.i:06d}_{r.j:06d}.npz", gt)
+        records.append(r._replace(seq=seq.name, num_matches=gt.num_matches))
+    _write_index(index, records, failed)
     if failures is not None:
         failures += [(f"{seq.name}/{f['i']:06d}_{f['j']:06d}", f["reason"]) for f in failed]
     return records

@@ -93,7 +93,7 @@ class DataConfig:
     resize: str | None = None
     # "F1,F2,...": the training split also sees every RGB-D sequence as cameras with these
     # scale factors (e.g. "0.5,2": half and twice the pixels along each side; common.scaled),
-    # each with its own pairs, features and labels, so the model learns more than one
+    # each with its own features and labels on the native pairs, so the model learns more than one
     # resolution's keypoint density and pixel tolerance; validation and test stay native
     train_scales: str | None = None
     seed: int = 0
