@@ -270,6 +270,7 @@ def test_export_refuses_foreign_folders_and_bad_requests(params, exported, tmp_p
         (out / "README.md").unlink()
 
 
+@pytest.mark.slow  # ~19 s (a CLI subprocess); the StableHLO round trip stays in the default suite
 def test_cli_writes_and_replaces_its_own_folder(tmp_path):
     ckpt = tmp_path / "ckpt"
     jaxglue.save(jaxglue.init(jaxglue.MatcherConfig(model_dim=32, layers=1, sinkhorn_iterations=5), 0), ckpt)

@@ -151,6 +151,7 @@ REF_100HZ = {"euler": (1.3e-1, 5.9e-3, 2.9e-4), "midpoint": (7.2e-4, 3.9e-5, 8.6
              "sls_foh": (3.6e-4, 3.6e-5, 1.7e-6)}
 
 
+@pytest.mark.slow  # ~22 s (a compile per rate and method); the constant-rate analytic tests stay in the default suite
 def test_sinusoidal_trajectory_convergence_orders(x64):
     t0, t1 = 0.3, 0.4
     truth = true_deltas(t0, t1)

@@ -604,6 +604,7 @@ def test_descriptor_skip_adds_the_scaled_cosine_to_the_scores(rng):
         jaxglue.MatcherConfig(descriptor_skip=True, descriptor_skip_init=0.0)
 
 
+@pytest.mark.slow  # ~30 s (four bucket-pair compiles); test_one_compilation_per_bucket stays in the default suite
 def test_warmup_compiles_every_bucket_pair_so_later_calls_do_not():
     from jaxglue.api import _match_padded
     from jaxglue.prior import prior_from_depth

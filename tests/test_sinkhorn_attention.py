@@ -197,6 +197,7 @@ def test_sinkhorn_unroll_changes_the_loop_not_the_result(mode):
 from jaxglue.sinkhorn import optimal_transport_until_converged  # noqa: E402
 
 
+@pytest.mark.slow  # ~20 s (six fixed-count compiles); the default suite keeps the tolerance and budget tests
 def test_early_stop_sinkhorn_is_the_fixed_count_truncated_and_meets_its_tolerance(rng, x64):
     """Stopping is a rule on when, not a different iteration: each pair's result equals the
     fixed-count transport after its reported number of iterations, alone or in a batch; its

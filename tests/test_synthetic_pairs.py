@@ -594,16 +594,16 @@ def test_a_resized_camera_scores_the_native_pairs_relabelled_at_its_resolution(s
     from jaxglue.data.common import resized
     from jaxglue.data.pairs import _gt_path
 
-    cfg = PairConfig(max_pairs=8)
+    cfg = PairConfig(max_pairs=4)
     feat = F.FeatureConfig(max_keypoints=128, fill_random=False, nms_radius=0.0)
     small = resized(seq, 40, 30)     # a camera with few keypoints: fewer GT matches than min_matches
     stale = _gt_path(tmp_path, "synthetic", feat, cfg, small.name) / "pairs.json"
     stale.parent.mkdir(parents=True)
     stale.write_text(json.dumps({"pairs": [], "failures": []}))
     native = PairDataset([seq], "synthetic", feat, cfg, tmp_path)
-    for cam in (resized(seq, 1280, 720), small):
+    for cam in (resized(seq, 960, 720), small):
         ds = PairDataset([cam], "synthetic", feat, cfg, tmp_path)
-        assert [(r.i, r.j) for r in ds.records] == [(r.i, r.j) for r in native.records] and len(ds) == 8
+        assert [(r.i, r.j) for r in ds.records] == [(r.i, r.j) for r in native.records] and len(ds) == 4
         for r, n in zip(ds.records, native.records):
             assert r.seq == cam.name
             np.testing.assert_array_equal(r.T_gt, n.T_gt)

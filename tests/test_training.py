@@ -158,6 +158,7 @@ TWO_DEVICES = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # ~24 s (a subprocess with two CPU devices)
 def test_two_device_step_equals_one_device_step(cache, tmp_path):
     script = TWO_DEVICES.format(tests=str(REPO / "tests"), cache=str(cache), wd=str(tmp_path / "bs"))
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600,
