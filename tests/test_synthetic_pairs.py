@@ -584,6 +584,10 @@ def test_resized_sequence_keeps_rays_depth_and_the_gt_warp(seq, size):
         parse_size("1280")
     with pytest.raises(ValueError, match="resize"):
         DataConfig(resize="12x9")
+    from jaxglue.data.common import scaled
+    assert scaled(seq, 0.5).image_size == (240, 320)
+    with pytest.raises(ValueError, match=r"scale factor 0.02: .*would become 13x10, under 16 pixels"):
+        scaled(seq, 0.02)
 
 
 def test_a_resized_camera_scores_the_native_pairs_relabelled_at_its_resolution(seq, tmp_path):

@@ -138,7 +138,11 @@ def scaled(seq: Sequence, factor: float) -> ResizedSequence:
     """`seq` as a camera with the same optics and `factor` times as many pixels along each side
     (:func:`resized` to round(factor W) x round(factor H), so the crop is at most a pixel)."""
     H, W = seq.image_size
-    return resized(seq, max(16, int(round(W * factor))), max(16, int(round(H * factor))))
+    w, h = int(round(W * factor)), int(round(H * factor))
+    if min(w, h) < 16:   # rather than clamping, which would change the factor silently
+        raise ValueError(f"scale factor {factor:g}: sequence {seq.name} ({W}x{H}) would become {w}x{h}, "
+                         f"under 16 pixels a side")
+    return resized(seq, w, h)
 
 
 @dataclasses.dataclass
