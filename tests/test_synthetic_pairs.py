@@ -601,9 +601,9 @@ def test_a_resized_camera_scores_the_native_pairs_relabelled_at_its_resolution(s
     cfg = PairConfig(max_pairs=4)
     feat = F.FeatureConfig(max_keypoints=128, fill_random=False, nms_radius=0.0)
     small = resized(seq, 40, 30)     # a camera with few keypoints: fewer GT matches than min_matches
-    stale = _gt_path(tmp_path, "synthetic", feat, cfg, small.name) / "pairs.json"
-    stale.parent.mkdir(parents=True)
-    stale.write_text(json.dumps({"pairs": [], "failures": []}))
+    stale = _gt_path(tmp_path, "synthetic", feat, cfg, small.name)   # the old rule's folder: its list and labels
+    stale.mkdir(parents=True)
+    (stale / "pairs.json").write_text(json.dumps({"pairs": [], "failures": []}))
     native = PairDataset([seq], "synthetic", feat, cfg, tmp_path)
     for cam in (resized(seq, 960, 720), small):
         ds = PairDataset([cam], "synthetic", feat, cfg, tmp_path)
@@ -621,6 +621,7 @@ def test_a_resized_camera_scores_the_native_pairs_relabelled_at_its_resolution(s
     assert min(r.num_matches for r in ds.records) < cfg.min_matches   # the small crop's pairs stay
     again = PairDataset([small], "synthetic", feat, cfg, tmp_path)  # from its own cache file
     assert [(r.i, r.j, r.num_matches) for r in again.records] == [(r.i, r.j, r.num_matches) for r in ds.records]
+    assert sorted(p.name for p in stale.iterdir()) == ["native-pairs", "pairs.json"]   # no old-rule file touched
 
 
 def test_train_scales_add_scaled_cameras_to_the_training_split_only(syn_dir, tmp_path):

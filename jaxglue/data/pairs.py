@@ -209,9 +209,12 @@ def _write_index(index: Path, records: list[PairRecord], failed: list[dict]) -> 
     write_atomic(index, json.dumps({"pairs": rows, "failures": failed}))
 
 
-# A resized camera's pair list (its own file name: the lists written before this rule, which
-# mined each resolution separately, are not read as if they followed it)
-_RESIZED_INDEX = "pairs.native-frames.json"
+def _pairs_dir(cache_dir: Path, dataset: str, feat: FeatureConfig, pcfg: PairConfig, seq: Sequence) -> Path:
+    """Where the pair list and labels of `seq` live. A resized camera's labels of its source's
+    pairs go to a subfolder: an older version mined each resolution's own pairs into the
+    camera's folder, and neither its list nor its labels may be read as these."""
+    d = _gt_path(cache_dir, dataset, feat, pcfg, seq.name)
+    return d / "native-pairs" if getattr(seq, "source", None) is not None else d
 
 
 def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig,
@@ -299,8 +302,8 @@ def _labels(seq: Sequence, fa: Features, fb: Features, depth_a, depth_b, T_gt, c
 def _relabel_resized(seq: Sequence, source: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig,
                      cache_dir: Path, failures: list | None) -> list[PairRecord]:
     """The source sequence's pairs, labelled at `seq`'s resolution (see :func:`mine_pairs`)."""
-    out_dir = _gt_path(cache_dir, dataset, feats.cfg, cfg, seq.name)
-    index = out_dir / _RESIZED_INDEX
+    out_dir = _pairs_dir(cache_dir, dataset, feats.cfg, cfg, seq)
+    index = out_dir / "pairs.json"
     if index.is_file():
         return _read_index(index, seq.name, failures)
     src_failed: list = []
@@ -456,7 +459,7 @@ class PairDataset:
         r = self.records[k]
         seq = self.seqs[r.seq]
         (fa, za), (fb, zb) = self.features.get(seq, r.i), self.features.get(seq, r.j)
-        gt = load_gt(_gt_path(self.cache_dir, self.dataset, self.features.cfg, self.pair_cfg, r.seq)
+        gt = load_gt(_pairs_dir(self.cache_dir, self.dataset, self.features.cfg, self.pair_cfg, seq)
                      / f"{r.i:06d}_{r.j:06d}.npz")
         size = seq.image_size
         f32 = np.float32
@@ -472,7 +475,7 @@ class PairDataset:
         r = self.records[k]
         seq = self.seqs[r.seq]
         (fa, za), (fb, zb) = self.features.get(seq, r.i), self.features.get(seq, r.j)
-        gt = load_gt(_gt_path(self.cache_dir, self.dataset, self.features.cfg, self.pair_cfg, r.seq)
+        gt = load_gt(_pairs_dir(self.cache_dir, self.dataset, self.features.cfg, self.pair_cfg, seq)
                      / f"{r.i:06d}_{r.j:06d}.npz")
         K = np.asarray(seq.K, np.float64)
         return EvalPair(f"{r.seq}/{r.i:06d}_{r.j:06d}", "pose", fa, fb, seq.image_size, seq.image_size,
