@@ -61,8 +61,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "with masked rows instead, as jaxglue.match does)")
     d.add_argument("--train-scales", default=None, metavar="F1,F2",
                    help="the training split also sees every RGB-D sequence as cameras with these scale factors "
-                        "(e.g. 0.5,2: half and twice the pixels per side; K adjusted, own features and labels on the native pairs), so "
-                        "the model meets more than one resolution; validation and test stay native")
+                        "(e.g. 0.5,2: half and twice the pixels per side; K adjusted, own features and labels on "
+                        "the native pairs), so the model meets more than one resolution; validation and test stay native")
     d.add_argument("--max-pairs", type=int, default=None, help="pairs per sequence (default: the paper's per dataset)")
     d.add_argument("--max-eval-pairs", type=int, default=None,
                    help="pairs per sequence in the validation and test splits (default: as --max-pairs)")

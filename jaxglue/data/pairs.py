@@ -21,6 +21,7 @@ frame and settings, so training and evaluation never recompute them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -190,14 +191,13 @@ def _prior_pose(seq: Sequence, i: int, j: int, T_gt: np.ndarray, cfg: PairConfig
     raise ValueError(f"PairConfig.motion: expected 'imu', 'perturbed' or 'gt', got {cfg.motion!r}")
 
 
-def _read_index(index: Path, seq_name: str, failures: list | None) -> list[PairRecord]:
+def _read_index(index: Path, seq_name: str) -> tuple[list[PairRecord], list[dict]]:
+    """(records, failed candidates {"i", "j", "reason"}) of a cached pair list."""
     data = json.loads(index.read_text())
     rows, failed = (data, []) if isinstance(data, list) else (data["pairs"], data.get("failures", []))
-    if failures is not None:
-        failures += [(f"{seq_name}/{f['i']:06d}_{f['j']:06d}", f["reason"]) for f in failed]
     return [PairRecord(seq_name, r["i"], r["j"], np.array(r["T_prior"]), np.array(r["T_gt"]),
                        r["overlap"], r["num_matches"], r["err_deg"], r["err_m"],
-                       None if r.get("T_gt_raw") is None else np.array(r["T_gt_raw"])) for r in rows]
+                       None if r.get("T_gt_raw") is None else np.array(r["T_gt_raw"])) for r in rows], failed
 
 
 def _write_index(index: Path, records: list[PairRecord], failed: list[dict]) -> None:
@@ -234,26 +234,35 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
     towards small motion at one resolution. ``overlap`` stays the source's; ``num_matches`` is
     the resized labels' count (it may fall under min_matches: the pair is kept).
     """
-    source = getattr(seq, "source", None)
-    if source is not None:
-        return _relabel_resized(seq, source, dataset, feats, cfg, cache_dir, failures)
-    out_dir = _gt_path(cache_dir, dataset, feats.cfg, cfg, seq.name)
+    records, failed = _cached_pairs(seq, dataset, feats, cfg, cache_dir)
+    if failures is not None:
+        failures += [(f"{seq.name}/{f['i']:06d}_{f['j']:06d}", f["reason"]) for f in failed]
+    return records
+
+
+def _cached_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig,
+                  cache_dir: Path) -> tuple[list[PairRecord], list[dict]]:
+    """(records, failed candidates) of `seq`: its cached list, else selected or relabelled and cached."""
+    out_dir = _pairs_dir(cache_dir, dataset, feats.cfg, cfg, seq)
     index = out_dir / "pairs.json"
     if index.is_file():
-        return _read_index(index, seq.name, failures)
+        return _read_index(index, seq.name)
+    if getattr(seq, "source", None) is not None:
+        records, failed = _relabel_resized(seq, dataset, feats, cfg, cache_dir, out_dir)
+    else:
+        records, failed = _select(seq, feats, cfg, out_dir)
+    _write_index(index, records, failed)
+    return records, failed
+
+
+def _select(seq: Sequence, feats: FeatureCache, cfg: PairConfig, out_dir: Path) -> tuple[list[PairRecord], list[dict]]:
+    """Mine a native sequence's pairs (module docstring), saving each one's labels in `out_dir`."""
     rng = np.random.default_rng([cfg.seed, int(hashlib.sha1(seq.name.encode()).hexdigest()[:8], 16)])
     cands = [(i, j) for i in range(len(seq)) for j in range(i + 1, min(len(seq), i + cfg.max_gap + 1))
              if seq.frames[i].pose is not None and seq.frames[j].pose is not None and cfg.allows(i) and cfg.allows(j)]
     order = rng.permutation(len(cands))
-    records, depth_cache, failed = [], {}, []
-
-    def depth(k):
-        if k not in depth_cache:
-            if len(depth_cache) > 64:
-                depth_cache.clear()
-            depth_cache[k] = seq.depth(k)
-        return depth_cache[k]
-
+    records, failed = [], []
+    depth = functools.lru_cache(maxsize=64)(seq.depth)   # frames recur in many candidate pairs
     for idx in order:
         if len(records) >= cfg.max_pairs:
             break
@@ -287,10 +296,7 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
         save_gt(out_dir / f"{i:06d}_{j:06d}.npz", gt)
         records.append(PairRecord(seq.name, i, j, T_prior, T_gt, ov, gt.num_matches, e_R, e_t, refined))
     records.sort(key=lambda r: (r.i, r.j))
-    _write_index(index, records, failed)
-    if failures is not None:
-        failures += [(f"{seq.name}/{f['i']:06d}_{f['j']:06d}", f["reason"]) for f in failed]
-    return records
+    return records, failed
 
 
 def _labels(seq: Sequence, fa: Features, fb: Features, depth_a, depth_b, T_gt, cfg: PairConfig):
@@ -299,31 +305,24 @@ def _labels(seq: Sequence, fa: Features, fb: Features, depth_a, depth_b, T_gt, c
                                      occluded_unmatched=cfg.occluded_unmatched)
 
 
-def _relabel_resized(seq: Sequence, source: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig,
-                     cache_dir: Path, failures: list | None) -> list[PairRecord]:
-    """The source sequence's pairs, labelled at `seq`'s resolution (see :func:`mine_pairs`)."""
-    out_dir = _pairs_dir(cache_dir, dataset, feats.cfg, cfg, seq)
-    index = out_dir / "pairs.json"
-    if index.is_file():
-        return _read_index(index, seq.name, failures)
-    src_failed: list = []
-    native = mine_pairs(source, dataset, feats, cfg, cache_dir, src_failed)
-    failed = [dict(zip(("i", "j"), map(int, name.rsplit("/", 1)[1].split("_"))), reason=reason)
-              for name, reason in src_failed]
+def _relabel_resized(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig, cache_dir: Path,
+                     out_dir: Path) -> tuple[list[PairRecord], list[dict]]:
+    """The source sequence's pairs, labelled at `seq`'s resolution into `out_dir` (see
+    :func:`mine_pairs`); the source's failed candidates are this camera's too."""
+    native, failed = _cached_pairs(seq.source, dataset, feats, cfg, cache_dir)
+    failed = list(failed)
+    depth = functools.lru_cache(maxsize=64)(seq.depth)
     records = []
     for r in native:
         try:
             (fa, _), (fb, _) = feats.get(seq, r.i), feats.get(seq, r.j)
-            gt = _labels(seq, fa, fb, seq.depth(r.i), seq.depth(r.j), r.T_gt, cfg)
+            gt = _labels(seq, fa, fb, depth(r.i), depth(r.j), r.T_gt, cfg)
         except DataError as e:
             failed.append({"i": r.i, "j": r.j, "reason": str(e)})
             continue
         save_gt(out_dir / f"{r.i:06d}_{r.j:06d}.npz", gt)
         records.append(r._replace(seq=seq.name, num_matches=gt.num_matches))
-    _write_index(index, records, failed)
-    if failures is not None:
-        failures += [(f"{seq.name}/{f['i']:06d}_{f['j']:06d}", f["reason"]) for f in failed]
-    return records
+    return records, failed
 
 
 class PairGT(NamedTuple):
