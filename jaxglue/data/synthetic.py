@@ -287,8 +287,18 @@ def camera_imu_extrinsic() -> np.ndarray:
 
 def imu_measurements(traj: Trajectory, t: np.ndarray, T_cam_to_imu: np.ndarray):
     """Exact body-frame gyro [n, 3] and specific force [n, 3] of the IMU along `traj` (float64)."""
-    R_ic = jnp.asarray(T_cam_to_imu[:3, :3])
-    t_ci = -R_ic.T @ jnp.asarray(T_cam_to_imu[:3, 3])  # IMU origin in camera coordinates
+    coeffs = tuple(jnp.asarray(getattr(traj, f.name)) for f in dataclasses.fields(Trajectory))
+    g, f = _imu_measurements(coeffs, jnp.asarray(t), jnp.asarray(T_cam_to_imu))
+    return np.asarray(g), np.asarray(f)
+
+
+@jax.jit
+def _imu_measurements(coeffs, t, T_cam_to_imu):
+    # The trajectory's coefficients are traced arguments (not a closure), so every sequence of
+    # the same length reuses one compilation.
+    traj = Trajectory(*coeffs)
+    R_ic = T_cam_to_imu[:3, :3]
+    t_ci = -R_ic.T @ T_cam_to_imu[:3, 3]  # IMU origin in camera coordinates
 
     def p_imu(s):
         return traj.position(s) + traj.rotation(s) @ t_ci
@@ -300,8 +310,7 @@ def imu_measurements(traj: Trajectory, t: np.ndarray, T_cam_to_imu: np.ndarray):
         R_wi = traj.rotation(s) @ R_ic.T
         return R_ic @ w_cam, R_wi.T @ (acc - jnp.asarray(GRAVITY))
 
-    g, f = jax.jit(jax.vmap(one))(jnp.asarray(t))
-    return np.asarray(g), np.asarray(f)
+    return jax.vmap(one)(t)
 
 
 # ----------------------------------------------------------------------------- rendering
