@@ -44,6 +44,9 @@ PRETRAINED = {
     # sift-cov-ap's recipe after homography pre-training, with the descriptor skip: the full
     # recipe the cross-scene runs chose (docs/cross_scene.md)
     "sift-homog-skip": "sift-homog-skip",
+    # sift-homog-skip fine-tuned with every training frame also at 0.5x and 2x per side
+    # (--train-scales 0.5,2), the camera variety the cross-scene runs chose
+    "sift-scales": "sift-scales",
 }
 
 
