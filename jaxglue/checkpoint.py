@@ -47,6 +47,9 @@ PRETRAINED = {
     # sift-homog-skip fine-tuned with every training frame also at 0.5x and 2x per side
     # (--train-scales 0.5,2), the camera variety the cross-scene runs chose
     "sift-scales": "sift-scales",
+    # sift-scales' recipe at half the width (model_dim 128): half the match time where the
+    # products run in float32 (CPUs without bf16 units), for a small F1 cost (docs/speed.md)
+    "sift-fast": "sift-fast",
 }
 
 
