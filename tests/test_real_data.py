@@ -248,9 +248,12 @@ def test_shipped_orb_model_matches_real_pairs_better_than_mutual_nn(shared_data)
     assert blind.f1 > mnn.f1, (blind, mnn)
 
 
-@pytest.mark.parametrize("name, skip", [("sift-cov-ap", False), ("sift-homog-skip", True), ("sift-scales", True),
-                                        ("sift-fast", True)])
-def test_shipped_cross_scene_recipe_models_load_and_beat_mutual_nn_on_raw_keypoints(shared_data, name, skip):
+@pytest.mark.parametrize("name, skip, scales, width", [("sift-cov-ap", False, None, 256),
+                                                        ("sift-homog-skip", True, None, 256),
+                                                        ("sift-scales", True, "0.5,2", 256),
+                                                        ("sift-fast", True, "0.5,2", 128)])
+def test_shipped_cross_scene_recipe_models_load_and_beat_mutual_nn_on_raw_keypoints(shared_data, name, skip,
+                                                                                     scales, width):
     """sift-cov-ap: raw SIFT top-N, a prior that states its covariance, the prior in the
     assignment scores; sift-homog-skip: the same after homography pre-training, with the
     descriptor skip; sift-scales: sift-homog-skip fine-tuned at three training resolutions;
@@ -265,8 +268,8 @@ def test_shipped_cross_scene_recipe_models_load_and_beat_mutual_nn_on_raw_keypoi
     assert (c.descriptor_dim, c.layers, c.assignment_prior, c.descriptor_skip, c.match_threshold) == (128, 2, True, skip, 0.5)
     data = checkpoint.read_metadata(name)["extra"]["configs"]["data"]
     assert data["nms_radius"] == 0.0 and data["prior_covariance"] and data["dataset"] == "tum,eth3d"
-    assert data.get("train_scales") == ("0.5,2" if name in ("sift-scales", "sift-fast") else None), data.get("train_scales")
-    assert c.model_dim == (128 if name == "sift-fast" else 256), c.model_dim
+    assert data.get("train_scales") == scales, data.get("train_scales")
+    assert c.model_dim == width, c.model_dim
     model, blind, mnn = _tum_sample_counts(shared_data, name, FeatureConfig(nms_radius=0.0),
                                            pose_cov=pose_covariance_for_error(1.0, 0.01))
     assert model.f1 > mnn.f1 + 0.05 and model.recall > mnn.recall, (model, mnn)
