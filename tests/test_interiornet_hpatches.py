@@ -131,3 +131,40 @@ def test_random_homographies_and_noise(tmp_path, rng):
     assert len(pairs) == 2 and pairs[0].image1 is None
     with pytest.raises(DataError, match="no images"):
         random_pairs_from_folder(tmp_path / "nothing" if (tmp_path / "nothing").mkdir() is None else tmp_path)
+
+
+def test_homography_cache_is_keyed_by_images_and_warp(tmp_path):
+    # Regression: the cache was keyed by the pair's name only. The same image placed second in
+    # one folder and first in another gets another random H (one generator draws them in
+    # order), and two folders can hold different images of the same name; both read features
+    # cached for another warp or image, so the labels were wrong without any error.
+    rng = np.random.default_rng(3)
+    texture = cv2.resize(rng.integers(0, 255, (30, 40)).astype(np.uint8), (320, 240), interpolation=cv2.INTER_CUBIC)
+    other = cv2.resize(rng.integers(0, 255, (30, 40)).astype(np.uint8), (320, 240), interpolation=cv2.INTER_CUBIC)
+    both, alone, renamed = tmp_path / "both", tmp_path / "alone", tmp_path / "renamed"
+    for d in (both, alone, renamed):
+        d.mkdir()
+    cv2.imwrite(str(both / "a.png"), other)
+    cv2.imwrite(str(both / "b.png"), texture)
+    cv2.imwrite(str(alone / "b.png"), texture)
+    cv2.imwrite(str(renamed / "b.png"), other)
+    cfg = FeatureConfig(max_keypoints=128)
+    cache = tmp_path / "cache"
+    ds_both = HomographyDataset(random_pairs_from_folder(both), "homography", cfg, cache)
+    ds_alone = HomographyDataset(random_pairs_from_folder(alone), "homography", cfg, cache)
+    ds_renamed = HomographyDataset(random_pairs_from_folder(renamed), "homography", cfg, cache)
+    assert ds_both.pairs[1].name == ds_alone.pairs[0].name == ds_renamed.pairs[0].name == "b/rand0"
+    assert not np.allclose(ds_both.pairs[1].H, ds_alone.pairs[0].H)
+
+    def n_labels(ds, k):
+        return int((ds.example(k, 128)[2] >= 0).sum())
+
+    first = n_labels(ds_both, 1)
+    assert first > 20
+    # Read after the other folder's pair of the same name: its own warp and image, many labels.
+    assert n_labels(ds_alone, 0) > 20
+    f0_renamed = ds_renamed.features(0)[0]
+    f0_other = ds_both.features(0)[0]  # the same image `other` under the name a.png
+    np.testing.assert_array_equal(f0_renamed.kpts, f0_other.kpts)
+    assert not np.array_equal(f0_renamed.kpts, ds_alone.features(0)[0].kpts)
+    assert n_labels(ds_both, 1) == first  # its own cache entry is still read back

@@ -11,6 +11,7 @@ of ``corner_noise_px`` and H is refitted to them.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from pathlib import Path
 from typing import NamedTuple
 
@@ -119,7 +120,8 @@ def random_pairs_from_folder(folder: Path, per_image: int = 1, seed: int = 0,
 class HomographyDataset:
     """Training/evaluation examples of homography pairs, in the layout of ``PairDataset``.
 
-    Features of both images are cached (``cache_dir/features/<dataset>/<settings>/``); the
+    Features of both images are cached (``cache_dir/features/<dataset>/<settings>/``, one file per
+    pair named by the pair, its images' paths and its H); the
     prior uses the true H perturbed by ``corner_noise_px`` (seeded per pair), the GT the true H;
     with a ``draw``, a ``prior_dropout`` share of the examples comes without a prior.
     """
@@ -143,11 +145,25 @@ class HomographyDataset:
         img1 = load_image(p.image1)
         return img0, img1
 
+    def _cache_name(self, k: int) -> str:
+        """File name of pair k's features: its name plus a hash of its images' paths and its H.
+
+        A name alone is not unique: two folders can hold ``00001.jpg``, and a generated warp's H
+        depends on the image's place in its folder (one seeded generator draws them in order), so
+        the same image in another folder gets another warp.
+        """
+        p = self.pairs[k]
+        h = hashlib.sha1()
+        for image in (p.image0, p.image1):
+            h.update(str(Path(image).resolve() if image is not None else None).encode() + b"\0")
+        h.update(np.asarray(p.H, np.float64).tobytes())
+        return f"{p.name.replace('/', '__')}-{h.hexdigest()[:10]}.npz"
+
     def features(self, k: int):
         from jaxglue.data.pairs import _atomic_save_npz
         from jaxglue.features import Features, extract
 
-        path = self.dir / (self.pairs[k].name.replace("/", "__") + ".npz")
+        path = self.dir / self._cache_name(k)
         if path.is_file():
             with np.load(path) as f:
                 return (Features(f["k0"], f["d0"], f["s0"], f["r0"]), Features(f["k1"], f["d1"], f["s1"], f["r1"]),
