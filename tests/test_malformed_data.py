@@ -205,3 +205,28 @@ def test_list_entries_that_leave_the_dataset_folder_are_refused(tmp_path, monkey
         monkeypatch.setenv(ALLOW_OUTSIDE_ENV, "1")
         read_eth3d(root)
         (root / list_file).write_text(text)
+
+
+def test_a_cache_written_for_another_sequence_of_the_same_name_is_refused(tmp_path):
+    from jaxglue.data.pairs import FeatureCache, PairConfig, mine_pairs
+    from jaxglue.features import FeatureConfig
+
+    # Two datasets, each with a sequence folder named "seq" but other frames: the cache is
+    # keyed by that name, so the second must not read the first's features or pair lists.
+    a = read_eth3d(write_tum_like(tmp_path / "a" / "seq", n=6))[0]
+    b = read_eth3d(write_tum_like(tmp_path / "b" / "seq", n=5))[0]
+    assert a.name == b.name == "seq"
+    cache = tmp_path / "cache"
+    cfg = FeatureConfig(max_keypoints=64, fill_random=True)
+    FeatureCache(cache, "eth3d", cfg).get(a, 0)
+    with pytest.raises(DataError, match=r"holds another sequence named 'seq'.*pass another --cache-dir"):
+        FeatureCache(cache, "eth3d", cfg).get(b, 0)
+    with pytest.raises(DataError, match=r"holds another sequence named 'seq'"):
+        mine_pairs(b, "eth3d", FeatureCache(cache, "eth3d", cfg), PairConfig(max_pairs=4, min_matches=0,
+                   min_overlap=0.0, max_gap=2, motion="gt"), cache)
+    # The same sequence moved to another folder keeps its cache: the same features come back.
+    moved = tmp_path / "moved" / "seq"
+    shutil.copytree(tmp_path / "a" / "seq", moved)
+    feats_a, _ = FeatureCache(cache, "eth3d", cfg).get(a, 0)
+    feats_moved, _ = FeatureCache(cache, "eth3d", cfg).get(read_eth3d(moved)[0], 0)
+    np.testing.assert_array_equal(feats_a.kpts, feats_moved.kpts)

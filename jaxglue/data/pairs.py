@@ -151,15 +151,57 @@ def _atomic_save_npz(path: Path, **arrays) -> None:
     os.replace(tmp, path)
 
 
+def sequence_fingerprint(seq: Sequence) -> str:
+    """A hash of what makes `seq` itself: its frames' timestamps and file names, size and K.
+
+    Caches are keyed by the sequence's (folder) name; two datasets can both hold a sequence
+    named ``rgbd_dataset`` or ``sequence_0``, and this tells them apart. Absolute paths are left
+    out, so a dataset that moved keeps its cache.
+    """
+    h = hashlib.sha1(f"{seq.image_size} {np.round(np.asarray(seq.K, np.float64), 6).tolist()}\n".encode())
+    for f in seq.frames:
+        depth = Path(f.depth).name if f.depth is not None else "-"
+        h.update(f"{f.timestamp:.6f} {Path(f.image).name} {depth}\n".encode())
+    return h.hexdigest()[:16]
+
+
 class FeatureCache:
-    """Per-frame features (+ depth at the keypoints) on disk, computed once."""
+    """Per-frame features (+ depth at the keypoints) on disk, computed once.
+
+    Each sequence's folder holds ``sequence.json`` with :func:`sequence_fingerprint`; a folder
+    written for another sequence of the same name is refused (a ``DataError``), never read.
+    """
 
     def __init__(self, cache_dir: Path, dataset: str, cfg: FeatureConfig):
         self.dir = Path(cache_dir) / "features" / dataset / cfg.key()
         self.cfg = cfg
+        self._checked: set[str] = set()
+
+    def check_sequence(self, seq: Sequence) -> None:
+        """Stamp `seq`'s cache folder with its fingerprint, or refuse one stamped by another sequence."""
+        if seq.name in self._checked:
+            return
+        stamp = self.dir / seq.name / "sequence.json"
+        fp = sequence_fingerprint(seq)
+        if stamp.is_file():
+            try:
+                old = json.loads(stamp.read_text()).get("fingerprint")
+            except (json.JSONDecodeError, AttributeError):
+                old = None
+            if old != fp:
+                raise DataError(
+                    f"cache folder {stamp.parent} holds another sequence named {seq.name!r} "
+                    f"(fingerprint {old}, this one {fp}; from {seq.root}): pass another --cache-dir, "
+                    f"or remove that folder and the pair lists of {seq.name!r} under its cache's pairs/")
+        else:
+            stamp.parent.mkdir(parents=True, exist_ok=True)
+            write_atomic(stamp, json.dumps({"name": seq.name, "fingerprint": fp, "frames": len(seq.frames),
+                                            "root": str(seq.root)}))
+        self._checked.add(seq.name)
 
     def get(self, seq: Sequence, i: int) -> tuple[Features, np.ndarray]:
         """(features, z-depth at the keypoints [N] m, 0 = none) of frame i."""
+        self.check_sequence(seq)
         path = self.dir / seq.name / f"{i:06d}.npz"
         if path.is_file():
             with np.load(path) as f:
@@ -243,6 +285,7 @@ def mine_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig
 def _cached_pairs(seq: Sequence, dataset: str, feats: FeatureCache, cfg: PairConfig,
                   cache_dir: Path) -> tuple[list[PairRecord], list[dict]]:
     """(records, failed candidates) of `seq`: its cached list, else selected or relabelled and cached."""
+    feats.check_sequence(seq)  # the pair lists share the name-keyed layout of the features
     out_dir = _pairs_dir(cache_dir, dataset, feats.cfg, cfg, seq)
     index = out_dir / "pairs.json"
     if index.is_file():
