@@ -19,7 +19,7 @@ import numpy as np
 from jaxglue import checks
 from jaxglue.model import (MatcherConfig, MatcherParams, PairBatch, extract_matches, forward,
                            init_variables)
-from jaxglue.padding import BUCKETS, bucket_size, pad_rows
+from jaxglue.padding import BUCKETS, bucket_size, pad_rows, padded_sizes
 from jaxglue.prior import Prior, no_motion_prior, pad_prior, prior_from_depth
 from jaxglue.uncertainty import pose_covariance
 
@@ -363,7 +363,8 @@ def _check_inside(name: str, kpts: np.ndarray, size: tuple[int, int]) -> None:
 
 def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.ndarray],
           prior: Prior | None = None, *, image_size=None, scores: Sequence[np.ndarray] | None = None,
-          threshold: float | None = None, return_log_assignment: bool = False) -> MatchResult:
+          threshold: float | None = None, return_log_assignment: bool = False,
+          pad_to: int | None = None) -> MatchResult:
     """Match the keypoints of two images.
 
     Args:
@@ -382,6 +383,10 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
       threshold: keep mutual best matches whose probability exceeds it (default: the model's
         ``match_threshold``); a call argument, so sweeping it does not recompile.
       return_log_assignment: also return the [N_A + 1, N_B + 1] log assignment.
+      pad_to: pad both images to this many keypoints instead of their buckets (>= both
+        counts): one compiled shape, so a front end whose frames have anywhere from a few to
+        `pad_to` keypoints never compiles mid-sequence and every call costs the same (that of
+        `pad_to`). The matches do not depend on it (padding is masked).
 
     Returns:
       :class:`MatchResult` of NumPy arrays. With 0 keypoints on either side every keypoint is
@@ -391,7 +396,7 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
       ValueError naming the argument for mismatched counts, a wrong descriptor size, NaN/inf,
       keypoints far outside the image, or a prior of the wrong shape.
     """
-    batch, (nA, nB) = pad_pair(params, kpts, desc, prior, image_size=image_size, scores=scores)
+    batch, (nA, nB) = pad_pair(params, kpts, desc, prior, image_size=image_size, scores=scores, pad_to=pad_to)
     threshold = _threshold(params, threshold)
     if batch is None:
         log_P = None
@@ -412,7 +417,8 @@ WARMUP_PRIORS = (None, "point", "covariance")
 
 
 def warmup(params: MatcherParams, counts: Sequence[int] = (512,), *, image_size=(480, 640),
-           prior: str | None = "point") -> dict[tuple[int, int], float]:
+           prior: str | None = "point", pad_to: int | None = None,
+           depth_mode: str = "bilinear") -> dict[tuple[int, int], float]:
     """Compile :func:`match` ahead of time for every pair of keypoint buckets that `counts`
     fall into, so that a SLAM front end does not stall mid-sequence when a frame's keypoint
     count first reaches a new bucket (each compile takes seconds on a CPU).
@@ -424,6 +430,10 @@ def warmup(params: MatcherParams, counts: Sequence[int] = (512,), *, image_size=
       image_size: keyword, (H, W) of the camera images.
       prior: the kind of prior the calls will pass, since each compiles separately: None,
         "point" (``prior_from_depth`` without ``pose_cov``) or "covariance" (with it).
+      pad_to: the calls will pass ``pad_to`` (to :func:`match` and the prior builder): then
+        the one (pad_to, pad_to) shape is compiled, and every count must be <= pad_to.
+      depth_mode: the ``prior_from_depth`` depth sampling the calls will use (it is compiled
+        into the prior builder).
     Returns:
       {(bucket_A, bucket_B): seconds of that first call} (compile + one match).
     """
@@ -432,12 +442,14 @@ def warmup(params: MatcherParams, counts: Sequence[int] = (512,), *, image_size=
     counts = list(counts)
     if not counts or any(isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1 for n in counts):
         raise ValueError(f"counts: expected keypoint counts >= 1, got {counts!r}")
+    if pad_to is not None:
+        padded_sizes(max(counts), max(counts), pad_to)   # raises on a pad_to below a count
     H, W = _pair("image_size", image_size)
     cfg = params.config
     rng = np.random.default_rng(0)
     K = np.array([[W, 0.0, (W - 1) / 2], [0.0, W, (H - 1) / 2], [0.0, 0.0, 1.0]], np.float32)
     depth = np.full((H, W), 2.0, np.float32)
-    buckets = sorted({bucket_size(int(n)) for n in counts})
+    buckets = [int(pad_to)] if pad_to is not None else sorted({bucket_size(int(n)) for n in counts})
     times = {}
     for nA in buckets:
         for nB in buckets:
@@ -448,10 +460,10 @@ def warmup(params: MatcherParams, counts: Sequence[int] = (512,), *, image_size=
             pr = None
             if prior is not None:
                 pr = prior_from_depth(kpts[0], kpts[1], depth, depth, K, K, np.eye(4, dtype=np.float32),
-                                      size_A=(H, W), size_B=(H, W),
+                                      size_A=(H, W), size_B=(H, W), depth_mode=depth_mode, pad_to=pad_to,
                                       pose_cov=pose_covariance(1.0, 0.01) if prior == "covariance" else None)
             t0 = time.perf_counter()
-            match(params, kpts, desc, pr, image_size=(H, W), scores=scores)
+            match(params, kpts, desc, pr, image_size=(H, W), scores=scores, pad_to=pad_to)
             times[(nA, nB)] = time.perf_counter() - t0
     return times
 
@@ -524,7 +536,7 @@ def pad_pair(params: MatcherParams, kpts, desc, prior: Prior | None = None, *, i
     nA, nB = len(kA), len(kB)
     if nA == 0 or nB == 0:
         return None, (nA, nB)
-    NA, NB = (bucket_size(nA), bucket_size(nB)) if pad_to is None else (pad_to, pad_to)
+    NA, NB = padded_sizes(nA, nB, pad_to)
     if prior is None and cfg.uses_prior:
         prior = no_motion_prior(kA, kB, size_A, size_B)
     pr = None if prior is None else jax.tree.map(lambda x: x[None], pad_prior(prior, NA, NB, with_metric))

@@ -40,7 +40,7 @@ import numpy as np
 from jaxglue import checks, uncertainty
 from jaxglue.geometry import (fundamental_matrix, sample_depth, se3_inverse,
                               warp_points_homography, warp_points_with_depth)
-from jaxglue.padding import bucket_size, pad_rows
+from jaxglue.padding import pad_rows, padded_sizes
 
 Array = jax.Array
 
@@ -319,15 +319,16 @@ def _as_arrays(dtype, *xs) -> tuple:
     return tuple(None if x is None else as_arr(x, dtype) for x in xs)
 
 
-def _run_bucketed(core, rows_A: tuple, rows_B: tuple, shared: tuple, **static):
+def _run_bucketed(core, rows_A: tuple, rows_B: tuple, shared: tuple, pad_to: int | None = None, **static):
     """``core(*rows_A, *rows_B, *shared, **static)`` -> (pred_AB, valid_A, pred_BA, valid_B,
     metric_AB, metric_BA), with the per-keypoint inputs padded to their bucket (one
-    compilation per bucket, not per keypoint count) and the outputs cropped to NumPy.
+    compilation per bucket, not per keypoint count), or both to `pad_to` rows, and the outputs
+    cropped to NumPy.
     Under a trace (the builder inside the caller's jit) the core runs on the arrays as given."""
     if not _concrete(*rows_A, *rows_B, *shared):
         return core(*rows_A, *rows_B, *shared, **static)
     nA, nB = len(rows_A[0]), len(rows_B[0])
-    NA, NB = bucket_size(nA), bucket_size(nB)
+    NA, NB = padded_sizes(nA, nB, pad_to)
     out = core(*(pad_rows(np.asarray(x), NA) for x in rows_A), *(pad_rows(np.asarray(x), NB) for x in rows_B),
                *shared, **static)
     pred_AB, valid_A, pred_BA, valid_B, metric_AB, metric_BA = (None if x is None else np.asarray(x) for x in out)
@@ -455,7 +456,8 @@ def prior_from_warps(kpts_A: Array, kpts_B: Array, kpts_AB: Array, valid_A: Arra
 def prior_from_depth(kpts_A: Array, kpts_B: Array, depth_A: Array, depth_B: Array | None,
                      K_A: Array, K_B: Array, T_AB: Array, size_A=None, size_B=None,
                      depth_mode: str = "bilinear", pose_cov: Array | None = None,
-                     depth_std_rel: float = 0.01, keypoint_std_px: float = 1.0) -> Prior:
+                     depth_std_rel: float = 0.01, keypoint_std_px: float = 1.0, *,
+                     pad_to: int | None = None) -> Prior:
     """The paper's prior: warp keypoints with depth and the estimated motion T_AB.
 
     Args:
@@ -472,6 +474,8 @@ def prior_from_depth(kpts_A: Array, kpts_B: Array, depth_A: Array, depth_B: Arra
         (``metric_AB`` / ``metric_BA``), see :mod:`jaxglue.uncertainty`.
       depth_std_rel: with pose_cov, the depth's std as a fraction of the depth.
       keypoint_std_px: with pose_cov, the keypoints' localisation std (pixels, > 0).
+      pad_to: keyword; pad both keypoint sets to this many rows instead of their buckets
+        (``jaxglue.padding.padded_sizes``): one compiled shape for every count up to it.
 
     Returns:
       Prior with invalid-depth / behind-camera rows uninformative.
@@ -504,14 +508,14 @@ def prior_from_depth(kpts_A: Array, kpts_B: Array, depth_A: Array, depth_B: Arra
     width = _width(pose_cov, depth_std_rel, keypoint_std_px, size_A, size_B, dtype)
     depth_A, depth_B, K_A, K_B, T_AB = _as_arrays(dtype, depth_A, depth_B, K_A, K_B, T_AB)
     out = _run_bucketed(_depth_core, (kpts_A,), (kpts_B,), (depth_A, depth_B, K_A, K_B, T_AB, width),
-                        depth_mode=depth_mode)
+                        pad_to=pad_to, depth_mode=depth_mode)
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 
 def prior_from_keypoint_depth(kpts_A: Array, z_A: Array, kpts_B: Array, z_B: Array | None,
                               K_A: Array, K_B: Array, T_AB: Array, size_A, size_B,
                               pose_cov: Array | None = None, depth_std_rel: float = 0.01,
-                              keypoint_std_px: float = 1.0) -> Prior:
+                              keypoint_std_px: float = 1.0, *, pad_to: int | None = None) -> Prior:
     """The paper's prior from depth known at the keypoints (SLAM map points, stereo, or a
     depth map sampled once): warp with z and the estimated motion T_AB.
 
@@ -523,6 +527,8 @@ def prior_from_keypoint_depth(kpts_A: Array, z_A: Array, kpts_B: Array, z_B: Arr
       size_A, size_B: (H, W) of the images.
       pose_cov, depth_std_rel, keypoint_std_px: the per-keypoint width, as in
         :func:`prior_from_depth`.
+      pad_to: keyword; pad both keypoint sets to this many rows instead of their buckets
+        (``jaxglue.padding.padded_sizes``): one compiled shape for every count up to it.
 
     Returns:
       Prior (the same as :func:`prior_from_depth` with the depth maps sampled at the keypoints).
@@ -545,15 +551,18 @@ def prior_from_keypoint_depth(kpts_A: Array, z_A: Array, kpts_B: Array, z_B: Arr
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
     width = _width(pose_cov, depth_std_rel, keypoint_std_px, size_A, size_B, dtype)
-    out = _run_bucketed(_keypoint_depth_core, (kpts_A, z_A), (kpts_B, z_B), (K_A, K_B, T_AB, width))
+    out = _run_bucketed(_keypoint_depth_core, (kpts_A, z_A), (kpts_B, z_B), (K_A, K_B, T_AB, width),
+                        pad_to=pad_to)
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 
-def prior_from_homography(kpts_A: Array, kpts_B: Array, H_AB: Array, size_A, size_B) -> Prior:
+def prior_from_homography(kpts_A: Array, kpts_B: Array, H_AB: Array, size_A, size_B, *,
+                          pad_to: int | None = None) -> Prior:
     """Prior of a homography pair: p_B ~ H_AB p_A (and H_AB^-1 for B -> A).
 
     kpts_A: [N_A, 2], kpts_B: [N_B, 2] pixels; H_AB: [3, 3] (e.g. a noisy HPatches H);
     sizes (H, W). Points mapped to or beyond the line at infinity get uninformative rows.
+    pad_to: as in :func:`prior_from_depth`.
     """
     dims: dict = {}
     kpts_A = _check_kpts("kpts_A", kpts_A, dims, "N_A")
@@ -565,13 +574,13 @@ def prior_from_homography(kpts_A: Array, kpts_B: Array, H_AB: Array, size_A, siz
     _check_size("size_A", size_A)
     _check_size("size_B", size_B)
     H, = _as_arrays(kpts_A.dtype, H_AB)
-    out = _run_bucketed(_homography_core, (kpts_A,), (kpts_B,), (H,))
+    out = _run_bucketed(_homography_core, (kpts_A,), (kpts_B,), (H,), pad_to=pad_to)
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 
 def prior_from_epipolar(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_AB: Array,
                         size_A, size_B, min_baseline: float = 1e-6, pose_cov: Array | None = None,
-                        keypoint_std_px: float = 1.0) -> Prior:
+                        keypoint_std_px: float = 1.0, *, pad_to: int | None = None) -> Prior:
     """Depth-free prior: distances to epipolar lines under the estimated motion T_AB.
 
     kpts_A: [N_A, 2], kpts_B: [N_B, 2] pixels; K_A, K_B: [3, 3]; T_AB: [4, 4]; sizes (H, W).
@@ -581,6 +590,7 @@ def prior_from_epipolar(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_
       line then becomes a band whose width follows the uncertainty
       (:func:`jaxglue.uncertainty.epipolar_line_std`, with ``keypoint_std_px``); without it a
       line has the fixed width a point prior has (2 % of the image side).
+    pad_to: as in :func:`prior_from_depth`.
     """
     dims: dict = {}
     kpts_A = _check_kpts("kpts_A", kpts_A, dims, "N_A")
@@ -594,7 +604,8 @@ def prior_from_epipolar(kpts_A: Array, kpts_B: Array, K_A: Array, K_B: Array, T_
     width = _width(pose_cov, 0.0, keypoint_std_px, size_A, size_B, dtype)
     width = None if width is None else (width[0], width[2])
     shared = _as_arrays(dtype, K_A, K_B, T_AB, size_A, size_B) + (width,)
-    out = _run_bucketed(_epipolar_core, (kpts_A,), (kpts_B,), shared, min_baseline=float(min_baseline))
+    out = _run_bucketed(_epipolar_core, (kpts_A,), (kpts_B,), shared, pad_to=pad_to,
+                        min_baseline=float(min_baseline))
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 
@@ -615,7 +626,7 @@ def _fundamental_core(kpts_A, line_std_A, kpts_B, line_std_B, F_AB, size_A, size
 
 
 def prior_from_fundamental(kpts_A: Array, kpts_B: Array, F_AB: Array, size_A, size_B,
-                           band_px: float = 2.0, line_std_px=None) -> Prior:
+                           band_px: float = 2.0, line_std_px=None, *, pad_to: int | None = None) -> Prior:
     """Prior from a fundamental matrix alone (no intrinsics, pose or depth): each keypoint's
     epipolar line in the other image, as a band `band_px` pixels wide (one standard deviation
     across the line).
@@ -628,6 +639,7 @@ def prior_from_fundamental(kpts_A: Array, kpts_B: Array, F_AB: Array, size_A, si
     ``cv2.findFundamentalMat(p_A, p_B)``, any scale); sizes (H, W). B's keypoints get the lines
     F_AB^T p_B in A. :func:`jaxglue.two_pass.match_two_pass` builds it from the matches of a
     first pass without a prior. A keypoint at the epipole gets an uninformative row.
+    pad_to: as in :func:`prior_from_depth`.
     """
     dims: dict = {}
     kpts_A = _check_kpts("kpts_A", kpts_A, dims, "N_A")
@@ -660,7 +672,7 @@ def prior_from_fundamental(kpts_A: Array, kpts_B: Array, F_AB: Array, size_A, si
     if checks.is_concrete(F_AB):  # scale-free: unit Frobenius norm keeps float32 well inside range
         F_AB = np.asarray(F_AB, np.float64) / np.linalg.norm(np.asarray(F_AB, np.float64))
     shared = _as_arrays(dtype, F_AB, size_A, size_B, band_px)
-    out = _run_bucketed(_fundamental_core, (kpts_A, std_A), (kpts_B, std_B), shared)
+    out = _run_bucketed(_fundamental_core, (kpts_A, std_A), (kpts_B, std_B), shared, pad_to=pad_to)
     return _make(kpts_A, kpts_B, out, size_A, size_B)
 
 

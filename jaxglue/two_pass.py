@@ -248,7 +248,8 @@ def fit_pose(pts_A: np.ndarray, z_A: np.ndarray, pts_B: np.ndarray, K_A: np.ndar
 def match_two_pass(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.ndarray], *,
                    image_size, scores: Sequence[np.ndarray] | None = None, threshold: float | None = None,
                    depth: Sequence[np.ndarray | None] | None = None, K: Sequence[np.ndarray] | None = None,
-                   config: TwoPassConfig = TwoPassConfig()) -> tuple[MatchResult, TwoPassInfo]:
+                   config: TwoPassConfig = TwoPassConfig(),
+                   pad_to: int | None = None) -> tuple[MatchResult, TwoPassInfo]:
     """Match two images without a motion estimate: a first pass with ``prior=None``, then a
     second with the prior of the geometry RANSAC fits to the first's matches.
 
@@ -259,6 +260,7 @@ def match_two_pass(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequ
         second pass gets a point prior (falls back to F when PnP fails). Neither: a
         fundamental matrix and its epipolar prior.
       config: RANSAC and prior widths (:class:`TwoPassConfig`).
+      pad_to: as in :func:`jaxglue.match`, for both passes and the second pass's prior.
 
     The model must use a prior (``params.config.uses_prior``): a model without one would match
     the same way twice.
@@ -281,7 +283,8 @@ def match_two_pass(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequ
     t_call = params.config.match_threshold if threshold is None else float(threshold)
     t_first = t_call if config.first_threshold is None else config.first_threshold
     # one first pass serves both thresholds: RANSAC's matches and, if it is the answer, the call's
-    low = match(params, kpts, desc, None, image_size=image_size, scores=scores, threshold=min(t_first, t_call))
+    low = match(params, kpts, desc, None, image_size=image_size, scores=scores, threshold=min(t_first, t_call),
+                pad_to=pad_to)
     first = _at_threshold(low, t_call)
     idx = np.flatnonzero((low.matches0 >= 0) & (low.matching_scores0 > t_first))
     n_first = len(idx)
@@ -307,8 +310,10 @@ def match_two_pass(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequ
         n_inl = int(inl.sum())
         if T is not None and n_inl >= config.min_inliers:
             prior = prior_from_keypoint_depth(kA, z_A, kB, z_B, K_A, K_B, T.astype(np.float32), size_A, size_B,
-                                              pose_cov=pose_covariance(config.pose_std_deg, config.pose_std_m))
-            second = match(params, kpts, desc, prior, image_size=image_size, scores=scores, threshold=threshold)
+                                              pose_cov=pose_covariance(config.pose_std_deg, config.pose_std_m),
+                                              pad_to=pad_to)
+            second = match(params, kpts, desc, prior, image_size=image_size, scores=scores, threshold=threshold,
+                           pad_to=pad_to)
             return second, TwoPassInfo(True, "pose", None, T, n_first, n_inl, "", first)
         why_not_pose = ("PnP found no pose" if T is None else
                         f"{n_inl} PnP inliers < min_inliers={config.min_inliers}") + "; "
@@ -326,8 +331,9 @@ def match_two_pass(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequ
                                       "the fundamental matrix's inliers do not constrain it", first)
         line_std = (config.line_std_scale * epipolar_line_std(F, cov, kA, size_B),
                     config.line_std_scale * epipolar_line_std(F.T, transpose_covariance(cov), kB, size_A))
-    prior = prior_from_fundamental(kA, kB, F, size_A, size_B, config.band_px, line_std_px=line_std)
-    second = match(params, kpts, desc, prior, image_size=image_size, scores=scores, threshold=threshold)
+    prior = prior_from_fundamental(kA, kB, F, size_A, size_B, config.band_px, line_std_px=line_std, pad_to=pad_to)
+    second = match(params, kpts, desc, prior, image_size=image_size, scores=scores, threshold=threshold,
+                   pad_to=pad_to)
     return second, TwoPassInfo(True, "fundamental", F, None, n_first, n_inl, why_not_pose.rstrip("; "), first)
 
 

@@ -180,6 +180,35 @@ def test_one_compilation_per_bucket(rng):
     assert api.bucket_size(1) == 32 and api.bucket_size(512) == 512 and api.bucket_size(5000) == 5120
 
 
+def test_pad_to_is_one_compiled_shape_for_every_count_with_the_same_matches(rng):
+    """match(pad_to=N) (a SLAM front end's fixed shape): every count up to N reuses one
+    compilation, and padding is masked, so the matches are those of the bucketed call."""
+    p = jaxglue.init(dataclasses.replace(SMALL, sinkhorn_iterations=29), 3)  # a config no other test compiles
+    pairs = [make_pair(rng, nA, nB) for nA, nB in ((40, 35), (20, 60), (64, 9))]  # buckets (64,64) (32,64) (64,32)
+    before = api._match_padded._cache_size()
+    fixed = [jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, pad_to=64) for kA, kB, dA, dB, pr in pairs]
+    assert api._match_padded._cache_size() == before + 1
+    for (kA, kB, dA, dB, pr), r in zip(pairs[:2], fixed):
+        ref = jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE)   # (64, 64), (32, 64): one more each
+        np.testing.assert_array_equal(r.matches0, ref.matches0)
+        np.testing.assert_array_equal(r.matches1, ref.matches1)
+        np.testing.assert_allclose(r.matching_scores0, ref.matching_scores0, atol=1e-5)
+    assert api._match_padded._cache_size() == before + 2      # (64, 64) was pad_to's shape already
+    # the prior builders pad the same way (one compiled warp for every count)
+    kA, kB = pairs[1][0], pairs[1][1]
+    H = np.array([[1, 0, 6.0], [0, 1, -4.0], [0, 0, 1]])
+    a, b = prior_from_homography(kA, kB, H, SIZE, SIZE), prior_from_homography(kA, kB, H, SIZE, SIZE, pad_to=64)
+    for x, y in zip(a.numpy(), b.numpy()):
+        if x is not None:
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
+    kA, kB, dA, dB, pr = pairs[0]
+    for bad in (39, 0, True, 64.0):
+        with pytest.raises(ValueError, match="pad_to"):
+            jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, pad_to=bad)
+    with pytest.raises(ValueError, match="pad_to"):
+        prior_from_homography(kA, kB, H, SIZE, SIZE, pad_to=16)
+
+
 def test_threshold_is_a_call_argument_and_lightglue_layout(rng):
     p = jaxglue.init(dataclasses.replace(SMALL, sinkhorn_iterations=23), 2)  # a config no other test compiles
     kA, kB, dA, dB, pr = make_pair(rng)

@@ -235,6 +235,33 @@ def test_a_blank_frame_is_lost_and_an_imu_gap_is_survived(syn_dir, tmp_path):
     assert [r.frame for r in res.records if r.lost] == [blank]
 
 
+def test_fixed_shape_compiles_once_before_the_first_frame(syn_dir, tmp_path):
+    """A frame whose keypoints fall into a smaller bucket (most of it dark) used to compile the
+    matcher mid-sequence (seconds: a SLAM front end stalls). With the fixed shape (default) the
+    one shape compiles in the warm-up, before the first frame."""
+    import jaxglue
+    from jaxglue import api
+    from jaxglue.padding import bucket_size
+
+    d = tmp_path / "seq"
+    shutil.copytree(syn_dir, d)
+    seq = read_eth3d(d)[0]
+    dark = 6
+    img = cv2.imread(str(seq.frames[dark].image))
+    img[:, : img.shape[1] * 19 // 20] = 0     # a 32-px strip left: ~50 keypoints, bucket 64
+    cv2.imwrite(str(seq.frames[dark].image), img)
+    cfg = TrackerConfig(step=3, keypoints=128, min_inliers=4, keyframe_min_inliers=4)   # the others: bucket 128
+    params = jaxglue.init(jaxglue.MatcherConfig(descriptor_dim=128, model_dim=32, layers=1, sinkhorn_iterations=7,
+                                                match_threshold=0.01), 5)   # a config no other test compiles
+    before = api._match_padded._cache_size()
+    fixed = track(seq, make_matcher("jaxglue", params), cfg)
+    assert api._match_padded._cache_size() == before + 1 and fixed.warmup_s > 0
+    assert len({bucket_size(r.keypoints) for r in fixed.records}) >= 2, [r.keypoints for r in fixed.records]
+    assert sum(r.matches for r in fixed.records) > 0
+    # the padded calls' matches are the bucketed ones' (test_match_api's pad_to test); the
+    # bucketed run itself (two more compiles) is in the slow suite
+
+
 def test_cli_writes_a_run_folder_and_refuses_a_foreign_one(syn_dir, tmp_path, capsys):
     out = tmp_path / "run"
     rc = track_main(["--dataset", "eth3d", "--data-root", str(syn_dir), "--step", "3", "--matchers", "mnn,guided7",

@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-inliers", type=int, default=d.min_inliers, help="fewer PnP inliers = lost")
     p.add_argument("--keyframe-min-inliers", type=int, default=d.keyframe_min_inliers)
     p.add_argument("--no-refine", action="store_true", help="skip the motion-only LM refinement")
+    p.add_argument("--bucketed", action="store_true",
+                   help="pad each frame's keypoints to its own bucket (default: every frame to the bucket of "
+                        "--keypoints, one shape compiled before the first frame, so no frame stalls compiling)")
     p.add_argument("--no-prediction-hypothesis", action="store_true",
                    help="PnP from RANSAC only (default: the motion prediction refined on its own inliers is one "
                         "more hypothesis, kept when it has more inliers)")
@@ -123,7 +126,7 @@ def _run(args) -> int:
                         step=args.step, min_inliers=args.min_inliers, keyframe_min_inliers=args.keyframe_min_inliers,
                         refine=not args.no_refine, prediction_hypothesis=not args.no_prediction_hypothesis,
                         two_sided=not args.one_sided, gate_deg=args.gate_deg, gate_m=args.gate_m,
-                        prior_covariance=args.prior_covariance)
+                        prior_covariance=args.prior_covariance, fixed_shape=not args.bucketed)
     if args.prior_covariance and args.motion != "imu":
         raise ValueError("--prior-covariance: only motion 'imu' states a covariance (constant-velocity gives "
                          "point priors)")

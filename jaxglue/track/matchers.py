@@ -4,7 +4,9 @@ A matcher takes the keyframe's and the new frame's :class:`~jaxglue.features.Fea
 motion prior for the pair (a :class:`~jaxglue.prior.Prior` or None when the motion estimate is
 missing, e.g. an IMU gap) and the image size (H, W), and returns ``matches0 [N_A]`` int (-1 =
 unmatched). A matcher with ``takes_depth = True`` also gets ``depth=(z_A [N_A], z_B [N_B])``
-(keypoint z-depths, 0 = none) and ``K`` [3, 3], so that its two passes fit a PnP pose. Names
+(keypoint z-depths, 0 = none) and ``K`` [3, 3], so that its two passes fit a PnP pose. One
+with ``takes_pad_to = True`` also gets ``pad_to`` (the tracker's fixed keypoint shape, see
+``TrackerConfig.fixed_shape``). Names
 (``MATCHERS``):
 
 * ``jaxglue``: :func:`jaxglue.match` with the prior; when it is missing (an IMU gap),
@@ -48,21 +50,23 @@ class JaxglueMatcher:
     name: str = "jaxglue"
     two_pass: bool = True
     takes_depth = True
+    takes_pad_to = True
 
     @property
     def uses_prior(self) -> bool:
         return self.use_prior
 
     def __call__(self, fa: Features, fb: Features, prior: Prior | None, size: tuple[int, int],
-                 depth: tuple[np.ndarray, np.ndarray] | None = None, K: np.ndarray | None = None) -> np.ndarray:
+                 depth: tuple[np.ndarray, np.ndarray] | None = None, K: np.ndarray | None = None,
+                 pad_to: int | None = None) -> np.ndarray:
         prior = prior if self.use_prior else None
         if prior is None and self.two_pass and self.params.config.uses_prior:
             geo = {} if depth is None or K is None else dict(depth=depth, K=(K, K))
             res, _ = match_two_pass(self.params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), image_size=size,
-                                    threshold=self.threshold, **geo)
+                                    threshold=self.threshold, pad_to=pad_to, **geo)
         else:
             res = jaxglue_match(self.params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), prior, image_size=size,
-                                threshold=self.threshold)
+                                threshold=self.threshold, pad_to=pad_to)
         return np.asarray(res.matches0, np.int64)
 
 

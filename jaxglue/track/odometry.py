@@ -34,6 +34,7 @@ import numpy as np
 
 from jaxglue.data.common import DataError, Sequence
 from jaxglue.features import FeatureConfig, Features, extract
+from jaxglue.padding import bucket_size
 from jaxglue.prior import prior_from_depth
 from jaxglue.track.motion import ImuModel, keyframe_pose_covariance, make_motion
 from jaxglue.track.pose import PoseConfig, estimate_pose
@@ -77,6 +78,11 @@ class TrackerConfig:
     # the stated covariance when the previous frame is not the keyframe
     odometry_std_deg: float = 0.05
     odometry_std_m: float = 0.002
+    # pad every frame's keypoints to the bucket of `keypoints` for the prior and the learned
+    # matcher: one compiled shape, compiled before the first frame (TrackResult.warmup_s), so
+    # no frame stalls for seconds when its keypoint count first reaches a smaller bucket (a
+    # blurred frame), and every frame costs what a full one does (a budget, not a lucky median)
+    fixed_shape: bool = True
 
     def __post_init__(self):
         if self.motion not in ("imu", "constant-velocity"):
@@ -94,6 +100,11 @@ class TrackerConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @property
+    def pad_to(self) -> int | None:
+        """Rows every frame's keypoints are padded to (None: their own bucket)."""
+        return bucket_size(self.keypoints) if self.fixed_shape else None
 
     @property
     def pose(self) -> PoseConfig:
@@ -160,6 +171,7 @@ class TrackResult:
     # the tracked frame with the fewest inliers: {"frame", "keyframe", "kpts_kf", "kpts", "matches0",
     # "inlier0"} (matches0 / inlier0 over the keyframe's keypoints), for the picture of the run
     worst: dict | None = None
+    warmup_s: float = 0.0   # compiling the prior and the matcher before the first frame
 
     @property
     def losses(self) -> int:
@@ -193,6 +205,31 @@ def _parallax(kf: _Keyframe, feats: Features, ia_inl: np.ndarray, m0: np.ndarray
     if len(ia_inl) == 0:
         return 0.0
     return float(np.median(np.linalg.norm(feats.kpts[m0[ia_inl]] - kf.feats.kpts[ia_inl], axis=1)))
+
+
+def _warm_up(matcher: Callable, kf: _Keyframe, K: np.ndarray, size: tuple[int, int], cfg: TrackerConfig,
+             with_gaps: bool) -> float:
+    """Seconds spent compiling what every later frame calls (the prior builder and the matcher
+    at the fixed shape ``cfg.pad_to``), by running them once on the first frame against itself.
+    Nothing to do without a fixed shape (each bucket then compiles on first use)."""
+    if cfg.pad_to is None or len(kf.feats.kpts) == 0:
+        return 0.0
+    t0 = time.perf_counter()
+    prior = None
+    if getattr(matcher, "uses_prior", True):
+        pose_cov = pose_covariance(0.1, 0.01) if cfg.prior_covariance and cfg.motion == "imu" else None
+        prior = prior_from_depth(kf.feats.kpts, kf.feats.kpts, kf.depth, kf.depth, K, K, np.eye(4), size_A=size,
+                                 size_B=size, depth_mode="nearest", pose_cov=pose_cov, pad_to=cfg.pad_to)
+    if getattr(matcher, "takes_pad_to", False):
+        geo = dict(pad_to=cfg.pad_to)
+        if getattr(matcher, "takes_depth", False):
+            z = np.nan_to_num(kf.xyz[:, 2], nan=0.0).astype(np.float32)
+            geo.update(depth=(z, z), K=K)
+        if getattr(matcher, "uses_prior", True):
+            matcher(kf.feats, kf.feats, prior, size, **geo)
+        if with_gaps or not getattr(matcher, "uses_prior", True):   # the calls without a motion prior
+            matcher(kf.feats, kf.feats, None, size, **geo)
+    return time.perf_counter() - t0
 
 
 def _depth_or_none(seq: Sequence, k: int) -> np.ndarray | None:
@@ -244,6 +281,7 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
     kf = _Keyframe(frames[0], np.asarray(gt[0], np.float64), f0, _backproject(f0, depth0, K), depth0)
     poses, times = [kf.pose], [seq.frames[frames[0]].timestamp]
     records = [FrameRecord(frames[0], times[0], -1, len(f0.kpts), False, 0, 0, False, True, ms0, 0, 0, 0, "start at GT")]
+    warmup_s = _warm_up(matcher, kf, K, (H, W), cfg, with_gaps=bool(imu_gaps))
     worst = None
     it = frames[1:]
     if progress:
@@ -276,12 +314,15 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
             t0 = time.perf_counter()
             if uses_prior:   # both directions, as the model was trained
                 prior = prior_from_depth(kf.feats.kpts, feats.kpts, kf.depth, depth_new, K, K, T_guess,
-                                         size_A=(H, W), size_B=(H, W), depth_mode="nearest", pose_cov=pose_cov)
+                                         size_A=(H, W), size_B=(H, W), depth_mode="nearest", pose_cov=pose_cov,
+                                         pad_to=cfg.pad_to)
             t1 = time.perf_counter()
             geo = {}
             if getattr(matcher, "takes_depth", False):   # it fits a pose itself (two passes)
                 geo = dict(depth=tuple(np.nan_to_num(x[:, 2], nan=0.0).astype(np.float32) for x in (kf.xyz, xyz_new)),
                            K=K)
+            if getattr(matcher, "takes_pad_to", False):
+                geo["pad_to"] = cfg.pad_to
             m0 = np.asarray(matcher(kf.feats, feats, prior, (H, W), **geo))
             t2 = time.perf_counter()
             ms_prior, ms_match = 1e3 * (t1 - t0), 1e3 * (t2 - t1)
@@ -327,4 +368,5 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
         times.append(t_new)
         records.append(FrameRecord(k, t_new, kf_used, len(feats.kpts), prior is not None, int((m0 >= 0).sum()), int(len(inl)), lost,
                                    new_kf, ms_feat, ms_prior, ms_match, ms_pnp, note))
-    return TrackResult(name, np.asarray(frames), np.asarray(times), np.stack(poses), np.stack(gt), records, worst)
+    return TrackResult(name, np.asarray(frames), np.asarray(times), np.stack(poses), np.stack(gt), records, worst,
+                       warmup_s)

@@ -67,6 +67,10 @@ def summarize(res: TrackResult, use_evo: bool | None = None) -> dict:
         "mean_inliers": float(np.mean([r.inliers for r in rec])) if rec else math.nan,
         "mean_matches": float(np.mean([r.matches for r in rec])) if rec else math.nan,
         "ms_frame": float(np.median([r.ms_total for r in rec])) if rec else math.nan,
+        # what a front end budgets for: the slowest frames (a mid-sequence compile shows here)
+        "ms_frame_p95": float(np.percentile([r.ms_total for r in rec], 95)) if rec else math.nan,
+        "ms_frame_max": float(np.max([r.ms_total for r in rec])) if rec else math.nan,
+        "warmup_s": float(res.warmup_s),
         "ms_features": med("ms_features"), "ms_prior": med("ms_prior"), "ms_match": med("ms_match"),
         "ms_pnp": med("ms_pnp"), "lost_frames": [int(r.frame) for r in rec if r.lost],
     }
@@ -82,12 +86,13 @@ def write_records(path: Path, records: list[FrameRecord]) -> None:
 
 def markdown_table(rows: list[dict]) -> str:
     head = ("| matcher | ATE (m) | RPE (m/s) | RPE (°/s) | losses | keyframes | mean inliers | ms/frame "
-            "(features + prior + match + PnP) |")
-    lines = [head, "|---|---|---|---|---|---|---|---|"]
+            "(features + prior + match + PnP) | p95 / max ms | warm-up s |")
+    lines = [head, "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['matcher']} | {r['ate_m']:.3f} | {r['rpe_m_per_s']:.3f} | {r['rpe_deg_per_s']:.2f} | "
                      f"{r['losses']} | {r['keyframes']} | {r['mean_inliers']:.0f} | {r['ms_frame']:.0f} "
-                     f"({r['ms_features']:.0f} + {r['ms_prior']:.0f} + {r['ms_match']:.0f} + {r['ms_pnp']:.0f}) |")
+                     f"({r['ms_features']:.0f} + {r['ms_prior']:.0f} + {r['ms_match']:.0f} + {r['ms_pnp']:.0f}) | "
+                     f"{r['ms_frame_p95']:.0f} / {r['ms_frame_max']:.0f} | {r['warmup_s']:.1f} |")
     return "\n".join(lines)
 
 
