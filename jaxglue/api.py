@@ -116,7 +116,7 @@ def _raise_if_not_finite(finite, batch: PairBatch, where: str) -> None:
 
 
 def match_batch(params: MatcherParams, batch, return_log_assignment: bool = False, *,
-                threshold: float | None = None):
+                threshold: float | None = None, pad_to: int | None = None):
     """Match several pairs in one compiled call.
 
     Args:
@@ -125,6 +125,8 @@ def match_batch(params: MatcherParams, batch, return_log_assignment: bool = Fals
         :class:`~jaxglue.model.PairBatch` (leading [B]; the data loaders build these).
       return_log_assignment: also return the log assignment.
       threshold: on the matching probability (default: the model's ``match_threshold``).
+      pad_to: for a list, pad every pair's images to this many keypoints (as in
+        :func:`match`: one compiled shape per batch size, whatever the counts).
 
     Returns:
       For a list: a list of :class:`MatchResult` of NumPy arrays, each exactly what
@@ -133,7 +135,9 @@ def match_batch(params: MatcherParams, batch, return_log_assignment: bool = Fals
       the leading batch dim; padded entries of matches are -1 and their scores 0.
     """
     if not isinstance(batch, PairBatch):
-        return _match_list(params, batch, return_log_assignment, threshold)
+        return _match_list(params, batch, return_log_assignment, threshold, pad_to)
+    if pad_to is not None:
+        raise ValueError("pad_to: only for a list of pairs; a PairBatch is padded already (its N and M)")
     _check_params(params)
     threshold = _threshold(params, threshold)
     B = checks.check_shape("batch.kpts0", batch.kpts0, ("B", "N", 2))
@@ -157,7 +161,8 @@ def match_batch(params: MatcherParams, batch, return_log_assignment: bool = Fals
 _PAIR_KEYS = ("kpts", "desc", "prior", "image_size", "scores")
 
 
-def _match_list(params: MatcherParams, pairs, return_log_assignment: bool, threshold) -> list[MatchResult]:
+def _match_list(params: MatcherParams, pairs, return_log_assignment: bool, threshold,
+                pad_to: int | None = None) -> list[MatchResult]:
     _check_params(params)
     if isinstance(pairs, (str, bytes, dict)) or not isinstance(pairs, Sequence):
         raise ValueError(f"batch: expected a list of pairs (dicts of match's arguments) or a PairBatch, got "
@@ -169,7 +174,7 @@ def _match_list(params: MatcherParams, pairs, return_log_assignment: bool, thres
                              f"(match's arguments), got {pair if not isinstance(pair, dict) else sorted(pair)!r}")
         try:
             b, counts = pad_pair(params, pair["kpts"], pair["desc"], pair.get("prior"),
-                                 image_size=pair.get("image_size"), scores=pair.get("scores"))
+                                 image_size=pair.get("image_size"), scores=pair.get("scores"), pad_to=pad_to)
         except ValueError as e:
             raise ValueError(f"batch[{k}]: {e}") from None
         if b is None:  # 0 keypoints on a side: match's answer without the model

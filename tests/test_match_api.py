@@ -194,6 +194,12 @@ def test_pad_to_is_one_compiled_shape_for_every_count_with_the_same_matches(rng)
         np.testing.assert_array_equal(r.matches1, ref.matches1)
         np.testing.assert_allclose(r.matching_scores0, ref.matching_scores0, atol=1e-5)
     assert api._match_padded._cache_size() == before + 2      # (64, 64) was pad_to's shape already
+    batched = jaxglue.match_batch(p, [dict(kpts=(kA, kB), desc=(dA, dB), prior=pr, image_size=SIZE)
+                                      for kA, kB, dA, dB, pr in pairs], pad_to=64)
+    for a, b in zip(batched, fixed):
+        np.testing.assert_array_equal(a.matches0, b.matches0)
+    with pytest.raises(ValueError, match="pad_to"):
+        jaxglue.match_batch(p, [dict(kpts=pairs[0][:2], desc=pairs[0][2:4], image_size=SIZE)], pad_to=32)
     # the prior builders pad the same way (one compiled warp for every count)
     kA, kB = pairs[1][0], pairs[1][1]
     H = np.array([[1, 0, 6.0], [0, 1, -4.0], [0, 0, 1]])
