@@ -12,10 +12,11 @@ This script (in jaxglue's environment) starts a worker in that environment, whic
 DISK features of the pair once (the top N by score for each N) and then times LightGlue's
 matcher alone on request: ``adaptive`` (its defaults: early stop by depth confidence 0.95,
 point pruning by width confidence 0.99) and ``full`` (both disabled). jaxglue is timed here:
-``jaxglue.match`` with the shipped SIFT model and the depth + pose prior (SIFT of the same
-images, random fill-in keypoints so that both images have exactly N). Calls alternate between
-the two processes, so both see the same machine load; medians after a warm-up. Matching
-quality is not compared here (different features; see the README's real-data tables).
+``jaxglue.match`` with a shipped SIFT model (``--ckpt``, default ``pretrained``) and the depth +
+pose prior (SIFT of the same images, random fill-in keypoints so that both images have exactly
+N). Calls alternate between the two processes, so both see the same machine load; medians
+after a warm-up. Matching quality is not compared here (different features; see the README's
+real-data tables).
 Without ``--lightglue-python`` (or when the worker cannot start) it says so and times jaxglue
 alone.
 """
@@ -126,12 +127,14 @@ def main() -> None:
     p.add_argument("--gap", type=int, default=3)
     p.add_argument("--repeats", type=int, default=11)
     p.add_argument("--out", help="write the results as JSON")
+    p.add_argument("--ckpt", default="pretrained",
+                   help="the jaxglue model (a shipped name or a model folder; sift-fast on CPUs without bf16)")
     a = p.parse_args()
     seq = read_tum_sequence(a.data)
     iA, iB = 0, a.gap
     size = seq.image_size
     T_AB = relative_pose_from_world(seq.frames[iA].pose, seq.frames[iB].pose)
-    params = jaxglue.load("pretrained")
+    params = jaxglue.load(a.ckpt)
     worker = None
     if a.lightglue_python:
         try:
@@ -140,7 +143,7 @@ def main() -> None:
             print(f"LightGlue not timed: the worker did not start ({e})")
     else:
         print("LightGlue not timed: no --lightglue-python environment given (see the docstring)")
-    print(f"CPU: {cpu_name()} ({cpu_bf16()}), {os.cpu_count()} cores; jaxglue: shipped model, "
+    print(f"CPU: {cpu_name()} ({cpu_bf16()}), {os.cpu_count()} cores; jaxglue: {a.ckpt} (D = {params.config.model_dim}), "
           f"{jaxglue.precision.describe_compute_dtype(params.config.compute_dtype)}, "
           f"L={params.config.layers}, Sinkhorn: at most {params.config.sinkhorn_iterations} iterations, stopped at tolerance {params.config.sinkhorn_tolerance:g}, prior from depth + pose"
           + (f"; LightGlue (DISK) torch {worker.info['torch']}, {worker.info['threads']} threads" if worker else ""))
