@@ -90,10 +90,7 @@ def nms(pts: np.ndarray, response: np.ndarray, radius: float, limit: int | None 
 
 def _detector(cfg: FeatureConfig):
     if cfg.extractor == "sift":
-        # raw top-N (no NMS): OpenCV keeps the N strongest before describing them (ties at the
-        # N-th response kept), from the same pyramid, so it describes N keypoints, not every
-        # detection (~1000 on a TUM frame: 8 ms of ~80); NMS needs every detection first
-        return cv2.SIFT_create(cfg.max_keypoints if cfg.nms_radius <= 0 else 0)
+        return cv2.SIFT_create()
     return cv2.ORB_create(nfeatures=max(4 * cfg.max_keypoints, 2000), edgeThreshold=ORB_BORDER,
                           patchSize=31, fastThreshold=10)
 

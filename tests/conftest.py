@@ -107,32 +107,3 @@ def random_rotation_vectors(rng: np.random.Generator, n: int, max_angle: float =
     axis = rng.normal(size=(n, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
     return axis * rng.uniform(0, max_angle, size=(n, 1))
-
-
-def assert_raw_top_n_is_every_detection_cut_to_n(img: np.ndarray, n: int) -> None:
-    """Raw top-N SIFT (nms_radius 0, OpenCV keeping the N strongest before describing) gives
-    what describing every detection and keeping the N strongest gives: the same responses and,
-    for each keypoint, the same position and descriptor. Only which of two keypoints tied at
-    the N-th response is kept may differ (SIFT repeats a point per orientation, same response)."""
-    import cv2
-
-    from jaxglue import features as F
-
-    f = F.extract(img, F.FeatureConfig(max_keypoints=n, nms_radius=0))
-    kps, desc = cv2.SIFT_create().detectAndCompute(img, None)
-    resp = np.array([k.response for k in kps], np.float32)
-    top = np.argsort(-resp, kind="stable")[:n]
-    assert len(f.kpts) == len(top)
-    ref_pts = np.array([kps[i].pt for i in top], np.float32)
-    ref_desc = desc[top] / np.linalg.norm(desc[top], axis=1, keepdims=True)
-    np.testing.assert_array_equal(np.sort(f.scores * max(resp[top].max(), 1e-12))[::-1].round(6),
-                                  np.sort(resp[top])[::-1].round(6))
-    every_pt = np.array([k.pt for k in kps], np.float32)
-    every_desc = desc / np.linalg.norm(desc, axis=1, keepdims=True)
-    for p, d in zip(f.kpts, f.desc):   # each kept (position, descriptor) is one of the detections
-        same = np.flatnonzero(np.all(every_pt == p, axis=1))
-        assert len(same) and np.abs(every_desc[same] - d).max(1).min() < 1e-5
-    tied = resp[top[-1]]
-    same_pos = np.mean([np.any(np.all(ref_pts == p, axis=1)) for p in f.kpts])
-    assert same_pos == 1.0 or np.sum(resp == tied) > 1
-    assert np.mean([np.abs(ref_desc - d).max(1).min() < 1e-5 for d in f.desc]) >= 1 - np.sum(resp == tied) / n

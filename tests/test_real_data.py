@@ -136,15 +136,6 @@ def hololens():
     return read_eth3d(d)[0]
 
 
-def test_raw_top_512_sift_on_real_frames_is_every_detection_cut_to_512(tum_full, hololens):
-    """The raw top-N path (OpenCV keeps the N strongest before describing) on real frames,
-    where SIFT finds ~500-1300 points and repeats some per orientation."""
-    from conftest import assert_raw_top_n_is_every_detection_cut_to_n
-
-    for seq, k in ((tum_full, 0), (tum_full, 300), (hololens, 100)):
-        assert_raw_top_n_is_every_detection_cut_to_n(seq.image(k), 512)
-
-
 def test_real_training_sequences_load(tum_full, hololens):
     assert len(tum_full) == 694 and tum_full.image_size == (480, 640) and tum_full.dist is not None
     assert tum_full.frames[0].image.suffix == ".jpg" and tum_full.image(0).shape == (480, 640)

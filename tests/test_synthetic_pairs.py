@@ -10,7 +10,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import assert_raw_top_n_is_every_detection_cut_to_n
 from jaxglue import features as F
 from jaxglue import geometry as g
 from jaxglue import groundtruth as GT
@@ -289,7 +288,6 @@ def test_features_sift_orb_nms_and_fill(seq):
     kept, ref = sift.compute(img, kept)
     np.testing.assert_array_equal(f.kpts, np.array([k.pt for k in kept], np.float32))
     np.testing.assert_allclose(f.desc, ref / np.linalg.norm(ref, axis=1, keepdims=True), atol=1e-6)
-    assert_raw_top_n_is_every_detection_cut_to_n(img, 300)
     blank = np.full((480, 640), 100, np.uint8)
     f = F.extract(blank, F.FeatureConfig(max_keypoints=64, fill_random=True), np.random.default_rng(0))
     assert f.kpts.shape == (64, 2) and f.random.all() and np.all(f.scores == 0)
@@ -450,7 +448,6 @@ def test_camera_effects(tmp_path):
 SHARED_CACHE_WRITER = """
 import json, sys, time
 from pathlib import Path
-from conftest import assert_raw_top_n_is_every_detection_cut_to_n
 from jaxglue import features as F
 from jaxglue.data import read_eth3d
 from jaxglue.data import synthetic as S
