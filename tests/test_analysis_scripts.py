@@ -1,7 +1,8 @@
 """The analysis scripts: benchmarks/imu_prior_error.py on the real EuRoC V1_01 segment
 follows the first-order laws of the error it injects (a gyro bias b gives |b| dt of rotation,
 a velocity error V gives V dt of translation); research/rotation_diagnosis.py builds its match
-sets as documented; research/protocol_factors.py counts every cell consistently."""
+sets as documented; research/protocol_factors.py counts every cell consistently;
+research/duplicate_order.py compares the same features in two row orders."""
 
 import argparse
 import importlib.util
@@ -158,3 +159,25 @@ def test_recall_at_precision_interpolates_the_models_curve(tmp_path, capsys):
     assert "low: recall nan at precision 80.0 (not reached" in out
     assert mod.main([str(tmp_path), "--baseline", "nope"]) == 1
     assert mod.main([str(tmp_path / "missing")]) == 1
+
+
+def test_duplicate_order_compares_the_same_features_in_two_row_orders(shared_data):
+    """research/duplicate_order.py: cv2.SIFT_create(N)'s order holds extract's (position,
+    descriptor) rows (up to a tie at the N-th response), with the duplicates elsewhere."""
+    from jaxglue.data import read_tum
+    from jaxglue.features import FeatureConfig, extract
+
+    if not (shared_data / "tum_fr1_rpy").is_dir():
+        pytest.skip(f"{shared_data / 'tum_fr1_rpy'} not found")
+    mod = load_script("duplicate_order")
+    img = read_tum(shared_data / "tum_fr1_rpy")[0].image(5)
+    a, b = extract(img, FeatureConfig(nms_radius=0)), mod.opencv_order(img, 512)
+
+    def rows(f):
+        return {tuple(np.round(np.r_[p, d], 4)) for p, d in zip(f.kpts, f.desc)}
+
+    assert len(a.kpts) == len(b.kpts) == 512 and len(rows(a) & rows(b)) >= 511
+    same_index = np.all(a.kpts == b.kpts, 1) & np.all(np.abs(a.desc - b.desc) < 1e-5, 1)
+    assert 0.5 * len(a.kpts) < same_index.sum() < len(a.kpts)   # the duplicates moved, the rest did not
+    dup = len(b.kpts) - len(np.unique(b.kpts, axis=0))
+    assert len(a.kpts) - same_index.sum() <= 2 * dup + 1
