@@ -215,8 +215,8 @@ def _warm_up(matcher: Callable, kf: _Keyframe, K: np.ndarray, size: tuple[int, i
     if cfg.pad_to is None or len(kf.feats.kpts) == 0:
         return 0.0
     t0 = time.perf_counter()
-    prior = None
-    if getattr(matcher, "uses_prior", True):
+    prior, uses_prior = None, getattr(matcher, "uses_prior", True)
+    if uses_prior:
         pose_cov = pose_covariance(0.1, 0.01) if cfg.prior_covariance and cfg.motion == "imu" else None
         prior = prior_from_depth(kf.feats.kpts, kf.feats.kpts, kf.depth, kf.depth, K, K, np.eye(4), size_A=size,
                                  size_B=size, depth_mode="nearest", pose_cov=pose_cov, pad_to=cfg.pad_to)
@@ -225,9 +225,9 @@ def _warm_up(matcher: Callable, kf: _Keyframe, K: np.ndarray, size: tuple[int, i
         if getattr(matcher, "takes_depth", False):
             z = np.nan_to_num(kf.xyz[:, 2], nan=0.0).astype(np.float32)
             geo.update(depth=(z, z), K=K)
-        if getattr(matcher, "uses_prior", True):
+        if uses_prior:
             matcher(kf.feats, kf.feats, prior, size, **geo)
-        if with_gaps or not getattr(matcher, "uses_prior", True):   # the calls without a motion prior
+        if with_gaps or not uses_prior:   # the calls without a motion prior
             matcher(kf.feats, kf.feats, None, size, **geo)
     return time.perf_counter() - t0
 

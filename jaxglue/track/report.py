@@ -59,6 +59,8 @@ def summarize(res: TrackResult, use_evo: bool | None = None) -> dict:
     def med(field):
         return float(np.median([getattr(r, field) for r in rec])) if rec else math.nan
 
+    ms = [r.ms_total for r in rec]
+
     return {
         "matcher": res.matcher, "frames": len(res.t), "ate_m": e.ate_m,
         "rpe_m_per_s": e.rpe_m / span_s, "rpe_deg_per_s": e.rpe_deg / span_s,
@@ -66,10 +68,10 @@ def summarize(res: TrackResult, use_evo: bool | None = None) -> dict:
         "losses": res.losses, "keyframes": sum(r.new_keyframe for r in rec),
         "mean_inliers": float(np.mean([r.inliers for r in rec])) if rec else math.nan,
         "mean_matches": float(np.mean([r.matches for r in rec])) if rec else math.nan,
-        "ms_frame": float(np.median([r.ms_total for r in rec])) if rec else math.nan,
+        "ms_frame": float(np.median(ms)) if rec else math.nan,
         # what a front end budgets for: the slowest frames (a mid-sequence compile shows here)
-        "ms_frame_p95": float(np.percentile([r.ms_total for r in rec], 95)) if rec else math.nan,
-        "ms_frame_max": float(np.max([r.ms_total for r in rec])) if rec else math.nan,
+        "ms_frame_p95": float(np.percentile(ms, 95)) if rec else math.nan,
+        "ms_frame_max": float(np.max(ms)) if rec else math.nan,
         "warmup_s": float(res.warmup_s),
         "ms_features": med("ms_features"), "ms_prior": med("ms_prior"), "ms_match": med("ms_match"),
         "ms_pnp": med("ms_pnp"), "lost_frames": [int(r.frame) for r in rec if r.lost],
