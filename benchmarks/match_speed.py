@@ -199,7 +199,8 @@ def breakdown_one(args, dtype: str, n: int) -> dict:
 
     from jaxglue.api import _match_padded, pad_pair
     from jaxglue.attention import attend, attention_logits, split_heads
-    from jaxglue.model import MLP, AttentionalStep, extract_matches, forward, normalize_for_encoder, unit_descriptors
+    from jaxglue.model import (MLP, AttentionalStep, cross_row_prior, extract_matches, forward, normalize_for_encoder,
+                               self_row_prior, unit_descriptors)
     from jaxglue.precision import bmm, matmul, resolve_compute_dtype
     from jaxglue.prior import assignment_log_prior, cross_sqdist, self_sqdist
     from jaxglue.sinkhorn import optimal_transport_scaling, optimal_transport_until_converged
@@ -278,18 +279,28 @@ def breakdown_one(args, dtype: str, n: int) -> dict:
 
     rows.append(("prior: 4 distance matrices [N, N]", T(lambda: distances(dev)), 0))
     d2s = distances(dev)
+    vA, vB = dev.prior.valid_A & dev.mask0, dev.prior.valid_B & dev.mask1
     f0, f1 = encoders(dev)
     sig = jnp.exp(V["log_sigma"]) if "log_sigma" in V else jnp.full((cfg.layers, 2), 0.1)
-    vA, vB = dev.prior.valid_A & dev.mask0, dev.prior.valid_B & dev.mask1
     sf = step_flops(D, n, n)
+
+    def step_priors(b, cross):   # what Matcher passes a step: the priors row by row (attention.RowPrior)
+        if not cross:
+            return dict(prior_0=self_row_prior(b.kpts0, b.size0), prior_1=self_row_prior(b.kpts1, b.size1))
+        pr = b.prior
+        vA, vB = pr.valid_A & b.mask0, pr.valid_B & b.mask1
+        return dict(prior_0=cross_row_prior(pr.pred_AB, vA, pr.metric_AB, b.kpts1, b.size1),
+                    prior_1=cross_row_prior(pr.pred_BA, vB, pr.metric_BA, b.kpts0, b.size0))
+
     for i in range(2 * cfg.layers):
         cross = bool(i % 2)
-        kw = (dict(d2_0=d2s[2], valid_0=vA, d2_1=d2s[3], valid_1=vB) if cross else dict(d2_0=d2s[0], d2_1=d2s[1]))
-        step = jax.jit(lambda a, b, kw, s: AttentionalStep(cfg).apply({"params": V[f"layers_{i}"]}, a, b, dev.mask0,
-                                                                         dev.mask1, cross, sigma=s, **kw))
-        rows.append((f"attention step {i} ({'cross' if cross else 'self'}, both images)",
-                     T(lambda: step(f0, f1, kw, sig[i // 2, i % 2])), 2 * sum(sf.values())))
-        f0, f1 = step(f0, f1, kw, sig[i // 2, i % 2])
+        # the step computes its own distances (in row chunks for large N), as inside the model
+        step = jax.jit(lambda a, b, s: AttentionalStep(cfg).apply({"params": V[f"layers_{i}"]}, a, b, dev.mask0,
+                                                                      dev.mask1, cross, sigma=s,
+                                                                      **step_priors(dev, cross)))
+        rows.append((f"attention step {i} ({'cross' if cross else 'self'}, both images, its prior distances)",
+                     T(lambda: step(f0, f1, sig[i // 2, i % 2])), 2 * sum(sf.values())))
+        f0, f1 = step(f0, f1, sig[i // 2, i % 2])
 
     # inside one cross step of image 0 (the parts the whole step fuses)
     P = V["layers_1"]

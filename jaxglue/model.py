@@ -29,10 +29,11 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxglue.attention import MODES, attend, merge_heads, split_heads
+from jaxglue.attention import (MODES, RowPrior, attend, attend_in_chunks, chunk_rows_for, merge_heads,
+                               split_heads)
 from jaxglue.batch import PairBatch
 from jaxglue.precision import CONFIG_DTYPES, dense_dot_general, resolve_compute_dtype
-from jaxglue.prior import Prior, assignment_log_prior, cross_sqdist, self_sqdist
+from jaxglue.prior import Prior, assignment_log_prior, cross_sqdist, normalize_keypoints, sqdist
 from jaxglue.sinkhorn import (NEG, log_optimal_transport, optimal_transport_scaling,
                               optimal_transport_until_converged)
 
@@ -280,27 +281,54 @@ class AttentionalStep(nn.Module):
     config: MatcherConfig
 
     @nn.compact
-    def __call__(self, f0, f1, mask0, mask1, cross: bool, d2_0=None, valid_0=None,
-                 d2_1=None, valid_1=None, sigma=None):
-        """f0: [B, N, D], f1: [B, M, D]; d2_0 are the prior rows of image 0's queries
-        ([B, N, N] self / [B, N, M] cross), d2_1 likewise. Returns updated (f0, f1)."""
+    def __call__(self, f0, f1, mask0, mask1, cross: bool, prior_0: RowPrior | None = None,
+                 prior_1: RowPrior | None = None, sigma=None):
+        """f0: [B, N, D], f1: [B, M, D]; prior_0 is the prior of image 0's queries (its d2
+        [B, N, N] self / [B, N, M] cross), prior_1 likewise. Returns updated (f0, f1)."""
         cfg = self.config
         D, H, cdt = cfg.model_dim, cfg.heads, cfg.compute_dtype
         # q, k, v are float32 even though only bf16 products read them (see precision.matmul)
         q_proj, k_proj, v_proj = (dense(D, n, cdt) for n in ("q", "k", "v"))
         merge = dense(D, "merge", cdt)
         mlp = MLP((2 * D, D), cfg.mlp_norm, cdt, name="mlp")
+        # the attention maps are kept only when asked for (forward(capture_attention=True))
+        capture = self.is_mutable_collection("intermediates")
+
+        def attend_with(q, k, v, mask, prior, tag):
+            chunk = None if capture else chunk_rows_for(q.shape[2], k.shape[2])
+            if chunk is not None:   # large logits: row chunks that stay in the cache
+                return attend_in_chunks(q, k, v, mask, cfg.attention, prior, sigma, cdt, chunk)
+            d2, valid = (None, None) if prior is None else (prior.d2(), prior.valid)
+            m, a = attend(q, k, v, mask, cfg.attention, d2, valid, sigma, cdt)
+            self.sow("intermediates", tag, a)
+            return m
 
         q0, k0, v0 = (split_heads(p(f0), H) for p in (q_proj, k_proj, v_proj))
         q1, k1, v1 = (split_heads(p(f1), H) for p in (q_proj, k_proj, v_proj))
         src0, src1 = ((k1, v1, mask1), (k0, v0, mask0)) if cross else ((k0, v0, mask0), (k1, v1, mask1))
-        m0, a0 = attend(q0, src0[0], src0[1], src0[2], cfg.attention, d2_0, valid_0, sigma, cdt)
-        m1, a1 = attend(q1, src1[0], src1[1], src1[2], cfg.attention, d2_1, valid_1, sigma, cdt)
-        self.sow("intermediates", "attention0", a0)
-        self.sow("intermediates", "attention1", a1)
+        m0 = attend_with(q0, *src0, prior_0, "attention0")
+        m1 = attend_with(q1, *src1, prior_1, "attention1")
         delta0 = mlp(jnp.concatenate([f0, merge(merge_heads(m0))], -1))
         delta1 = mlp(jnp.concatenate([f1, merge(merge_heads(m1))], -1))
         return f0 + delta0, f1 + delta1
+
+
+def self_row_prior(kpts: Array, size: Array) -> RowPrior:
+    """The self prior of one image's keypoints [B, N, 2] (pixels; size [B, 2] = (H, W)):
+    d2 = :func:`jaxglue.prior.self_sqdist`, row by row."""
+    def d2_of_rows(rows):
+        return sqdist(normalize_keypoints(rows, size), normalize_keypoints(kpts, size))
+    return RowPrior(kpts, d2_of_rows).with_full()
+
+
+def cross_row_prior(pred: Array, valid: Array, metric: Array | None, kpts_other: Array, size_other: Array) -> RowPrior:
+    """The cross prior of one image's predictions pred [B, N, 2] (valid [B, N], metric
+    [B, N, 2, 2] or None) against the other image's keypoints [B, M, 2]:
+    d2 = :func:`jaxglue.prior.cross_sqdist`, row by row."""
+    def d2_of_rows(rows):
+        p, v, m = rows
+        return cross_sqdist(p, v, kpts_other, size_other, m)
+    return RowPrior((pred, valid, metric), d2_of_rows, valid).with_full()
 
 
 class Matcher(nn.Module):
@@ -339,13 +367,16 @@ class Matcher(nn.Module):
         kw_cross: dict = {}
         if cfg.uses_prior:
             # the self prior needs only the keypoints; the cross prior comes from the
-            # predictions (padded rows are invalid there; padded keys are masked in attend)
-            kw_self = dict(d2_0=self_sqdist(batch.kpts0, batch.size0), d2_1=self_sqdist(batch.kpts1, batch.size1))
+            # predictions (padded rows are invalid there; padded keys are masked in attend).
+            # Row by row: large attention computes its distances chunk by chunk; the other
+            # steps read one matrix computed once
+            kw_self = dict(prior_0=self_row_prior(batch.kpts0, batch.size0),
+                           prior_1=self_row_prior(batch.kpts1, batch.size1))
         if pr is not None:
             # padding rows never carry a prediction, whatever the caller padded them with
             vA, vB = pr.valid_A & batch.mask0, pr.valid_B & batch.mask1
-            kw_cross = dict(d2_0=cross_sqdist(pr.pred_AB, vA, batch.kpts1, batch.size1, pr.metric_AB), valid_0=vA,
-                            d2_1=cross_sqdist(pr.pred_BA, vB, batch.kpts0, batch.size0, pr.metric_BA), valid_1=vB)
+            kw_cross = dict(prior_0=cross_row_prior(pr.pred_AB, vA, pr.metric_AB, batch.kpts1, batch.size1),
+                            prior_1=cross_row_prior(pr.pred_BA, vB, pr.metric_BA, batch.kpts0, batch.size0))
         if cfg.attention == "probabilistic":
             # sigma = exp(log_sigma) > 0 always; [L, 2] = (self, cross) per layer
             log_sigma = self.param("log_sigma", nn.initializers.constant(jnp.log(cfg.sigma_init)),
@@ -372,8 +403,8 @@ class Matcher(nn.Module):
             log_ap = self.param("log_assignment_prior", lambda _: initial_log_assignment_prior(cfg))
             if pr is not None:
                 w, dof = jnp.exp(log_ap[0]), jnp.exp(log_ap[1])
-                scores = scores + assignment_log_prior(kw_cross["d2_0"], kw_cross["valid_0"],
-                                                       kw_cross["d2_1"], kw_cross["valid_1"], w, dof)
+                p0, p1 = kw_cross["prior_0"], kw_cross["prior_1"]
+                scores = scores + assignment_log_prior(p0.d2(), p0.valid, p1.d2(), p1.valid, w, dof)
         if skip is not None:
             log_a = self.param("log_descriptor_skip", nn.initializers.constant(jnp.log(cfg.descriptor_skip_init)), ())
             scores = scores + jnp.exp(log_a) * (skip - 1.0)

@@ -296,6 +296,36 @@ def test_batched_equals_single(params, rng):
         jaxglue.match_batch(params, [dict(listed[0], kpts0=1)])
 
 
+def test_large_attention_in_row_chunks_gives_the_same_assignment(params, rng, monkeypatch):
+    """At N x M >= attention.CHUNK_MIN_ELEMENTS the model computes attention in row chunks,
+    each chunk's prior distances from its own rows; here the limits are lowered so that a small
+    pair takes that path (another compute-dtype spelling of the same model retraces it)."""
+    from jaxglue import attention
+    kA, kB, dA, dB, hom = make_pair(rng, 60, 50)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    T = np.eye(4)
+    T[0, 3] = 0.1
+    epi = jaxglue.prior_from_epipolar(kA, kB, K, K, T, SIZE, SIZE)   # per-row metrics
+    assert epi.metric_AB is not None
+    refs = {name: jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+            for name, pr in (("homography", hom), ("epipolar", epi))}
+    batch, _ = api.pad_pair(params, (kA, kB), (dA, dB), hom, image_size=SIZE)
+
+    def loops(p):
+        return str(jax.make_jaxpr(lambda b: model.forward(p, b))(batch)).count("scan[")
+
+    one_piece = loops(params)
+    monkeypatch.setattr(attention, "CHUNK_ROWS", 16)
+    monkeypatch.setattr(attention, "CHUNK_MIN_ELEMENTS", 1)
+    chunked = params.with_compute_dtype("float32")   # "auto" is float32 in the tests: same products
+    assert chunked.config != params.config
+    assert loops(chunked) == one_piece + 8   # one chunk loop per attention: 2 layers x 2 steps x 2 images
+    for name, pr in (("homography", hom), ("epipolar", epi)):   # no prior: test_sinkhorn_attention
+        got = jaxglue.match(chunked, (kA, kB), (dA, dB), pr, image_size=SIZE, return_log_assignment=True)
+        np.testing.assert_array_equal(got.matches0, refs[name].matches0, err_msg=name)
+        np.testing.assert_allclose(got.log_assignment, refs[name].log_assignment, atol=1e-4, err_msg=name)
+
+
 def test_empty_keypoint_sets(params, rng):
     kA, kB, dA, dB, _ = make_pair(rng)
     for a, b, c, d in ((kA[:0], kB, dA[:0], dB), (kA, kB[:0], dA, dB[:0]), (kA[:0], kB[:0], dA[:0], dB[:0])):

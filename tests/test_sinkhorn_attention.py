@@ -126,6 +126,38 @@ def test_attention_key_mask_and_no_keys(rng, x64):
     np.testing.assert_array_equal(msg[1], 0.0)  # no valid key: zero message
 
 
+@pytest.mark.parametrize("mode", A.MODES)
+def test_attention_in_row_chunks_equals_attention_in_one_piece(rng, x64, mode):
+    q, k, v = qkv(rng, B=2, H=2, N=12, M=9)
+    mask = np.array([[True] * 7 + [False] * 2, [True] * 9])
+    pred, keys = rng.uniform(size=(2, 12, 2)), rng.uniform(size=(2, 9, 2))
+    metric = rng.normal(size=(2, 12, 2, 2))
+    valid = rng.uniform(size=(2, 12)) > 0.3
+
+    def d2_of_rows(rows):   # |M_i (x_j - p_i)|^2 for the rows given
+        p, m = rows
+        e = jnp.einsum("bnij,bnmj->bnmi", m, keys[:, None] - p[:, :, None])
+        return jnp.sum(e * e, -1)
+
+    prior = A.RowPrior((pred, metric), d2_of_rows, valid) if mode != "none" else None
+    d2 = None if prior is None else prior.d2()
+    np.testing.assert_allclose(A.RowPrior((pred, metric), d2_of_rows, valid).with_full().d2(), d2_of_rows((pred, metric)))
+    ref, _ = A.attend(q, k, v, mask, mode, d2, valid, 0.05)
+    for chunk in (1, 3, 4, 12):
+        got = A.attend_in_chunks(q, k, v, mask, mode, prior, 0.05, chunk=chunk)
+        np.testing.assert_allclose(got, ref, atol=1e-12)
+    with pytest.raises(ValueError, match="chunk: expected a positive divisor of the 12 query rows"):
+        A.attend_in_chunks(q, k, v, mask, mode, prior, 0.05, chunk=5)
+
+
+def test_only_large_attention_is_chunked():
+    assert A.chunk_rows_for(2048, 2048) == A.CHUNK_ROWS == 256
+    assert A.chunk_rows_for(1536, 1536) == 256
+    assert A.chunk_rows_for(1024, 1024) is None          # fits the cache: one piece is faster
+    assert A.chunk_rows_for(2048, 512) is None
+    assert A.chunk_rows_for(2000, 2048) is None          # 256 does not divide the rows
+
+
 def test_small_sigma_attends_to_the_predicted_position(rng, x64):
     q, k, v = qkv(rng, B=1, H=1, N=5, M=30)
     d2 = rng.uniform(0.01, 0.3, size=(1, 5, 30))
