@@ -303,14 +303,17 @@ class AttentionalStep(nn.Module):
             self.sow("intermediates", tag, a)
             return m
 
-        q0, k0, v0 = (split_heads(p(f0), H) for p in (q_proj, k_proj, v_proj))
-        q1, k1, v1 = (split_heads(p(f1), H) for p in (q_proj, k_proj, v_proj))
+        # the shared dense layers run once on both images' rows ([B, N + M, D]): one product
+        # of twice the rows instead of two (each row's result is the same)
+        N = f0.shape[1]
+        f = jnp.concatenate([f0, f1], 1)
+        q, k, v = (split_heads(p(f), H) for p in (q_proj, k_proj, v_proj))
+        (q0, q1), (k0, k1), (v0, v1) = ((x[:, :, :N], x[:, :, N:]) for x in (q, k, v))
         src0, src1 = ((k1, v1, mask1), (k0, v0, mask0)) if cross else ((k0, v0, mask0), (k1, v1, mask1))
         m0 = attend_with(q0, *src0, prior_0, "attention0")
         m1 = attend_with(q1, *src1, prior_1, "attention1")
-        delta0 = mlp(jnp.concatenate([f0, merge(merge_heads(m0))], -1))
-        delta1 = mlp(jnp.concatenate([f1, merge(merge_heads(m1))], -1))
-        return f0 + delta0, f1 + delta1
+        delta = mlp(jnp.concatenate([f, merge(merge_heads(jnp.concatenate([m0, m1], 2)))], -1))
+        return f0 + delta[:, :N], f1 + delta[:, N:]
 
 
 def self_row_prior(kpts: Array, size: Array) -> RowPrior:
