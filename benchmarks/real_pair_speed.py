@@ -7,8 +7,8 @@ The pair: TUM frames 0 and 3 of the shared sample, the top N keypoints of the fe
 takes (SIFT for 128-d descriptors, ORB for 256-d) with random fill-in to exactly N, the prior
 from depth and the GT pose. Prints one JSON line: the median ms of ``--repeats`` calls after
 3 warm-up calls, and the match count, per dtype and N. The host is shared and noisy: alternate
-the two versions' processes several times and compare the medians run by run
-(docs/speed.md does this with the commit before and after a change).
+the two versions' processes several times and compare the medians run by run, or use
+``benchmarks/ab_versions.py``, which alternates single calls of the two versions in one run.
 """
 
 from __future__ import annotations

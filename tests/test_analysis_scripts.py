@@ -181,3 +181,16 @@ def test_duplicate_order_compares_the_same_features_in_two_row_orders(shared_dat
     assert 0.5 * len(a.kpts) < same_index.sum() < len(a.kpts)   # the duplicates moved, the rest did not
     dup = len(b.kpts) - len(np.unique(b.kpts, axis=0))
     assert len(a.kpts) - same_index.sum() <= 2 * dup + 1
+
+
+def test_ab_versions_names_a_bad_old_version(tmp_path):
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "ab_versions.py"
+    for old, says in (("no-such-revision-xyz", "is neither a folder nor a git revision"),
+                      (str(tmp_path), "holds no jaxglue package")):
+        r = subprocess.run([sys.executable, str(script), "--old", old], capture_output=True, text=True, timeout=120)
+        assert r.returncode != 0 and f"--old: {old}" in r.stderr + r.stdout and says in r.stderr + r.stdout
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--old: required" in r.stderr
