@@ -50,10 +50,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     d.add_argument("--refine-gt", action=argparse.BooleanOptionalAction, default=None,
                    help="refine each pair's GT pose (default: as the checkpoint was trained)")
     m = ap.add_argument_group("metrics")
-    m.add_argument("--protocol", choices=("standard", "project"), default="standard",
+    m.add_argument("--protocol", choices=("standard", "project", "standard-position"), default="standard",
                    help="standard: the detector's raw top-N keypoints (no NMS, no fill-in), occluded keypoints near "
                         "a keypoint ignored, a wrong match into an ignored keypoint of either image not an FP; "
-                        "project: training's keypoints (4-px NMS, random fill-in), A's label alone decides "
+                        "project: training's keypoints (4-px NMS, random fill-in), A's label alone decides; "
+                        "standard-position: standard with keypoints that share a position (SIFT's second "
+                        "orientations) counted as one, so F1 does not depend on their row order "
                         "(jaxglue/protocol.py, docs/evaluation.md)")
     m.add_argument("--threshold", type=float, default=None,
                    help="model match confidence for P/R/F1 and geometry (default: each model's match_threshold, "

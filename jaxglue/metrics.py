@@ -12,6 +12,13 @@ matcher metrics, the ``project`` protocol) lets only A's label decide; "either" 
 is IGNOREd, since nothing is known about B's keypoint there (no depth, or between the
 thresholds), so calling the match wrong would be a guess.
 
+Keypoints that share a position (``duplicates="position"``, :func:`match_counts_by_position`):
+SIFT repeats 14-19 % of its positions with a second orientation, and a position-based label can
+pair only one row of each such group, so with ``match_counts`` F1 depends on the rows' order
+(docs/evaluation.md). Counted by position, a prediction is correct when it lands on any row at
+the GT partner's position, and a group pair with a GT match holds min(|group in A|, |group in
+B|) positives: the counts no longer depend on the order of duplicate rows.
+
 Label-free checks need no depth at the keypoints and count every predicted match: a match is
 *epipolar-correct* when its symmetric epipolar distance under the GT pose is below 5e-4 in
 normalised image coordinates (SuperGlue's ScanNet protocol), or, for homography pairs, when
@@ -83,6 +90,68 @@ def match_counts(pred_matches0: np.ndarray, gt_matches0: np.ndarray, mask0: np.n
     fp = int(np.sum(has_pred & (pred != gt)))
     fn = int(np.sum(has_gt & (pred != gt)))
     return MatchCounts(tp, fp, fn)
+
+
+def position_groups(kpts: np.ndarray) -> np.ndarray:
+    """[N] the first row at each row's exact (x, y) position: rows that share a position (SIFT's
+    duplicates with another orientation) share the id, every other row is its own."""
+    k = np.ascontiguousarray(np.asarray(kpts, np.float32).reshape(-1, 2))
+    if len(k) == 0:
+        return np.zeros(0, np.int64)
+    _, first, inverse = np.unique(k.view(np.dtype((np.void, 8))).ravel(), return_index=True, return_inverse=True)
+    return first[inverse.ravel()].astype(np.int64)
+
+
+def match_counts_by_position(pred_matches0: np.ndarray, gt_matches0: np.ndarray, kpts0: np.ndarray,
+                             kpts1: np.ndarray, gt_matches1: np.ndarray | None = None,
+                             ignore: str = "a_only") -> MatchCounts:
+    """TP/FP/FN as :func:`match_counts`, with the rows that share a position counted as one place.
+
+    A row of A whose position group holds a GT match (i -> j) is right when its prediction lands
+    on any row of B at j's position, wrong when it lands elsewhere (an FP, or dropped under
+    ``ignore="either"`` when that B row is IGNOREd); such a group pair holds min(|A group|,
+    |B group|) positives, and its unfilled ones are FNs (so the counts do not depend on which
+    duplicate row the labels picked). Predictions beyond that capacity (two rows of A on one B
+    row) are FPs. Rows of A outside such groups are counted as in :func:`match_counts`.
+
+    Args:
+      pred_matches0, gt_matches0: [N] as :func:`match_counts`; kpts0 [N, 2], kpts1 [M, 2] the
+      pixel positions the labels were made for; gt_matches1 [M] (for ``ignore="either"``).
+    """
+    if ignore not in IGNORE_RULES:
+        raise ValueError(f"ignore: expected one of {IGNORE_RULES}, got {ignore!r}")
+    pred, gt = np.asarray(pred_matches0), np.asarray(gt_matches0)
+    g0, g1 = position_groups(kpts0), position_groups(kpts1)
+    if pred.shape != gt.shape or len(g0) != len(gt):
+        raise ValueError(f"pred_matches0 {pred.shape}, gt_matches0 {gt.shape} and kpts0 [{len(g0)}]: expected the same [N]")
+    if len(pred) and max(pred.max(initial=-1), gt.max(initial=-1)) >= len(g1):
+        raise ValueError(f"pred_matches0 / gt_matches0: an index beyond kpts1 [{len(g1)}]")
+    if ignore == "either" and gt_matches1 is None:
+        raise ValueError("gt_matches1: B's labels [M] are needed for ignore='either'")
+    # the B group each A group's GT match lands in (-1: the group has none)
+    target = np.full(len(g0), -1, np.int64)
+    pos = gt >= 0
+    target[g0[pos]] = g1[gt[pos]]
+    T = target[g0]                                   # per row of A
+    grouped = T >= 0
+    has_pred = pred >= 0
+    P = np.where(has_pred, g1[np.maximum(pred, 0)], -1)
+    # rows outside GT groups: the usual rule
+    rest = match_counts(np.where(grouped, -1, pred), np.where(grouped, IGNORE, gt), gt_matches1=gt_matches1,
+                        ignore=ignore)
+    right = grouped & has_pred & (P == T)
+    wrong = grouped & has_pred & (P != T)
+    if ignore == "either":
+        wrong &= np.asarray(gt_matches1)[np.maximum(pred, 0)] != IGNORE
+    sizes0, sizes1 = np.bincount(g0, minlength=len(g0)), np.bincount(g1, minlength=len(g1))
+    tp = fp_extra = fn = 0
+    for a in np.unique(g0[grouped]):                 # one A group per GT match
+        cap = int(min(sizes0[a], sizes1[target[a]]))
+        hits = int(np.sum(right[g0 == a]))
+        tp += min(hits, cap)
+        fp_extra += max(hits - cap, 0)
+        fn += cap - min(hits, cap)
+    return MatchCounts(rest.tp + tp, rest.fp + int(wrong.sum()) + fp_extra, rest.fn + fn)
 
 
 def _normalised(kpts: np.ndarray, K: np.ndarray) -> np.ndarray:

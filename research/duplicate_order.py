@@ -6,7 +6,8 @@ sort, so such duplicates stay in detection order; ``cv2.SIFT_create(N)`` (what t
 evaluation calls) keeps the N strongest by a partial sort first, which puts them in another
 order. The features are the same set; the matchers are permutation-equivariant; only the
 position-based labels (mutual nearest within 3 px) can differ. This scores one model and mutual
-NN on the same pairs with both orders:
+NN on the same pairs with both orders, counted by row and by position (keypoints at one
+position as one place: the ``standard-position`` protocol's counting):
 
     python research/duplicate_order.py [--ckpt sift-fast] [--data ../shared/data/tum_fr1_rpy]
 
@@ -28,7 +29,7 @@ from jaxglue.baselines import mutual_nearest_neighbour
 from jaxglue.data import read_tum
 from jaxglue.data.motion import gt_relative_pose, pose_with_error
 from jaxglue.features import FeatureConfig, Features, extract, nms
-from jaxglue.metrics import MatchCounts, match_counts
+from jaxglue.metrics import MatchCounts, match_counts, match_counts_by_position
 from jaxglue.uncertainty import pose_covariance_for_error
 
 PAIRS = ((5, 6), (20, 23), (40, 45), (60, 62), (75, 80))   # tests/test_real_data.py's TUM sample pairs
@@ -46,9 +47,10 @@ def opencv_order(image: np.ndarray, n: int) -> Features:
                     np.zeros(len(keep), bool))
 
 
-def counts(seq, params, features) -> tuple[MatchCounts, MatchCounts, list[int]]:
+def counts(seq, params, features, by_position: bool = False) -> tuple[MatchCounts, MatchCounts, list[int]]:
     """(model with a 1 deg / 1 cm prior stating its covariance, mutual NN, duplicate positions
-    per image B) over PAIRS, labelled as tests/test_real_data.py labels them."""
+    per image B) over PAIRS, labelled as tests/test_real_data.py labels them; `by_position`:
+    counted with keypoints at one position as one place (metrics.match_counts_by_position)."""
     model, mnn, dups = MatchCounts(0, 0, 0), MatchCounts(0, 0, 0), []
     rng = np.random.default_rng(0)
     for i, j in PAIRS:
@@ -62,7 +64,13 @@ def counts(seq, params, features) -> tuple[MatchCounts, MatchCounts, list[int]]:
         prior = jaxglue.prior_from_depth(fa.kpts, fb.kpts, da, db, seq.K, seq.K, pose_with_error(T, 1.0, 0.01, rng),
                                          pose_cov=pose_covariance_for_error(1.0, 0.01))
         r = jaxglue.match(params, (fa.kpts, fb.kpts), (fa.desc, fb.desc), prior, image_size=seq.image_size)
-        model, mnn = model + match_counts(r.matches0, gt.matches0), mnn + match_counts(m_nn, gt.matches0)
+        if by_position:
+            def count(m):
+                return match_counts_by_position(m, gt.matches0, fa.kpts, fb.kpts)
+        else:
+            def count(m):
+                return match_counts(m, gt.matches0)
+        model, mnn = model + count(r.matches0), mnn + count(m_nn)
     return model, mnn, dups
 
 
@@ -75,10 +83,12 @@ def main() -> None:
     seq, params = read_tum(a.data)[0], jaxglue.load(a.ckpt)
     orders = {"extract (detection order among ties)": lambda im: extract(im, FeatureConfig(max_keypoints=a.keypoints, nms_radius=0)),
               "cv2.SIFT_create(N) order": lambda im: opencv_order(im, a.keypoints)}
-    for name, features in orders.items():
-        model, mnn, dups = counts(seq, params, features)
-        print(f"{name}: model F1 {model.f1:.3f} (TP {model.tp}, FP {model.fp}), mutual NN F1 {mnn.f1:.3f} "
-              f"(TP {mnn.tp}, FP {mnn.fp}); duplicate positions per image {dups}")
+    for by_position in (False, True):
+        print("counted by position (metrics.match_counts_by_position):" if by_position else "counted by row:")
+        for name, features in orders.items():
+            model, mnn, dups = counts(seq, params, features, by_position)
+            print(f"  {name}: model F1 {model.f1:.3f} (TP {model.tp}, FP {model.fp}), mutual NN F1 {mnn.f1:.3f} "
+                  f"(TP {mnn.tp}, FP {mnn.fp}); duplicate positions per image {dups}")
 
 
 if __name__ == "__main__":

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from jaxglue.groundtruth import IGNORE, UNMATCHED, gt_from_depth
-from jaxglue.metrics import epipolar_correct, homography_correct, match_counts, symmetric_epipolar_error
-from jaxglue.protocol import PROJECT, PROTOCOLS, STANDARD, get_protocol
+from jaxglue.groundtruth import _labels
+from jaxglue.metrics import (epipolar_correct, homography_correct, match_counts, match_counts_by_position,
+                             position_groups, symmetric_epipolar_error)
+from jaxglue.protocol import PROJECT, PROTOCOLS, STANDARD, STANDARD_POSITION, get_protocol
 
 
 def _reference_counts(m0, gt0, gt1, rule):
@@ -65,8 +67,83 @@ def test_counts_reject_bad_arguments():
         match_counts(np.array([5, -1]), np.zeros(2, int), gt_matches1=np.zeros(3, int), ignore="either")
     with pytest.raises(ValueError, match="--protocol"):
         get_protocol("oracle")
-    assert set(PROTOCOLS) == {"standard", "project"} and get_protocol("standard") is STANDARD
+    assert set(PROTOCOLS) == {"standard", "project", "standard-position"} and get_protocol("standard") is STANDARD
     assert "raw top-N" in STANDARD.describe() and "NMS 4 px" in PROJECT.describe()
+    assert "one position count as one" in STANDARD_POSITION.describe()
+    with pytest.raises(ValueError, match="kpts0, kpts1: protocol standard-position counts by position"):
+        STANDARD_POSITION.counts(np.zeros(2, int), np.zeros(2, int), np.zeros(2, int))
+    with pytest.raises(ValueError, match="an index beyond kpts1"):
+        match_counts_by_position(np.array([5, -1]), np.zeros(2, int), np.zeros((2, 2)), np.zeros((3, 2)))
+
+
+def test_duplicates_by_position_on_a_hand_made_pair():
+    # rows 0 and 1 of each image share a position (two orientations); the labels could pair
+    # only one of them (row 0 with row 0), the other rows of the group are IGNOREd
+    kpts0 = np.array([[10, 10], [10, 10], [50, 50], [70, 70.0]])
+    kpts1 = np.array([[11, 10], [11, 10], [51, 50], [90, 90.0]])
+    gt0 = np.array([0, IGNORE, 2, UNMATCHED])
+    gt1 = np.array([0, IGNORE, 2, UNMATCHED])
+    np.testing.assert_array_equal(position_groups(kpts0), [0, 0, 2, 3])
+
+    def both(m0):
+        return (tuple(STANDARD.counts(m0, gt0, gt1)),
+                tuple(STANDARD_POSITION.counts(m0, gt0, gt1, kpts0, kpts1)))
+
+    # the orientations crossed against the labels' pairing: by row one TP (row 2) and the
+    # group's GT match missed; by position all three places are filled
+    assert both(np.array([1, 0, 2, -1])) == ((1, 0, 1), (3, 0, 0))
+    # one of the group's two places filled, by the row the labels ignored
+    assert both(np.array([-1, 0, 2, -1])) == ((1, 0, 1), (2, 0, 1))
+    # a group row sent to another decided keypoint is an FP in both (and by position both of
+    # the group's places are missed)
+    assert both(np.array([3, -1, 2, -1])) == ((1, 1, 1), (1, 1, 2))
+    # the same predictions in the rows' given order are the same counts by row and by position
+    assert both(np.array([0, 1, 2, -1]))[1] == (3, 0, 0) and both(np.array([0, -1, 2, -1]))[0] == (2, 0, 0)
+    # two rows of a group on one B row: one place, the other prediction an FP
+    k1 = np.array([[11, 10], [30, 30], [51, 50], [90, 90.0]])
+    assert tuple(match_counts_by_position(np.array([0, 0, 2, -1]), gt0, kpts0, k1)) == (2, 1, 0)
+
+
+def test_counts_by_position_do_not_depend_on_the_order_of_duplicate_rows():
+    """Labels made by position (mutual nearest, as groundtruth makes them) for two orders of the
+    same keypoints: counted by row they differ, counted by position they are the same, and
+    without duplicates the two countings agree."""
+    rng = np.random.default_rng(5)
+    changed = 0
+    for trial in range(40):
+        P = rng.uniform(0, 600, (60, 2)).astype(np.float32)
+        dup = rng.random(60) < (0.3 if trial % 4 else 0.0)
+        # rows: (point, orientation); B sees the points shifted by 1 px and misses a few
+        rows0 = [(p, o) for p in range(60) for o in range(1 + dup[p])]
+        rows1 = [(p, o) for p in range(60) if rng.random() > 0.1 for o in range(1 + dup[p])]
+        sides = []
+        for order in (np.arange(len(rows1)), rng.permutation(len(rows1))):
+            r1 = [rows1[k] for k in order]
+            k0 = P[[p for p, _ in rows0]]
+            k1 = P[[p for p, _ in r1]] + np.float32(1.0)
+            dist = np.linalg.norm(k0[:, None] + 1.0 - k1[None], axis=-1)
+            near0, near1 = dist.min(1) < 5, dist.min(0) < 5
+            g0, g1 = (np.asarray(x) for x in _labels(dist, near0, near1, np.ones(len(k0), bool),
+                                                       np.ones(len(k1), bool), 3.0))
+            # an equivariant matcher: the same point and orientation, with a few errors
+            where = {row: j for j, row in enumerate(r1)}
+            m0 = np.array([where.get(row, -1) for row in rows0])
+            wrong = rng.random(len(m0)) < 0.1
+            m0[wrong] = -1
+            sides.append((m0, g0, g1, k0, k1))
+        # the same predictions in both orders (the errors drawn once)
+        m0_a, m0_b = sides[0][0], sides[1][0]
+        drop = (m0_a < 0) | (m0_b < 0)
+        counted = []
+        for (m0, g0, g1, k0, k1) in sides:
+            m0 = np.where(drop, -1, m0)
+            counted.append((tuple(match_counts(m0, g0, gt_matches1=g1, ignore="either")),
+                            tuple(match_counts_by_position(m0, g0, k0, k1, g1, "either"))))
+        assert counted[0][1] == counted[1][1]
+        if not dup.any():
+            assert counted[0][0] == counted[0][1] and counted[1][0] == counted[1][1]
+        changed += counted[0][0] != counted[1][0]
+    assert changed > 0   # the row counts did depend on the order (what this rule removes)
 
 
 def _two_views(rng, n=200):

@@ -311,7 +311,7 @@ def evaluate(methods: list[Method], dataset, cfg: EvalConfig, out_dir: Path | No
 def _counts(rules: Protocol, pair: EvalPair, m0: np.ndarray) -> MatchCounts:
     if rules.ignore_rule == "either" and pair.gt_matches1 is None:
         raise EvaluationError(f"pair {pair.name}: protocol {rules.name} needs B's GT labels (EvalPair.gt_matches1)")
-    return rules.counts(m0, pair.gt_matches0, pair.gt_matches1)
+    return rules.counts(m0, pair.gt_matches0, pair.gt_matches1, pair.feats0.kpts, pair.feats1.kpts)
 
 
 def label_free_correct(pair: EvalPair, m0: np.ndarray) -> tuple[int, int]:
