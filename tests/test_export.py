@@ -122,6 +122,23 @@ def test_onnx_round_trip_equals_match(params, exported, rng):
     assert matched >= 10  # the comparison is about real matches
 
 
+def test_onnx_of_attention_in_row_chunks_equals_match(params, rng, monkeypatch):
+    """Buckets of 1536 keypoints and more run attention in row chunks (a loop); their export
+    must hold it too. The chunk limits are lowered so that a 64-keypoint bucket takes that path
+    (another compute-dtype spelling of the same model retraces it)."""
+    from jaxglue import attention
+    monkeypatch.setattr(attention, "CHUNK_ROWS", 16)
+    monkeypatch.setattr(attention, "CHUNK_MIN_ELEMENTS", 1)
+    chunked = params.with_compute_dtype("float32")
+    model = ex.to_onnx(chunked, 64, log_assignment=True)
+    # one Loop per attention call (1 layer x 2 steps x 2 images) beside Sinkhorn's
+    assert sum(n.op_type == "Loop" for n in model.graph.node) == 1 + 4
+    sess = _session(model.SerializeToString())
+    kpts, desc, prior = _pair(rng, 60, 50)
+    outs = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, _feeds(chunked, 64, kpts, desc, prior))))
+    assert _check_against_match(chunked, outs, kpts, desc, prior) >= 5
+
+
 def _geometric_pair(rng, n):
     """A pair seen by two cameras with depth and a known motion (for covariance and epipolar priors)."""
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
