@@ -199,8 +199,8 @@ def breakdown_one(args, dtype: str, n: int) -> dict:
 
     from jaxglue.api import _match_padded, pad_pair
     from jaxglue.attention import attend, attention_logits, split_heads
-    from jaxglue.model import (MLP, AttentionalStep, cross_row_prior, extract_matches, forward, normalize_for_encoder,
-                               self_row_prior, unit_descriptors)
+    from jaxglue.model import (MLP, AttentionalStep, extract_matches, forward, normalize_for_encoder, step_priors,
+                               unit_descriptors)
     from jaxglue.precision import bmm, matmul, resolve_compute_dtype
     from jaxglue.prior import assignment_log_prior, cross_sqdist, self_sqdist
     from jaxglue.sinkhorn import optimal_transport_scaling, optimal_transport_until_converged
@@ -284,20 +284,12 @@ def breakdown_one(args, dtype: str, n: int) -> dict:
     sig = jnp.exp(V["log_sigma"]) if "log_sigma" in V else jnp.full((cfg.layers, 2), 0.1)
     sf = step_flops(D, n, n)
 
-    def step_priors(b, cross):   # what Matcher passes a step: the priors row by row (attention.RowPrior)
-        if not cross:
-            return dict(prior_0=self_row_prior(b.kpts0, b.size0), prior_1=self_row_prior(b.kpts1, b.size1))
-        pr = b.prior
-        vA, vB = pr.valid_A & b.mask0, pr.valid_B & b.mask1
-        return dict(prior_0=cross_row_prior(pr.pred_AB, vA, pr.metric_AB, b.kpts1, b.size1),
-                    prior_1=cross_row_prior(pr.pred_BA, vB, pr.metric_BA, b.kpts0, b.size0))
-
     for i in range(2 * cfg.layers):
         cross = bool(i % 2)
         # the step computes its own distances (in row chunks for large N), as inside the model
         step = jax.jit(lambda a, b, s: AttentionalStep(cfg).apply({"params": V[f"layers_{i}"]}, a, b, dev.mask0,
                                                                       dev.mask1, cross, sigma=s,
-                                                                      **step_priors(dev, cross)))
+                                                                      **step_priors(dev)[cross]))
         rows.append((f"attention step {i} ({'cross' if cross else 'self'}, both images, its prior distances)",
                      T(lambda: step(f0, f1, sig[i // 2, i % 2])), 2 * sum(sf.values())))
         f0, f1 = step(f0, f1, sig[i // 2, i % 2])

@@ -143,15 +143,12 @@ def match_counts_by_position(pred_matches0: np.ndarray, gt_matches0: np.ndarray,
     wrong = grouped & has_pred & (P != T)
     if ignore == "either":
         wrong &= np.asarray(gt_matches1)[np.maximum(pred, 0)] != IGNORE
-    sizes0, sizes1 = np.bincount(g0, minlength=len(g0)), np.bincount(g1, minlength=len(g1))
-    tp = fp_extra = fn = 0
-    for a in np.unique(g0[grouped]):                 # one A group per GT match
-        cap = int(min(sizes0[a], sizes1[target[a]]))
-        hits = int(np.sum(right[g0 == a]))
-        tp += min(hits, cap)
-        fp_extra += max(hits - cap, 0)
-        fn += cap - min(hits, cap)
-    return MatchCounts(rest.tp + tp, rest.fp + int(wrong.sum()) + fp_extra, rest.fn + fn)
+    groups = np.unique(g0[grouped])                  # one A group per GT match
+    cap = np.minimum(np.bincount(g0, minlength=len(g0))[groups], np.bincount(g1, minlength=len(g1))[target[groups]])
+    hits = np.bincount(g0[right], minlength=len(g0))[groups]
+    tp = np.minimum(hits, cap)
+    return MatchCounts(rest.tp + int(tp.sum()), rest.fp + int(wrong.sum()) + int((hits - tp).sum()),
+                       rest.fn + int((cap - tp).sum()))
 
 
 def _normalised(kpts: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -334,6 +334,21 @@ def cross_row_prior(pred: Array, valid: Array, metric: Array | None, kpts_other:
     return RowPrior((pred, valid, metric), d2_of_rows, valid).with_full()
 
 
+def step_priors(batch: PairBatch) -> tuple[dict, dict]:
+    """The priors of the self and the cross steps (``prior_0`` / ``prior_1`` of
+    :class:`AttentionalStep`), row by row: large attention computes its distances chunk by
+    chunk, the other steps read one matrix computed once. The self prior needs only the
+    keypoints; the cross prior ({} without ``batch.prior``) comes from the predictions, padded
+    rows invalid whatever the caller padded them with (padded keys are masked in attend)."""
+    kw_self = dict(prior_0=self_row_prior(batch.kpts0, batch.size0), prior_1=self_row_prior(batch.kpts1, batch.size1))
+    pr = batch.prior
+    if pr is None:
+        return kw_self, {}
+    vA, vB = pr.valid_A & batch.mask0, pr.valid_B & batch.mask1
+    return kw_self, dict(prior_0=cross_row_prior(pr.pred_AB, vA, pr.metric_AB, batch.kpts1, batch.size1),
+                         prior_1=cross_row_prior(pr.pred_BA, vB, pr.metric_BA, batch.kpts0, batch.size0))
+
+
 class Matcher(nn.Module):
     """Attentional GNN + optimal transport. ``apply(variables, batch) -> log P [B, N+1, M+1]``."""
 
@@ -366,20 +381,7 @@ class Matcher(nn.Module):
             f0, f1 = f0 + kenc(x0.astype(f0.dtype)), f1 + kenc(x1.astype(f1.dtype))
 
         pr = batch.prior if cfg.uses_prior else None
-        kw_self: dict = {}
-        kw_cross: dict = {}
-        if cfg.uses_prior:
-            # the self prior needs only the keypoints; the cross prior comes from the
-            # predictions (padded rows are invalid there; padded keys are masked in attend).
-            # Row by row: large attention computes its distances chunk by chunk; the other
-            # steps read one matrix computed once
-            kw_self = dict(prior_0=self_row_prior(batch.kpts0, batch.size0),
-                           prior_1=self_row_prior(batch.kpts1, batch.size1))
-        if pr is not None:
-            # padding rows never carry a prediction, whatever the caller padded them with
-            vA, vB = pr.valid_A & batch.mask0, pr.valid_B & batch.mask1
-            kw_cross = dict(prior_0=cross_row_prior(pr.pred_AB, vA, pr.metric_AB, batch.kpts1, batch.size1),
-                            prior_1=cross_row_prior(pr.pred_BA, vB, pr.metric_BA, batch.kpts0, batch.size0))
+        kw_self, kw_cross = step_priors(batch) if cfg.uses_prior else ({}, {})
         if cfg.attention == "probabilistic":
             # sigma = exp(log_sigma) > 0 always; [L, 2] = (self, cross) per layer
             log_sigma = self.param("log_sigma", nn.initializers.constant(jnp.log(cfg.sigma_init)),
