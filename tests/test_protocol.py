@@ -112,10 +112,14 @@ def test_counts_by_position_do_not_depend_on_the_order_of_duplicate_rows():
     changed = 0
     for trial in range(40):
         P = rng.uniform(0, 600, (60, 2)).astype(np.float32)
-        dup = rng.random(60) < (0.3 if trial % 4 else 0.0)
+        # 18 of the 60 points seen twice (another orientation) in three trials of four; the
+        # counts are fixed so that the labels compile for two shapes, not one per trial
+        dup = np.zeros(60, bool)
+        dup[rng.choice(60, 18 if trial % 4 else 0, replace=False)] = True
+        missed = set(rng.choice(np.flatnonzero(~dup), 6, replace=False).tolist())
         # rows: (point, orientation); B sees the points shifted by 1 px and misses a few
         rows0 = [(p, o) for p in range(60) for o in range(1 + dup[p])]
-        rows1 = [(p, o) for p in range(60) if rng.random() > 0.1 for o in range(1 + dup[p])]
+        rows1 = [(p, o) for p in range(60) if p not in missed for o in range(1 + dup[p])]
         sides = []
         for order in (np.arange(len(rows1)), rng.permutation(len(rows1))):
             r1 = [rows1[k] for k in order]
