@@ -24,6 +24,7 @@ def load_script(name: str = "imu_prior_error"):
     return mod
 
 
+@pytest.mark.slow  # ~15 s (the research script on real IMU data); python -m pytest -m slow
 def test_imu_prior_error_matches_first_order_laws(shared_data, tmp_path):
     root = shared_data / "euroc_v101_micro"
     if not (root / "extra_v101_segment_gt_imu_no_images").is_dir():

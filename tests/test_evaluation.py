@@ -276,6 +276,7 @@ def _pose_pairs(rng, pairs=6, n=150):
     return Pairs(out)
 
 
+@pytest.mark.slow  # ~17 s (repeated RANSAC over many pairs); python -m pytest -m slow
 def test_pose_repeats_average_rotation_auc_and_keep_the_first_estimate(rng):
     ds = _pose_pairs(rng)
     one = EvalConfig(prior_noise=tuple(parse_noise_levels("2/2")), timing_pairs=0)

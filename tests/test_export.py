@@ -122,6 +122,7 @@ def test_onnx_round_trip_equals_match(params, exported, rng):
     assert matched >= 10  # the comparison is about real matches
 
 
+@pytest.mark.slow  # ~20 s; the chunks themselves: test_match_api's large-attention test; python -m pytest -m slow
 def test_onnx_of_attention_in_row_chunks_equals_match(params, rng, monkeypatch):
     """Buckets of 1536 keypoints and more run attention in row chunks (a loop); their export
     must hold it too. The chunk limits are lowered so that a 64-keypoint bucket takes that path

@@ -369,7 +369,11 @@ def test_bad_input(params, rng):
                   image_size=SIZE)
 
 
-@pytest.mark.parametrize("mode,heads", [("none", 4), ("direct", 1), ("probabilistic", 1), ("probabilistic", 2)])
+# one case in the default suite; the other attention modes compile a model each (~10-15 s)
+@pytest.mark.parametrize("mode,heads", [pytest.param("none", 4, marks=pytest.mark.slow),
+                                        pytest.param("direct", 1, marks=pytest.mark.slow),
+                                        ("probabilistic", 1),
+                                        pytest.param("probabilistic", 2, marks=pytest.mark.slow)])
 def test_gradients_finite_and_sigma_trains(mode, heads, rng):
     cfg = jaxglue.MatcherConfig(descriptor_dim=32, model_dim=32, layers=1, heads=heads,
                                 attention=mode, sinkhorn_iterations=20)

@@ -248,9 +248,12 @@ def test_shipped_orb_model_matches_real_pairs_better_than_mutual_nn(shared_data)
     assert blind.f1 > mnn.f1, (blind, mnn)
 
 
-@pytest.mark.parametrize("name, skip, scales, width", [("sift-cov-ap", False, None, 256),
-                                                        ("sift-homog-skip", True, None, 256),
-                                                        ("sift-scales", True, "0.5,2", 256),
+# sift-fast (the CPU default without bf16 units) in the default suite, the others (~13 s each) in the slow one
+@pytest.mark.parametrize("name, skip, scales, width", [pytest.param("sift-cov-ap", False, None, 256, marks=pytest.mark.slow),
+                                                        pytest.param("sift-homog-skip", True, None, 256,
+                                                                     marks=pytest.mark.slow),
+                                                        pytest.param("sift-scales", True, "0.5,2", 256,
+                                                                     marks=pytest.mark.slow),
                                                         ("sift-fast", True, "0.5,2", 128)])
 def test_shipped_cross_scene_recipe_models_load_and_beat_mutual_nn_on_raw_keypoints(shared_data, name, skip,
                                                                                      scales, width):

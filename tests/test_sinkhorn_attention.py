@@ -205,7 +205,8 @@ def test_scaling_sinkhorn_matches_numpy_and_survives_large_scores(rng, x64):
     np.testing.assert_array_equal(out[:30, :30].argmax(1), ref[:30, :30].argmax(1))
 
 
-@pytest.mark.parametrize("mode", ["scaling", "log"])
+# the scaling domain (the model's) in the slow suite (~14 s); the log domain here
+@pytest.mark.parametrize("mode", [pytest.param("scaling", marks=pytest.mark.slow), "log"])
 def test_sinkhorn_unroll_changes_the_loop_not_the_result(mode):
     """unroll = iterations per scan step (exports use 10); 3 leaves a remainder of 2 of 20."""
     rng = np.random.default_rng(4)

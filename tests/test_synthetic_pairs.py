@@ -590,6 +590,7 @@ def test_resized_sequence_keeps_rays_depth_and_the_gt_warp(seq, size):
         scaled(seq, 0.02)
 
 
+@pytest.mark.slow  # ~23 s (SIFT and labels at two resolutions); python -m pytest -m slow
 def test_a_resized_camera_scores_the_native_pairs_relabelled_at_its_resolution(seq, tmp_path):
     """--resize / --train-scales: a resized camera takes the source's pairs (same frames, prior
     and GT pose) instead of mining its own, so a pixel threshold cannot change which pairs a

@@ -47,6 +47,7 @@ def test_run_writes_checkpoints_logs_and_plot(tmp_path, cache):
     assert not [p for p in wd.iterdir() if p.name.startswith(".")]  # no temporary leftovers
 
 
+@pytest.mark.slow  # ~16 s (a whole tiny training run); python -m pytest -m slow
 def test_relative_workdir(tmp_path, cache, monkeypatch):
     """`python train.py` uses a relative default workdir (runs/...); orbax needs absolute paths."""
     monkeypatch.chdir(tmp_path)

@@ -120,6 +120,7 @@ def test_two_pass_falls_back_to_the_first_pass_and_says_why(params, rng):
     np.testing.assert_array_equal(res.matches0, jaxglue.match(params, (kA, kB), (dA, dB), image_size=SIZE).matches0)
 
 
+@pytest.mark.slow  # ~12 s; python -m pytest -m slow
 def test_mutual_nn_alone_can_carry_the_geometry(params, rng):
     """RANSAC runs on the first pass's matches and mutual NN together: with no first-pass match
     above first_threshold, mutual NN still gives the second pass its geometry (and without it
@@ -194,6 +195,7 @@ def test_two_pass_bad_input(params, rng):
     assert F is None and not inl.any()
 
 
+@pytest.mark.slow  # ~15 s; python -m pytest -m slow
 def test_a_lower_first_threshold_feeds_ransac_without_changing_the_fallback(params, rng):
     """The first pass runs once at the lower of the two thresholds; re-thresholded, it is what
     jaxglue.match returns at the call's threshold (what a fallback hands back)."""

@@ -44,7 +44,8 @@ def scene(rng, n=30):
     return kpts, z, T
 
 
-@pytest.mark.parametrize("inverse", [False, True])
+# the inverse direction in the slow suite (~10 s each)
+@pytest.mark.parametrize("inverse", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_jacobians_match_numpy_central_differences(rng, x64, inverse):
     kpts, z, T = scene(rng, 12)
     kpts, z = kpts.astype(np.float64), z.astype(np.float64)
