@@ -214,7 +214,6 @@ def test_with_descriptor_dim_keeps_every_weight_but_the_input_projection(rng):
         convert.with_descriptor_dim(src, 0)
 
 
-@pytest.mark.slow  # ~13 s; test_with_descriptor_skip_keeps_every_weight covers the same conversion path; python -m pytest -m slow
 def test_with_assignment_prior_keeps_every_weight_and_starts_at_its_init(rng):
     """Fine-tuning a model with the score-level prior: every weight carries over, the new
     log (weight, dof) starts at the requested values, and a prior-free call is unchanged."""

@@ -44,7 +44,7 @@ def scene(rng, n=30):
     return kpts, z, T
 
 
-# the inverse direction in the slow suite (~10 s each)
+# the inverse direction in the slow suite (~10 s)
 @pytest.mark.parametrize("inverse", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_jacobians_match_numpy_central_differences(rng, x64, inverse):
     kpts, z, T = scene(rng, 12)
