@@ -70,6 +70,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     d.add_argument("--synthetic-duration", type=float, default=DataConfig.synthetic_duration_s, help="seconds per synthetic sequence")
     d.add_argument("--texture-dir", default=None,
                    help="folder of photographs mixed into the synthetic world's textures (read offline)")
+    d.add_argument("--synthetic-random-camera", action="store_true",
+                   help="each synthetic sequence its own camera: 320x240 to 1280x720, horizontal field of view "
+                        "50-95 deg, principal point off-centre (jaxglue.data.synthetic.draw_camera)")
+    d.add_argument("--synthetic-max-pairs", type=int, default=None,
+                   help="pairs per synthetic sequence (default: as --max-pairs); sets the share of synthetic "
+                        "pairs when --dataset joins synthetic with real data")
     d.add_argument("--prior-noise-deg", type=float, default=DataConfig.prior_noise_deg,
                    help="training prior = GT pose + U(0, this) degrees of rotation error (new draw every epoch)")
     d.add_argument("--prior-noise-cm", type=float, default=DataConfig.prior_noise_cm,
@@ -190,7 +196,9 @@ def main(argv=None) -> int:
                           nms_radius=args.nms_radius, fill_random=args.fill,
                           max_eval_pairs=args.max_eval_pairs,
                           synthetic_sequences=args.synthetic_sequences, synthetic_duration_s=args.synthetic_duration,
-                          synthetic_texture_dir=args.texture_dir, prior_noise_deg=args.prior_noise_deg,
+                          synthetic_texture_dir=args.texture_dir,
+                          synthetic_random_camera=args.synthetic_random_camera,
+                          synthetic_max_pairs=args.synthetic_max_pairs, prior_noise_deg=args.prior_noise_deg,
                           prior_noise_cm=args.prior_noise_cm, prior_error=args.prior_error,
                           prior_noise_min_deg=args.prior_noise_min_deg, prior_covariance=args.prior_covariance,
                           covariance_misstated=args.covariance_misstated,

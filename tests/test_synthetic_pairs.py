@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 
@@ -240,6 +241,13 @@ def test_pair_cache_keys_survive_new_fields_and_evaluation_keeps_depth_only_labe
     meta["extra"]["configs"]["data"]["train_scales"] = "0.5,2"
     assert data_config_for([meta], {}).train_scales is None
     assert data_config_for([meta], {"resize": "320x240"}).resize == "320x240"
+    # a model trained on a real room joined with a random-camera synthetic world is scored on
+    # another real room without the synthetic world's settings
+    meta = {"extra": {"configs": {"data": {"dataset": "tum,synthetic", "data_root": "tum_dir",
+                                           "synthetic_random_camera": True, "synthetic_max_pairs": 80}}}}
+    d = data_config_for([meta], {"dataset": "eth3d", "data_root": "holo_dir"})
+    assert (d.synthetic_random_camera, d.synthetic_max_pairs, d.data_root) == (False, None, "holo_dir")
+    assert data_config_for([meta], {}).synthetic_max_pairs == 80
 
 
 def test_gt_from_homography(rng):
@@ -482,10 +490,11 @@ def test_two_processes_sharing_a_cache_render_and_mine_the_same_data(tmp_path):
         assert p.returncode == 0, err[-3000:]
     records = [json.loads(o.strip().splitlines()[-1]) for o, _ in outs]
     assert records[0] == records[1] and len(records[0]) > 0
-    assert [p.name for p in (cache / "synthetic").iterdir()] == ["synthetic_011_000"]
+    name = S.sequence_name(S.SyntheticConfig(sequences=1, duration_s=0.2, imu_noise=None, photometric=None, seed=11), 0)
+    assert [p.name for p in (cache / "synthetic").iterdir()] == [name]
     hidden = [p for p in cache.rglob(".*")]
     assert hidden == [], hidden
-    seq = read_eth3d(cache / "synthetic" / "synthetic_011_000")[0]  # complete and readable
+    seq = read_eth3d(cache / "synthetic" / name)[0]  # complete and readable
     assert len(seq) == 6 and all(f.image.is_file() for f in seq.frames)
 
 
@@ -679,3 +688,51 @@ def test_nms_is_greedy_suppression_strongest_first(rng):
     pts = rng.uniform(0, 50, (40, 2)).astype(np.float32)
     np.testing.assert_array_equal(F.nms(pts, np.arange(40.0), 0.0), np.arange(40)[::-1])
     assert F.nms(np.zeros((0, 2), np.float32), np.zeros(0), 4.0).shape == (0,)
+
+
+def test_drawn_cameras_cover_the_sizes_and_fields_of_view():
+    """draw_camera: every listed size, horizontal FOV in [50, 95] deg, near-square pixels and a
+    principal point within 3 % of the centre."""
+    rng = np.random.default_rng(0)
+    cams = [S.draw_camera(rng) for _ in range(400)]
+    assert {(w, h) for _, w, h in cams} == set(S.CAMERA_SIZES)
+    for K, w, h in cams:
+        hfov = np.rad2deg(2 * np.arctan(w / 2 / K[0, 0]))
+        assert 50 <= hfov <= 95 and abs(K[1, 1] / K[0, 0] - 1) <= 0.02 + 1e-9
+        assert abs(K[0, 2] - (w - 1) / 2) <= 0.03 * w and abs(K[1, 2] - (h - 1) / 2) <= 0.03 * h
+
+
+def test_a_random_camera_sees_the_fixed_cameras_scene_and_motion_under_its_own_name(tmp_path):
+    """random_camera changes only the camera: the same GT trajectory and IMU as the fixed camera's
+    sequence, images of the drawn size whose depth agrees with K and the GT motion, and a folder
+    name of its own (caches are keyed by it)."""
+    base = S.SyntheticConfig(sequences=1, duration_s=0.1, imu_noise=None, photometric=None, seed=2)
+    rand = dataclasses.replace(base, random_camera=True)
+    fixed_root = S.generate(tmp_path / "a", base)[0]
+    root = S.generate(tmp_path / "b", rand)[0]
+    assert root.name == S.sequence_name(rand, 0) != fixed_root.name == S.sequence_name(base, 0)
+    assert S.sequence_name(S.SyntheticConfig(), 3) == "synthetic_000_003"  # the default world's names stay
+    K, w, h = S.draw_camera(np.random.default_rng([2, 0, 1]))
+    s, f = read_eth3d(root)[0], read_eth3d(fixed_root)[0]
+    np.testing.assert_allclose(s.K, K, rtol=1e-6)
+    assert s.image(0).shape[:2] == (h, w) and s.depth(0).shape == (h, w)
+    np.testing.assert_array_equal(s.gt_poses, f.gt_poses)
+    np.testing.assert_array_equal(s.imu.gyro, f.imu.gyro)
+    meta = json.loads((root / S.META_FILE).read_text())
+    assert meta["camera"]["width"] == w and np.allclose(meta["camera"]["K"], K)
+    # frame 0 warped into frame 2 with its depth and the GT motion lands on the same intensities
+    img0, img2 = s.image(0).astype(np.float32), s.image(2).astype(np.float32)
+    vv, uu = np.mgrid[8:h - 8:5, 8:w - 8:5]
+    kp = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float32)
+
+    def err(T):
+        q, ok = g.warp_points(kp, s.depth(0), s.K, s.K, T, depth_mode="nearest")
+        q, ok = np.asarray(q), np.asarray(ok)
+        ins = ok & (q[:, 0] > 1) & (q[:, 0] < w - 2) & (q[:, 1] > 1) & (q[:, 1] < h - 2)
+        src = img0[kp[ins, 1].astype(int), kp[ins, 0].astype(int)]
+        dst = cv2.remap(img2, q[ins, 0][None], q[ins, 1][None], cv2.INTER_LINEAR)[0]
+        return float(np.median(np.abs(src - dst)))
+
+    T = motion.gt_relative_pose(s, 0, 2)
+    good, wrong = err(T), err(np.linalg.inv(T))
+    assert good < 3.0 and good < 0.3 * wrong, (good, wrong)

@@ -106,6 +106,13 @@ def test_bad_input(tmp_path, cache):
             DataConfig(prior_dropout=bad)
     with pytest.raises(ValueError, match="--epipolar-labels"):
         DataConfig(epipolar_labels="yes")
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="--synthetic-max-pairs"):
+            DataConfig(synthetic_max_pairs=bad)
+    with pytest.raises(ValueError, match="synthetic_random_camera"):
+        DataConfig(synthetic_random_camera=1)
+    with pytest.raises(ValueError, match="--synthetic-max-pairs.*does not include"):
+        DataConfig(dataset="tum", synthetic_max_pairs=50)
     with pytest.raises(TrainingError, match="holds no run"):
         run(tmp_path, cache, "nothing", 1, resume=True)
 

@@ -53,6 +53,8 @@ class DataConfig:
     synthetic_sequences: int = 6
     synthetic_duration_s: float = 8.0
     synthetic_texture_dir: str | None = None  # photographs mixed into the synthetic textures
+    synthetic_random_camera: bool = False     # each synthetic sequence its own camera (synthetic.draw_camera)
+    synthetic_max_pairs: int | None = None    # per synthetic sequence (None: as max_pairs); sets the mix
     max_pairs: int | None = None      # per sequence; None = the paper's per-dataset value
     max_eval_pairs: int | None = None  # per sequence in val / test (None = as max_pairs)
     homography_noise_px: float = 10.0
@@ -104,6 +106,12 @@ class DataConfig:
         if not isinstance(self.dataset, str) or bad:
             raise ValueError(f"DataConfig.dataset (--dataset): unknown dataset {bad[0] if bad else self.dataset!r}; "
                              f"expected one of {', '.join(DATASETS)}, or several joined by commas")
+        if "synthetic" not in names:
+            for field, flag, default in (("synthetic_random_camera", "--synthetic-random-camera", False),
+                                         ("synthetic_max_pairs", "--synthetic-max-pairs", None)):
+                if getattr(self, field) != default:
+                    raise ValueError(f"DataConfig.{field} ({flag}): sets the synthetic world, which "
+                                     f"--dataset {self.dataset} does not include (join it: --dataset ...,synthetic)")
         if self.resize is not None:
             parse_size(self.resize, "DataConfig.resize (--resize)")
         if self.train_scales is not None:
@@ -115,9 +123,10 @@ class DataConfig:
             raise ValueError(f"DataConfig.extractor (--extractor): expected 'sift' or 'orb', got {self.extractor!r}")
         for field, flag, lo in (("keypoints", "--keypoints", 1), ("synthetic_sequences", "--synthetic-sequences", 1),
                                 ("max_pairs", "--max-pairs", 1), ("max_eval_pairs", "--max-eval-pairs", 1),
+                                ("synthetic_max_pairs", "--synthetic-max-pairs", 1),
                                 ("seed", "--seed", 0)):
             v = getattr(self, field)
-            if v is None and field.startswith("max_"):
+            if v is None and "max_" in field:
                 continue
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"DataConfig.{field} ({flag}): expected an int >= {lo}, got {v!r}")
@@ -136,7 +145,7 @@ class DataConfig:
         if not isinstance(self.epipolar_labels, bool):
             raise ValueError(f"DataConfig.epipolar_labels (--epipolar-labels): expected True or False, "
                              f"got {self.epipolar_labels!r}")
-        for field in ("fill_random", "occluded_unmatched"):
+        for field in ("fill_random", "occluded_unmatched", "synthetic_random_camera"):
             if not isinstance(getattr(self, field), bool):
                 raise ValueError(f"DataConfig.{field}: expected True or False, got {getattr(self, field)!r}")
         for field, ok, what in (("nms_radius", lambda v: v >= 0, ">= 0 pixels"),
@@ -270,7 +279,8 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
             continue
         if name == "synthetic":
             scfg = syn.SyntheticConfig(sequences=dcfg.synthetic_sequences, duration_s=dcfg.synthetic_duration_s,
-                                       texture_dir=dcfg.synthetic_texture_dir, seed=dcfg.seed)
+                                       texture_dir=dcfg.synthetic_texture_dir,
+                                       random_camera=dcfg.synthetic_random_camera, seed=dcfg.seed)
             out = cache / "synthetic" / f"seed{dcfg.seed}"
             t0 = time.perf_counter()
             paths = syn.generate(out, scfg, progress=lambda i, m: log(
@@ -297,6 +307,8 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
             base = _default_pairs(name, s)
             if dcfg.max_pairs is not None:
                 base["max_pairs"] = dcfg.max_pairs
+            if name == "synthetic" and dcfg.synthetic_max_pairs is not None:
+                base["max_pairs"] = dcfg.synthetic_max_pairs
             if by_frames:
                 ranges = frame_splits(len(s), test_frames.get(name), guard=dcfg.guard_frames, val_guard=base["max_gap"])
             for split in which:

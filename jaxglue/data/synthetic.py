@@ -9,7 +9,9 @@ then reads like any real sequence (``data_specs/synthetic.md``):
   shapes and strokes: hundreds of repeatable SIFT/ORB keypoints per frame), different per
   sequence (the sequence seed).
 * Rendering: exact ray casting (ray/box slab tests) in JAX, so the depth is the exact
-  z-depth of the textured surface; 640x480, pinhole K, no distortion.
+  z-depth of the textured surface; 640x480, pinhole K, no distortion (``random_camera``:
+  each sequence draws its own resolution, field of view and principal point, see
+  ``draw_camera``).
 * Motion: a smooth 6-DoF handheld-like trajectory, sums of sinusoids in position and in the
   rotation vector, so angular velocity and acceleration are analytic. The IMU (200 Hz, body
   frame = IMU frame with a non-trivial camera-IMU extrinsic) measures
@@ -29,6 +31,7 @@ then reads like any real sequence (``data_specs/synthetic.md``):
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import shutil
 import time
@@ -93,6 +96,9 @@ class SyntheticConfig:
     photometric: Photometric | None = Photometric()   # None: ideal images (stored as PNG)
     texture_dir: str | None = None               # folder of photographs mixed into the textures
     photo_fraction: float = 0.5                  # share of surfaces textured with a photograph
+    # each sequence its own camera (draw_camera): resolution 320x240 to 1280x720, horizontal
+    # field of view 50-95 deg, principal point off-centre; width / height / focal unused
+    random_camera: bool = False
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -474,6 +480,25 @@ def _pose_rows(t: np.ndarray, traj: Trajectory) -> tuple[np.ndarray, np.ndarray]
     return P, R
 
 
+# (width, height) a drawn camera takes: webcams, VGA RGB-D sensors, EuRoC's 752x480,
+# RealSense's 848x480, phone video at 960x540 and 1280x720
+CAMERA_SIZES = ((320, 240), (424, 240), (640, 360), (640, 480), (752, 480), (848, 480), (960, 540), (1280, 720))
+
+
+def draw_camera(rng: np.random.Generator) -> tuple[np.ndarray, int, int]:
+    """A random pinhole camera: (K [3, 3] in pixels, width, height).
+
+    Size from CAMERA_SIZES; horizontal field of view U(50, 95) deg; square pixels up to 2 %
+    apart (fy / fx); principal point up to 3 % of the size from the centre."""
+    W, H = CAMERA_SIZES[int(rng.integers(len(CAMERA_SIZES)))]
+    hfov = np.deg2rad(rng.uniform(50.0, 95.0))
+    fx = (W / 2) / np.tan(hfov / 2)
+    fy = fx * rng.uniform(0.98, 1.02)
+    cx = (W - 1) / 2 + rng.uniform(-0.03, 0.03) * W
+    cy = (H - 1) / 2 + rng.uniform(-0.03, 0.03) * H
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), W, H
+
+
 def write_sequence(root: Path, cfg: SyntheticConfig, index: int) -> dict:
     """Render sequence `index` of `cfg` into `root` (ETH3D layout). Returns timing stats."""
     rng = np.random.default_rng([cfg.seed, index])
@@ -482,7 +507,11 @@ def write_sequence(root: Path, cfg: SyntheticConfig, index: int) -> dict:
     (root / "depth").mkdir(exist_ok=True)
     t0 = 1000.0 + 100.0 * index  # a rig clock, seconds
     scene = make_scene(rng, photo_paths(cfg.texture_dir), cfg.photo_fraction if cfg.texture_dir else 1.0 / 16)
-    K = np.array([[cfg.focal, 0, (cfg.width - 1) / 2], [0, cfg.focal, (cfg.height - 1) / 2], [0, 0, 1.0]])
+    if cfg.random_camera:  # its own stream, so the scene and motion are those of a fixed camera
+        K, width, height = draw_camera(np.random.default_rng([cfg.seed, index, 1]))
+    else:
+        width, height = cfg.width, cfg.height
+        K = np.array([[cfg.focal, 0, (width - 1) / 2], [0, cfg.focal, (height - 1) / 2], [0, 0, 1.0]])
     with jax.enable_x64(True):
         traj = make_trajectory(rng, scene)
         n_img = int(round(cfg.duration_s * cfg.camera_hz))
@@ -507,7 +536,7 @@ def write_sequence(root: Path, cfg: SyntheticConfig, index: int) -> dict:
     for k in range(n_img):
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = R_img[k], P_img[k]
-        img, z = render(scene, pose, K, (cfg.height, cfg.width))
+        img, z = render(scene, pose, K, (height, width))
         ts = f"{t0 + t_img[k]:.6f}"
         d16 = np.where((z > 0) & (z * DEPTH_SCALE < 65535), np.round(z * DEPTH_SCALE), 0).astype(np.uint16)
         if ph is not None:
@@ -537,9 +566,31 @@ def write_sequence(root: Path, cfg: SyntheticConfig, index: int) -> dict:
     (root / "gravity.txt").write_text("# gravity in the GT world frame, m/s^2\n" + " ".join(map(str, GRAVITY)) + "\n")
     meta = {"generator": "jaxglue.data.synthetic", "index": index, "config": cfg.to_dict(),
             "room_size_m": scene.room.tolist(), "boxes": int(scene.box_on.sum()),
+            "camera": {"width": width, "height": height, "K": K.tolist()},
             "frames": n_img, "render_s": round(render_s, 2)}
     (root / META_FILE).write_text(json.dumps(meta, indent=2))
     return meta
+
+
+def sequence_name(cfg: SyntheticConfig, index: int) -> str:
+    """The folder name of sequence `index`: ``synthetic_SSS_III`` for the default world, else with
+    a hash of what changes its images (``synthetic_SSS_HHHHHH_III``).
+
+    Feature and pair caches are keyed by this name and check a fingerprint of the frames'
+    timestamps, size and K (pairs.sequence_fingerprint), which catches another duration, rate
+    or fixed camera. Textures, effects, IMU noise and drawn cameras it cannot see: a world with
+    other ones gets other names, so that no cached features or priors of another are read."""
+    def content(c: SyntheticConfig) -> dict:
+        d = c.to_dict()
+        for k in ("sequences", "seed", "duration_s", "camera_hz", "width", "height", "focal"):
+            d.pop(k)  # the count and seed are in the name; the rest in the fingerprint
+        return d
+
+    c = content(cfg)
+    if c == content(SyntheticConfig()):
+        return f"synthetic_{cfg.seed:03d}_{index:03d}"
+    key = hashlib.sha1(json.dumps(c, sort_keys=True).encode()).hexdigest()[:6]
+    return f"synthetic_{cfg.seed:03d}_{key}_{index:03d}"
 
 
 def _is_complete(root: Path, cfg: SyntheticConfig) -> bool:
@@ -571,7 +622,7 @@ def generate(out: Path, cfg: SyntheticConfig = SyntheticConfig(), progress=None)
     out = Path(out)
     paths = []
     for i in range(cfg.sequences):
-        root = out / f"synthetic_{cfg.seed:03d}_{i:03d}"
+        root = out / sequence_name(cfg, i)
         if _is_complete(root, cfg):
             paths.append(root)
             continue

@@ -71,6 +71,9 @@ def data_config_for(metas: list[dict], overrides: dict):
     if unknown:
         raise EvaluationError(f"--dataset: unknown dataset {unknown[0]!r}; expected one of {', '.join(DATASETS)}, "
                               f"or several joined by commas")
+    if "synthetic" not in [n.strip() for n in base["dataset"].split(",")]:
+        for k in ("synthetic_random_camera", "synthetic_max_pairs"):  # the training mix's, not this data's
+            base.pop(k, None)
     needs_root = [n for n in base["dataset"].split(",") if n.strip() != "synthetic"]
     if needs_root and not base.get("data_root"):
         raise EvaluationError(f"--data-root: required for --dataset {base['dataset']}")
