@@ -162,6 +162,28 @@ def test_recall_at_precision_interpolates_the_models_curve(tmp_path, capsys):
     assert mod.main([str(tmp_path / "missing")]) == 1
 
 
+def test_paired_f1_pools_counts_over_the_common_pairs(tmp_path, capsys):
+    """benchmarks/paired_f1.py: pooled F1 over the pairs both files hold (a resized name's @WxH
+    ignored), a row without prior levels used at every level, and an interval around the
+    difference that holds it; a missing method is named."""
+    mod = load_script("paired_f1")
+
+    def write(path, rows):
+        path.write_text("".join(json.dumps({"name": n, "methods": m}) + "\n" for n, m in rows))
+
+    a_rows = [(f"s/{k:03d}", {"m": {"levels": {"1deg/1cm": [8, 1, 1], "2deg/4cm": [6, 2, 2]}}}) for k in range(30)]
+    b_rows = [(f"s/{k:03d}@320x240", {"mutual NN": {"levels": {"1deg/1cm": [6, 2, 2]}}}) for k in range(1, 31)]
+    write(tmp_path / "a.jsonl", a_rows)
+    write(tmp_path / "b.jsonl", b_rows)
+    mod.main([f"{tmp_path / 'a.jsonl'}:m", f"{tmp_path / 'b.jsonl'}:mutual NN", "--resamples", "200"])
+    out = capsys.readouterr().out
+    assert out.startswith("29 common pairs, level 1deg/1cm: A 88.9, B 75.0, A - B +13.9 [+13.9, +13.9]")
+    mod.main([f"{tmp_path / 'a.jsonl'}:m", f"{tmp_path / 'b.jsonl'}:mutual NN", "--level", "2deg/4cm"])
+    assert "A 75.0, B 75.0, A - B +0.0" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no method 'x'"):
+        mod.main([f"{tmp_path / 'a.jsonl'}:x", f"{tmp_path / 'b.jsonl'}:mutual NN"])
+
+
 def test_duplicate_order_compares_the_same_features_in_two_row_orders(shared_data):
     """research/duplicate_order.py: cv2.SIFT_create(N)'s order holds extract's (position,
     descriptor) rows (up to a tie at the N-th response), with the duplicates elsewhere."""

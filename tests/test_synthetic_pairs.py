@@ -736,3 +736,19 @@ def test_a_random_camera_sees_the_fixed_cameras_scene_and_motion_under_its_own_n
     T = motion.gt_relative_pose(s, 0, 2)
     good, wrong = err(T), err(np.linalg.inv(T))
     assert good < 3.0 and good < 0.3 * wrong, (good, wrong)
+
+
+@pytest.mark.slow  # ~40 s (three random-camera sequences rendered and mined); python -m pytest -m slow
+def test_train_scales_leave_the_random_camera_world_native(tmp_path):
+    """With --synthetic-random-camera the synthetic world's cameras already vary, so
+    --train-scales adds scaled copies of the real sequences only (none of a synthetic one)."""
+    from jaxglue.data.splits import DataConfig, build_splits
+
+    dcfg = DataConfig(dataset="synthetic", cache_dir=str(tmp_path), keypoints=128, synthetic_sequences=3,
+                      synthetic_duration_s=0.3, max_pairs=4, train_scales="0.5,2", synthetic_random_camera=True,
+                      nms_radius=0.0, fill_random=False)
+    train = build_splits(dcfg, log=lambda *_: None, which=("train",))["train"]
+    names = [s.name for p in train.parts for s in p.seqs.values()]
+    assert names and not any("@" in n for n in names)
+    sizes = {S.draw_camera(np.random.default_rng([0, i, 1]))[1:] for i in range(3)}
+    assert {tuple(s.image_size[::-1]) for p in train.parts for s in p.seqs.values()} <= sizes

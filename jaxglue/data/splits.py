@@ -96,7 +96,8 @@ class DataConfig:
     # "F1,F2,...": the training split also sees every RGB-D sequence as cameras with these
     # scale factors (e.g. "0.5,2": half and twice the pixels along each side; common.scaled),
     # each with its own features and labels on the native pairs, so the model learns more than one
-    # resolution's keypoint density and pixel tolerance; validation and test stay native
+    # resolution's keypoint density and pixel tolerance; validation and test stay native. Not the
+    # synthetic world with synthetic_random_camera, whose cameras already vary
     train_scales: str | None = None
     seed: int = 0
 
@@ -303,6 +304,8 @@ def build_splits(dcfg: DataConfig, log=print, which: tuple[str, ...] = ("train",
         by_frames = len(seqs) < 3 or name in test_frames
         sp = split_sequences([s.name for s in seqs]) if not by_frames else None
         scales = parse_scales(dcfg.train_scales) if dcfg.train_scales is not None else ()
+        if name == "synthetic" and dcfg.synthetic_random_camera:
+            scales = ()  # its cameras already span 320x240-1280x720 (2x of 1280x720 would be 2560x1440)
         for s in seqs:
             base = _default_pairs(name, s)
             if dcfg.max_pairs is not None:
