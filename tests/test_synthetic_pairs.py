@@ -62,22 +62,25 @@ def test_textures_give_hundreds_of_keypoints(seq):
     assert min(counts) > 300, counts  # measured ~1100-1500 at seed 0
 
 
+def warp_photo_error(seq, i: int, j: int, T: np.ndarray, margin: int = 10) -> float:
+    """Median |intensity| difference of a 5-px grid of frame i warped into frame j with frame
+    i's depth and the relative pose T (grey levels; ~noise when depth, K and T agree)."""
+    h, w = seq.image_size
+    img_i, img_j = seq.image(i).astype(np.float32), seq.image(j).astype(np.float32)
+    vv, uu = np.mgrid[margin:h - margin:5, margin:w - margin:5]
+    kp = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float32)
+    q, ok = g.warp_points(kp, seq.depth(i), seq.K, seq.K, T, depth_mode="nearest")
+    q, ok = np.asarray(q), np.asarray(ok)
+    ins = ok & (q[:, 0] > 1) & (q[:, 0] < w - 2) & (q[:, 1] > 1) & (q[:, 1] < h - 2)
+    src = img_i[kp[ins, 1].astype(int), kp[ins, 0].astype(int)]
+    dst = cv2.remap(img_j, q[ins, 0][None], q[ins, 1][None], cv2.INTER_LINEAR)[0]
+    return float(np.median(np.abs(src - dst)))
+
+
 def test_depth_and_pose_are_consistent(seq):
     """Warping frame 0 into frame 4 with depth + GT pose lands on the same intensities."""
-    img0, img1 = seq.image(0).astype(np.float32), seq.image(4).astype(np.float32)
-    vv, uu = np.mgrid[10:470:5, 10:630:5]
-    kp = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float32)
-
-    def err(T):
-        w, ok = g.warp_points(kp, seq.depth(0), seq.K, seq.K, T, depth_mode="nearest")
-        w, ok = np.asarray(w), np.asarray(ok)
-        ins = ok & (w[:, 0] > 1) & (w[:, 0] < 638) & (w[:, 1] > 1) & (w[:, 1] < 478)
-        src = img0[kp[ins, 1].astype(int), kp[ins, 0].astype(int)]
-        dst = cv2.remap(img1, w[ins, 0][None], w[ins, 1][None], cv2.INTER_LINEAR)[0]
-        return float(np.median(np.abs(src - dst)))
-
     T = motion.gt_relative_pose(seq, 0, 4)
-    good, wrong = err(T), err(np.linalg.inv(T))
+    good, wrong = warp_photo_error(seq, 0, 4, T), warp_photo_error(seq, 0, 4, np.linalg.inv(T))
     assert good < 3.0 and good < 0.3 * wrong, (good, wrong)
 
 
@@ -721,20 +724,8 @@ def test_a_random_camera_sees_the_fixed_cameras_scene_and_motion_under_its_own_n
     meta = json.loads((root / S.META_FILE).read_text())
     assert meta["camera"]["width"] == w and np.allclose(meta["camera"]["K"], K)
     # frame 0 warped into frame 2 with its depth and the GT motion lands on the same intensities
-    img0, img2 = s.image(0).astype(np.float32), s.image(2).astype(np.float32)
-    vv, uu = np.mgrid[8:h - 8:5, 8:w - 8:5]
-    kp = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float32)
-
-    def err(T):
-        q, ok = g.warp_points(kp, s.depth(0), s.K, s.K, T, depth_mode="nearest")
-        q, ok = np.asarray(q), np.asarray(ok)
-        ins = ok & (q[:, 0] > 1) & (q[:, 0] < w - 2) & (q[:, 1] > 1) & (q[:, 1] < h - 2)
-        src = img0[kp[ins, 1].astype(int), kp[ins, 0].astype(int)]
-        dst = cv2.remap(img2, q[ins, 0][None], q[ins, 1][None], cv2.INTER_LINEAR)[0]
-        return float(np.median(np.abs(src - dst)))
-
     T = motion.gt_relative_pose(s, 0, 2)
-    good, wrong = err(T), err(np.linalg.inv(T))
+    good, wrong = warp_photo_error(s, 0, 2, T, margin=8), warp_photo_error(s, 0, 2, np.linalg.inv(T), margin=8)
     assert good < 3.0 and good < 0.3 * wrong, (good, wrong)
 
 
