@@ -41,6 +41,12 @@ class PairSource(Protocol):
 DATASETS = ("synthetic", "eth3d", "tum", "interiornet", "hpatches", "homography")
 
 
+# DataConfig fields that only the synthetic world reads (field: its train.py flag); refused
+# when --dataset has no synthetic world, dropped when a model is scored on one without it
+SYNTHETIC_ONLY_FIELDS = {"synthetic_random_camera": "--synthetic-random-camera",
+                         "synthetic_max_pairs": "--synthetic-max-pairs"}
+
+
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     """Which pairs to train on. ``dataset`` may join several names with commas."""
@@ -108,9 +114,8 @@ class DataConfig:
             raise ValueError(f"DataConfig.dataset (--dataset): unknown dataset {bad[0] if bad else self.dataset!r}; "
                              f"expected one of {', '.join(DATASETS)}, or several joined by commas")
         if "synthetic" not in names:
-            for field, flag, default in (("synthetic_random_camera", "--synthetic-random-camera", False),
-                                         ("synthetic_max_pairs", "--synthetic-max-pairs", None)):
-                if getattr(self, field) != default:
+            for field, flag in SYNTHETIC_ONLY_FIELDS.items():
+                if getattr(self, field) != DataConfig.__dataclass_fields__[field].default:
                     raise ValueError(f"DataConfig.{field} ({flag}): sets the synthetic world, which "
                                      f"--dataset {self.dataset} does not include (join it: --dataset ...,synthetic)")
         if self.resize is not None:

@@ -11,7 +11,7 @@ import numpy as np
 
 from jaxglue import checkpoint
 from jaxglue.data import DataError
-from jaxglue.data.splits import DATASETS, ConcatDataset, DataConfig, Subset, build_splits
+from jaxglue.data.splits import DATASETS, SYNTHETIC_ONLY_FIELDS, ConcatDataset, DataConfig, Subset, build_splits
 from jaxglue.evaluation.config import EvalConfig, EvaluationError
 from jaxglue.evaluation.report import write_outputs
 from jaxglue.evaluation.run import baseline_methods, evaluate, model_method, two_pass_method
@@ -72,7 +72,7 @@ def data_config_for(metas: list[dict], overrides: dict):
         raise EvaluationError(f"--dataset: unknown dataset {unknown[0]!r}; expected one of {', '.join(DATASETS)}, "
                               f"or several joined by commas")
     if "synthetic" not in [n.strip() for n in base["dataset"].split(",")]:
-        for k in ("synthetic_random_camera", "synthetic_max_pairs"):  # the training mix's, not this data's
+        for k in SYNTHETIC_ONLY_FIELDS:  # the training mix's, not this data's
             base.pop(k, None)
     needs_root = [n for n in base["dataset"].split(",") if n.strip() != "synthetic"]
     if needs_root and not base.get("data_root"):
