@@ -50,6 +50,9 @@ PRETRAINED = {
     # sift-scales' recipe at half the width (model_dim 128): half the match time where the
     # products run in float32 (CPUs without bf16 units), for a small F1 cost (docs/speed.md)
     "sift-fast": "sift-fast",
+    # sift-fast fine-tuned 500 steps with a fifth of its pairs from the random-camera synthetic
+    # world textured with the training frames (the camera variety the cross-scene runs chose)
+    "sift-fast-syn": "sift-fast-syn",
 }
 
 

@@ -248,20 +248,24 @@ def test_shipped_orb_model_matches_real_pairs_better_than_mutual_nn(shared_data)
     assert blind.f1 > mnn.f1, (blind, mnn)
 
 
-# sift-fast (the CPU default without bf16 units) in the default suite, the others (~13 s each) in the slow one
-@pytest.mark.parametrize("name, skip, scales, width", [pytest.param("sift-cov-ap", False, None, 256, marks=pytest.mark.slow),
-                                                        pytest.param("sift-homog-skip", True, None, 256,
-                                                                     marks=pytest.mark.slow),
-                                                        pytest.param("sift-scales", True, "0.5,2", 256,
-                                                                     marks=pytest.mark.slow),
-                                                        ("sift-fast", True, "0.5,2", 128)])
+# sift-fast-syn (the newest, for CPUs without bf16 units) in the default suite, the others (~13 s each) in the slow one
+_ROOMS, _ROOMS_SYN = "tum,eth3d", "tum,eth3d,synthetic"
+
+
+@pytest.mark.parametrize("name, skip, scales, width, dataset", [
+    pytest.param("sift-cov-ap", False, None, 256, _ROOMS, marks=pytest.mark.slow),
+    pytest.param("sift-homog-skip", True, None, 256, _ROOMS, marks=pytest.mark.slow),
+    pytest.param("sift-scales", True, "0.5,2", 256, _ROOMS, marks=pytest.mark.slow),
+    pytest.param("sift-fast", True, "0.5,2", 128, _ROOMS, marks=pytest.mark.slow),
+    ("sift-fast-syn", True, "0.5,2", 128, _ROOMS_SYN)])
 def test_shipped_cross_scene_recipe_models_load_and_beat_mutual_nn_on_raw_keypoints(shared_data, name, skip,
-                                                                                     scales, width):
+                                                                                     scales, width, dataset):
     """sift-cov-ap: raw SIFT top-N, a prior that states its covariance, the prior in the
     assignment scores; sift-homog-skip: the same after homography pre-training, with the
     descriptor skip; sift-scales: sift-homog-skip fine-tuned at three training resolutions;
-    sift-fast: that recipe at model_dim 128. On the TUM sample (test frames) each beats mutual
-    NN with and without its prior."""
+    sift-fast: that recipe at model_dim 128; sift-fast-syn: sift-fast fine-tuned with the
+    random-camera synthetic world. On the TUM sample (test frames) each beats mutual NN with and
+    without its prior."""
     from jaxglue import checkpoint
     from jaxglue.uncertainty import pose_covariance_for_error
 
@@ -270,9 +274,11 @@ def test_shipped_cross_scene_recipe_models_load_and_beat_mutual_nn_on_raw_keypoi
     c = jaxglue.load(name).config
     assert (c.descriptor_dim, c.layers, c.assignment_prior, c.descriptor_skip, c.match_threshold) == (128, 2, True, skip, 0.5)
     data = checkpoint.read_metadata(name)["extra"]["configs"]["data"]
-    assert data["nms_radius"] == 0.0 and data["prior_covariance"] and data["dataset"] == "tum,eth3d"
+    assert data["nms_radius"] == 0.0 and data["prior_covariance"] and data["dataset"] == dataset
     assert data.get("train_scales") == scales, data.get("train_scales")
     assert c.model_dim == width, c.model_dim
+    if "synthetic" in dataset:   # the camera variety: each synthetic sequence its own camera
+        assert data["synthetic_random_camera"] and data["synthetic_max_pairs"] > 0, data
     model, blind, mnn = _tum_sample_counts(shared_data, name, FeatureConfig(nms_radius=0.0),
                                            pose_cov=pose_covariance_for_error(1.0, 0.01))
     assert model.f1 > mnn.f1 + 0.05 and model.recall > mnn.recall, (model, mnn)
