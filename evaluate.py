@@ -57,6 +57,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "standard-position: standard with keypoints that share a position (SIFT's second "
                         "orientations) counted as one, so F1 does not depend on their row order "
                         "(jaxglue/protocol.py, docs/evaluation.md)")
+    m.add_argument("--prior-gate", type=float, default=None, metavar="G",
+                   help="every model drops the matches its prior rules out: squared Mahalanobis distance to the "
+                        "prediction above G (9.21 = the 99%% chi-square gate; 0 = off; default: each model's own)")
     m.add_argument("--threshold", type=float, default=None,
                    help="model match confidence for P/R/F1 and geometry (default: each model's match_threshold, "
                         "what jaxglue.match uses: 0.65 for the shipped model)")
@@ -98,7 +101,7 @@ def main(argv=None) -> int:
     from jaxglue.evaluation import EvalConfig, EvaluationError, evaluate_checkpoints, markdown_table, parse_noise_levels
 
     try:  # every flag is checked before any data is read
-        cfg = EvalConfig(threshold=args.threshold, guided_radii=tuple(args.guided_radius),
+        cfg = EvalConfig(threshold=args.threshold, prior_gate=args.prior_gate, guided_radii=tuple(args.guided_radius),
                          prior_noise=tuple(parse_noise_levels(args.prior_noise)), gt_support_px=args.gt_support_px,
                          pose_estimator=args.pose_estimator, pose_repeats=args.pose_repeats, viz=args.viz,
                          without_prior=args.without_prior, two_pass=args.two_pass, protocol=args.protocol, seed=args.seed,

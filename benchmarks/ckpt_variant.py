@@ -4,7 +4,7 @@
     python benchmarks/ckpt_variant.py runs/a/best runs/a-noap --set assignment_prior=false
 
 Only fields that do not change what the weights mean to the layers are accepted:
-``sinkhorn_tolerance``, ``sinkhorn_iterations``, ``match_threshold``, ``compute_dtype`` and
+``sinkhorn_tolerance``, ``sinkhorn_iterations``, ``match_threshold``, ``prior_gate``, ``compute_dtype`` and
 ``assignment_prior=false`` (the score-level prior switched off: its parameter is dropped, the
 attention prior stays). DST must not exist; the copy goes through ``jaxglue.save`` so it carries
 fresh checksums.
@@ -21,7 +21,7 @@ import jaxglue
 from jaxglue.checkpoint import model_folder, read_metadata
 
 CHANGEABLE = {"sinkhorn_tolerance": float, "sinkhorn_iterations": int, "match_threshold": float,
-              "compute_dtype": str, "assignment_prior": "false-only"}
+              "prior_gate": float, "compute_dtype": str, "assignment_prior": "false-only"}
 
 
 def parse_setting(text: str) -> tuple[str, object]:

@@ -229,7 +229,7 @@ def breakdown_one(args, dtype: str, n: int) -> dict:
     t_put = T(lambda: jax.device_put(batch))
     dev = jax.device_put(batch)
     thr = np.float32(cfg.match_threshold)
-    t_padded = T(lambda: _match_padded(params, dev, thr, False))
+    t_padded = T(lambda: _match_padded(params, dev, thr, np.float32(0), False))
     fwd = jax.jit(forward)
     t_fwd = T(lambda: fwd(params, dev))
     V = params.variables["params"]
@@ -471,7 +471,7 @@ cfg = reference_config()
 params = jaxglue.init(cfg, 0)
 kpts, desc, prior = random_pair(cfg, 2048)
 batch, _ = pad_pair(params, kpts, desc, prior, image_size=SIZE)
-compiled = _match_padded.lower(params, batch, False).compile()
+compiled = _match_padded.lower(params, batch, np.float32(0), np.float32(0), False).compile()
 ma = compiled.memory_analysis()
 jaxglue.match(params, kpts, desc, prior, image_size=SIZE)
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

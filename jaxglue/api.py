@@ -20,7 +20,7 @@ from jaxglue import checks
 from jaxglue.model import (MatcherConfig, MatcherParams, PairBatch, extract_matches, forward,
                            init_variables)
 from jaxglue.padding import BUCKETS, bucket_size, pad_rows, padded_sizes
-from jaxglue.prior import Prior, no_motion_prior, pad_prior, prior_from_depth
+from jaxglue.prior import Prior, gate_matches, no_motion_prior, pad_prior, prior_from_depth
 from jaxglue.uncertainty import pose_covariance
 
 __all__ = ["BUCKETS", "MatchResult", "bucket_size", "init", "match", "match_batch", "pad_pair"]
@@ -80,12 +80,15 @@ def _forward_chunked(params: MatcherParams, batch: PairBatch, chunk: int):
 
 
 @partial(jax.jit, static_argnames=("with_log_assignment",))
-def _match_padded(params: MatcherParams, batch: PairBatch, threshold, with_log_assignment: bool):
+def _match_padded(params: MatcherParams, batch: PairBatch, threshold, gate, with_log_assignment: bool):
     """(matches0, matches1, scores0, scores1, log_P or None, finite [B]): `finite` says that
     every real entry of each pair's log assignment is finite (checked by the callers).
-    `threshold` is traced: a new value does not recompile."""
+    `threshold` and `gate` (the prior gate, 0 = off) are traced: a new value does not recompile."""
     log_P = _forward_chunked(params, batch, BATCH_CHUNK)
     m0, m1, s0, s1 = extract_matches(log_P, batch.mask0, batch.mask1, threshold)
+    if batch.prior is not None:
+        # a gated pair keeps its probability in the scores, as a pair below the threshold does
+        m0, m1 = gate_matches(batch.prior, m0, m1, gate)
     row_ok = jnp.concatenate([batch.mask0, jnp.ones_like(batch.mask0[:, :1])], 1)
     col_ok = jnp.concatenate([batch.mask1, jnp.ones_like(batch.mask1[:, :1])], 1)
     ok = row_ok[:, :, None] & col_ok[:, None, :]
@@ -116,7 +119,7 @@ def _raise_if_not_finite(finite, batch: PairBatch, where: str) -> None:
 
 
 def match_batch(params: MatcherParams, batch, return_log_assignment: bool = False, *,
-                threshold: float | None = None, pad_to: int | None = None):
+                threshold: float | None = None, pad_to: int | None = None, prior_gate: float | None = None):
     """Match several pairs in one compiled call.
 
     Args:
@@ -125,6 +128,7 @@ def match_batch(params: MatcherParams, batch, return_log_assignment: bool = Fals
         :class:`~jaxglue.model.PairBatch` (leading [B]; the data loaders build these).
       return_log_assignment: also return the log assignment.
       threshold: on the matching probability (default: the model's ``match_threshold``).
+      prior_gate: as in :func:`match` (default: the model's ``prior_gate``).
       pad_to: for a list, pad every pair's images to this many keypoints (as in
         :func:`match`: one compiled shape per batch size, whatever the counts).
 
@@ -135,11 +139,11 @@ def match_batch(params: MatcherParams, batch, return_log_assignment: bool = Fals
       the leading batch dim; padded entries of matches are -1 and their scores 0.
     """
     if not isinstance(batch, PairBatch):
-        return _match_list(params, batch, return_log_assignment, threshold, pad_to)
+        return _match_list(params, batch, return_log_assignment, threshold, pad_to, prior_gate)
     if pad_to is not None:
         raise ValueError("pad_to: only for a list of pairs; a PairBatch is padded already (its N and M)")
     _check_params(params)
-    threshold = _threshold(params, threshold)
+    threshold, gate = _threshold(params, threshold), _gate(params, prior_gate)
     B = checks.check_shape("batch.kpts0", batch.kpts0, ("B", "N", 2))
     checks.check_shape("batch.kpts1", batch.kpts1, ("B", "M", 2), B)
     checks.check_shape("batch.desc0", batch.desc0, ("B", "N", params.config.descriptor_dim), B)
@@ -153,7 +157,7 @@ def match_batch(params: MatcherParams, batch, return_log_assignment: bool = Fals
     if batch.prior is not None:
         _check_prior_shapes(batch.prior, B, "batch.prior.")
     _check_batch_values(batch)
-    *out, finite = _match_padded(params, batch, threshold, return_log_assignment)
+    *out, finite = _match_padded(params, batch, threshold, gate, return_log_assignment)
     _raise_if_not_finite(finite, batch, "match_batch")
     return MatchResult(*out)
 
@@ -162,8 +166,9 @@ _PAIR_KEYS = ("kpts", "desc", "prior", "image_size", "scores")
 
 
 def _match_list(params: MatcherParams, pairs, return_log_assignment: bool, threshold,
-                pad_to: int | None = None) -> list[MatchResult]:
+                pad_to: int | None = None, prior_gate: float | None = None) -> list[MatchResult]:
     _check_params(params)
+    gate = _gate(params, prior_gate)
     if isinstance(pairs, (str, bytes, dict)) or not isinstance(pairs, Sequence):
         raise ValueError(f"batch: expected a list of pairs (dicts of match's arguments) or a PairBatch, got "
                          f"{type(pairs).__name__}")
@@ -180,7 +185,7 @@ def _match_list(params: MatcherParams, pairs, return_log_assignment: bool, thres
         if b is None:  # 0 keypoints on a side: match's answer without the model
             results[k] = match(params, pair["kpts"], pair["desc"], pair.get("prior"), image_size=pair.get("image_size"),
                                scores=pair.get("scores"), threshold=threshold,
-                               return_log_assignment=return_log_assignment)
+                               return_log_assignment=return_log_assignment, prior_gate=prior_gate)
         else:
             padded.append((k, b, counts))
     if padded:
@@ -189,7 +194,7 @@ def _match_list(params: MatcherParams, pairs, return_log_assignment: bool, thres
         # a line-metric (epipolar) prior next to point priors: the others get identity metrics
         metric = any(b.prior is not None and b.prior.metric_AB is not None for _, b, _ in padded)
         batch = jax.tree.map(lambda *x: np.concatenate(x), *[_repad(b, NA, NB, metric) for _, b, _ in padded])
-        m0, m1, s0, s1, log_P, finite = _match_padded(params, batch, _threshold(params, threshold),
+        m0, m1, s0, s1, log_P, finite = _match_padded(params, batch, _threshold(params, threshold), gate,
                                                       return_log_assignment)
         _raise_if_not_finite(finite, batch, "match_batch")
         m0, m1, s0, s1 = (np.asarray(x) for x in (m0, m1, s0, s1))
@@ -369,7 +374,7 @@ def _check_inside(name: str, kpts: np.ndarray, size: tuple[int, int]) -> None:
 def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.ndarray],
           prior: Prior | None = None, *, image_size=None, scores: Sequence[np.ndarray] | None = None,
           threshold: float | None = None, return_log_assignment: bool = False,
-          pad_to: int | None = None) -> MatchResult:
+          pad_to: int | None = None, prior_gate: float | None = None) -> MatchResult:
     """Match the keypoints of two images.
 
     Args:
@@ -387,6 +392,12 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
         whose encoder sees 1 for every keypoint in training and here alike.
       threshold: keep mutual best matches whose probability exceeds it (default: the model's
         ``match_threshold``); a call argument, so sweeping it does not recompile.
+      prior_gate: with a prior, drop the matches it rules out: a squared distance m2 to the
+        prediction above this in either direction (:func:`jaxglue.prior.gate_matches`; a
+        squared Mahalanobis distance when the prior states its covariance, e.g. 9.21 = the
+        99 % chi-square gate for 2 degrees of freedom, else in units of 2 % of the image
+        side); 0 = off; default: the model's ``prior_gate``. Ignored without a prior; a call
+        argument like ``threshold`` (no recompile).
       return_log_assignment: also return the [N_A + 1, N_B + 1] log assignment.
       pad_to: pad both images to this many keypoints instead of their buckets (>= both
         counts): one compiled shape, so a front end whose frames have anywhere from a few to
@@ -402,7 +413,7 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
       keypoints far outside the image, or a prior of the wrong shape.
     """
     batch, (nA, nB) = pad_pair(params, kpts, desc, prior, image_size=image_size, scores=scores, pad_to=pad_to)
-    threshold = _threshold(params, threshold)
+    threshold, gate = _threshold(params, threshold), _gate(params, prior_gate)
     if batch is None:
         log_P = None
         if return_log_assignment:  # everything in the dustbins
@@ -412,7 +423,7 @@ def match(params: MatcherParams, kpts: Sequence[np.ndarray], desc: Sequence[np.n
         return MatchResult(np.full(nA, -1, np.int32), np.full(nB, -1, np.int32),
                            np.zeros(nA, np.float32), np.zeros(nB, np.float32), log_P,
                            np.zeros((0, 2), np.int32), np.zeros(0, np.float32))
-    m0, m1, s0, s1, log_P, finite = _match_padded(params, batch, threshold, return_log_assignment)
+    m0, m1, s0, s1, log_P, finite = _match_padded(params, batch, threshold, gate, return_log_assignment)
     _raise_if_not_finite(finite, batch, "match")
     return _crop_result(*(np.asarray(x)[0] for x in (m0, m1, s0, s1)),
                         None if log_P is None else np.asarray(log_P)[0], nA, nB)
@@ -489,6 +500,15 @@ def _threshold(params: MatcherParams, threshold) -> np.ndarray:
     if not (isinstance(t, (int, float, np.floating, np.integer)) and not isinstance(t, bool) and 0.0 <= t < 1.0):
         raise ValueError(f"threshold: expected a number in [0, 1) (a matching probability), got {t!r}")
     return np.float32(t)
+
+
+def _gate(params: MatcherParams, prior_gate) -> np.ndarray:
+    g = params.config.prior_gate if prior_gate is None else prior_gate
+    ok = isinstance(g, (int, float, np.floating, np.integer)) and not isinstance(g, bool)
+    if not (ok and math.isfinite(g) and g >= 0):
+        raise ValueError(f"prior_gate: expected a finite number >= 0 (a squared Mahalanobis distance, "
+                         f"e.g. 9.21; 0 = off), got {g!r}")
+    return np.float32(g)
 
 
 def pad_pair(params: MatcherParams, kpts, desc, prior: Prior | None = None, *, image_size=None,

@@ -175,6 +175,11 @@ def matcher_function(params: MatcherParams, log_assignment: bool = False, unroll
     """The pure function that is exported: unbatched inputs of :func:`input_specs` -> outputs
     of :func:`output_specs`. It is what :func:`jaxglue.match` computes on a padded pair
     (float32 products, `unroll` Sinkhorn iterations per loop step)."""
+    if params.config.prior_gate > 0:
+        # not in the graph: an exported file would silently match what jaxglue.match gates
+        raise ValueError(f"params: prior_gate={params.config.prior_gate} is not part of the exported graph; "
+                         "export params.with_prior_gate(0) and gate the matches in your code "
+                         "(jaxglue.prior.gate_matches)")
     params = MatcherParams(params.variables, dataclasses.replace(
         params.config, compute_dtype="float32", sinkhorn_unroll=unroll))
     uses_prior = params.config.uses_prior

@@ -78,6 +78,11 @@ class MatcherConfig:
     # unchanged to 3 digits on both real test splits (docs/speed.md).
     sinkhorn_tolerance: float = 3e-2
     match_threshold: float = 0.2       # on exp(log P) of mutual best matches
+    # matches the prior rules out are dropped: m2 > prior_gate in either direction, m2 the
+    # squared Mahalanobis distance to the prediction when the prior states its covariance
+    # (else in units of 2 % of the image side; prior.gate_matches); 0 = off (every model
+    # saved before the field existed); jaxglue.match(prior_gate=...) overrides it per call
+    prior_gate: float = 0.0
     # probabilistic: initial sigma of every layer and step, in normalised units (d2 of 10 px
     # in a 640-px image is 2.4e-4: sigma = 0.1 would make the prior negligible at pixel scale)
     sigma_init: float = 1e-3
@@ -126,6 +131,8 @@ class MatcherConfig:
         need(0.0 <= self.sinkhorn_tolerance < 1.0, "sinkhorn_tolerance", "a relative error in [0, 1) (0 = fixed count)")
         need(self.compute_dtype in CONFIG_DTYPES, "compute_dtype", f"one of {CONFIG_DTYPES}")
         need(0.0 <= self.match_threshold < 1.0, "match_threshold", "a value in [0, 1)")
+        need(math.isfinite(self.prior_gate) and self.prior_gate >= 0, "prior_gate",
+             "a finite number >= 0 (a squared Mahalanobis distance; 0 = off)")
         need(self.sigma_init > 0, "sigma_init", "a positive number")
         need(self.direct_sigma > 0, "direct_sigma", "a positive number")
         need(not self.assignment_prior or self.attention != "none", "assignment_prior",
@@ -190,6 +197,7 @@ LEGACY_FIELDS = {
     "assignment_prior_dof_init": 4.0,
     "descriptor_skip": False,        # scores were the GNN's alone
     "descriptor_skip_init": 10.0,
+    "prior_gate": 0.0,               # no gate
 }
 _FIELD_TYPES = {"descriptor_dim": int, "model_dim": int, "layers": int, "heads": int, "attention": str,
                 "keypoint_encoder": bool, "keypoint_encoder_layers": tuple, "keypoint_scores": str,
@@ -197,7 +205,8 @@ _FIELD_TYPES = {"descriptor_dim": int, "model_dim": int, "layers": int, "heads":
                 "sinkhorn_unroll": int, "sigma_init": float, "direct_sigma": float, "bin_score_init": float,
                 "compute_dtype": str, "descriptor_norm": str, "sinkhorn_tolerance": float,
                 "assignment_prior": bool, "assignment_prior_weight_init": float,
-                "assignment_prior_dof_init": float, "descriptor_skip": bool, "descriptor_skip_init": float}
+                "assignment_prior_dof_init": float, "descriptor_skip": bool, "descriptor_skip_init": float,
+                "prior_gate": float}
 
 
 @flax.struct.dataclass
@@ -214,6 +223,12 @@ class MatcherParams:
         Weights are float32 in every case, so a model trained in one dtype runs in the other.
         """
         return MatcherParams(self.variables, dataclasses.replace(self.config, compute_dtype=compute_dtype))
+
+    def with_prior_gate(self, prior_gate: float) -> "MatcherParams":
+        """The same model with another default prior gate (``MatcherConfig.prior_gate``: drop
+        matches whose squared Mahalanobis distance to the prior's prediction exceeds it; 0 =
+        off). Inference only: the weights do not depend on it."""
+        return MatcherParams(self.variables, dataclasses.replace(self.config, prior_gate=prior_gate))
 
 
 # ----------------------------------------------------------------------------- modules

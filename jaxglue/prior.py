@@ -220,6 +220,69 @@ def assignment_log_prior(d2_AB: Array, valid_A: Array, d2_BA: Array, valid_B: Ar
     return -weight * total / jnp.maximum(vA + vB, 1.0)
 
 
+def _pointwise_sqdist(pred: Array, other: Array, size_other: Array, metric: Array | None) -> Array:
+    """|M_k (x_k - p_k)|^2 for matched rows k: pred, other [B, K, 2] pixels, size_other [B, 2]
+    (H, W), metric None or [B, K, 2, 2] -> [B, K] in normalised units (as :func:`cross_sqdist`)."""
+    wh = _size_wh(size_other, pred.dtype)                                # [B, 1, 2]
+    d = other / wh - pred / wh
+    if metric is not None:
+        d = jnp.einsum("bkij,bkj->bki", metric.astype(d.dtype), d)
+    return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
+
+
+def match_prior_distances(prior: Prior, matches0: Array) -> tuple[Array, Array]:
+    """How far each match lies from the prior's predictions, in the units of the assignment
+    prior: m2 = d2 / METRIC_SCALE, a squared Mahalanobis distance when the prior states its
+    covariance (a line distance over its standard deviation, squared, for the epipolar prior),
+    else the squared distance in units of 2 % of the image side.
+
+    Args:
+      prior: a batched :class:`Prior` ([B, N, ...] / [B, M, ...] fields, pixels).
+      matches0: [B, N] int, the index in B of each keypoint of A's match, -1 for none.
+
+    Returns:
+      (m2_AB [B, N], m2_BA [B, N]) float32: A's prediction to its match in B, and that match's
+      prediction in A back to A's keypoint; 0 where unmatched or where that side's row has no
+      prediction (``valid`` False), so a gate on them never drops such a match.
+    """
+    chex.assert_rank(matches0, 2)
+    chex.assert_shape(prior.pred_AB, (*matches0.shape, 2))
+    matched = matches0 >= 0
+    j = jnp.maximum(matches0, 0)
+    take = lambda x: jnp.take_along_axis(x, j.reshape(*j.shape, *([1] * (x.ndim - 2))), 1)  # rows j of B
+    kpts_Bj = take(prior.kpts_B)
+    m_AB = _pointwise_sqdist(prior.pred_AB, kpts_Bj, prior.size_B, prior.metric_AB)
+    m_BA = _pointwise_sqdist(take(prior.pred_BA), prior.kpts_A, prior.size_A,
+                             None if prior.metric_BA is None else take(prior.metric_BA))
+    ok_AB = matched & prior.valid_A.astype(bool)
+    ok_BA = matched & take(prior.valid_B.astype(bool))
+    scale = uncertainty.METRIC_SCALE
+    return (jnp.where(ok_AB, m_AB / scale, 0.0).astype(jnp.float32),
+            jnp.where(ok_BA, m_BA / scale, 0.0).astype(jnp.float32))
+
+
+def gate_matches(prior: Prior, matches0: Array, matches1: Array, gate) -> tuple[Array, Array]:
+    """Drop the matches that the prior rules out: m2 > `gate` in either direction
+    (:func:`match_prior_distances`), as a VIO front end gates data association with a
+    chi-square test on its predicted covariance (chi2 with 2 degrees of freedom: 9.21 keeps
+    99 % of correct matches of a well-calibrated point prior).
+
+    Args:
+      prior: batched :class:`Prior`; matches0 [B, N], matches1 [B, M] int (-1 = none), mutual.
+      gate: scalar (may be traced); <= 0 keeps every match.
+
+    Returns:
+      (matches0, matches1) with the gated pairs set to -1 on both sides.
+    """
+    m2_AB, m2_BA = match_prior_distances(prior, matches0)
+    gate = jnp.asarray(gate, jnp.float32)
+    keep0 = (matches0 >= 0) & ((gate <= 0) | ((m2_AB <= gate) & (m2_BA <= gate)))
+    i = jnp.maximum(matches1, 0)
+    keep1 = (matches1 >= 0) & (jnp.take_along_axis(keep0.astype(jnp.int32), i, 1) > 0)
+    return (jnp.where(keep0, matches0, -1).astype(matches0.dtype),
+            jnp.where(keep1, matches1, -1).astype(matches1.dtype))
+
+
 def fundamental_lines(kpts_A: Array, F_AB: Array, size_B) -> tuple[Array, Array, Array]:
     """The line F_AB p_A in B of each keypoint of A, as a point and a metric (see :class:`Prior`).
 

@@ -216,6 +216,9 @@ def test_models_are_counted_at_their_own_threshold_unless_asked():
     assert method_threshold(base, EvalConfig()) is None       # no confidences
     with pytest.raises(ValueError, match="--threshold"):
         EvalConfig(threshold=1.0)
+    for bad in (-1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="--prior-gate"):
+            EvalConfig(prior_gate=bad)
 
 
 def test_noise_levels_parse():
@@ -376,9 +379,10 @@ def test_evaluate_on_real_tum_and_hpatches_samples(tmp_path, shared_data):
                         tmp_path / "untrained")
     r = cli("evaluate.py", "--ckpt", str(ckpt), "--dataset", "tum", "--data-root", str(shared_data / "tum_fr1_rpy"),
             "--split", "all", "--max-pairs-per-sequence", "4", "--cache-dir", str(tmp_path / "cache"),
-            "--out", str(tmp_path / "tum"), "--prior-noise", "dataset", "--no-progress")
+            "--out", str(tmp_path / "tum"), "--prior-noise", "dataset", "--no-progress", "--prior-gate", "9.21")
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((tmp_path / "tum" / "results.json").read_text())
+    assert res["checkpoints"]["untrained"]["prior_gate_used"] == pytest.approx(9.21)   # --prior-gate reached the model
     # one sequence is split by frames: --split all is its train, val and test frames, each
     # mined with up to --max-pairs-per-sequence pairs
     assert res["pairs"] == 3 * 4 and not res["failed_pairs"]

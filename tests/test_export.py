@@ -329,3 +329,11 @@ def test_readme_onnxruntime_example_on_tum(shared_data, tmp_path):
     # matches of keypoints without depth cannot be checked (the model matches them too, without a prior row)
     total, checked, close = (int(x) for x in m.groups())
     assert total >= 100 and checked >= 0.7 * total and close >= 0.85 * checked, r.stdout
+
+
+def test_a_model_with_a_prior_gate_is_refused_not_exported_without_it(params):
+    """The gate is not in the exported graph: exporting a gated model would give files that
+    match what jaxglue.match drops, so it is an error naming the way out."""
+    with pytest.raises(ValueError, match="prior_gate=9.21 is not part of the exported graph"):
+        ex.matcher_function(params.with_prior_gate(9.21))
+    ex.matcher_function(params.with_prior_gate(0.0))   # the default: fine

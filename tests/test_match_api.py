@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -238,6 +239,79 @@ def test_threshold_is_a_call_argument_and_lightglue_layout(rng):
     for bad in (1.0, -0.1, "0.2", True):
         with pytest.raises(ValueError, match="threshold: expected a number in"):
             jaxglue.match(p, (kA, kB), (dA, dB), pr, image_size=SIZE, threshold=bad)
+
+
+def np_match_m2(pred, valid, kpts_other, size_other, metric, i, j):
+    """Independent NumPy m2 = |M (x_j - p_i)|^2 / METRIC_SCALE in normalised units, 0 without a
+    prediction (metric None: the identity)."""
+    wh = np.array([size_other[1], size_other[0]], np.float64)
+    d = (np.asarray(kpts_other, np.float64)[j] - np.asarray(pred, np.float64)[i]) / wh
+    if metric is not None:
+        d = np.einsum("kab,kb->ka", np.asarray(metric, np.float64)[i], d)
+    from jaxglue.uncertainty import METRIC_SCALE
+    return np.where(np.asarray(valid, bool)[i], np.sum(d * d, 1) / METRIC_SCALE, 0.0)
+
+
+def test_prior_gate_drops_exactly_the_matches_the_prior_rules_out(params, rng):
+    """With a covariance metric on both sides, a gate g keeps a match iff its squared
+    Mahalanobis distance is <= g in both directions (NumPy reference); everything else about the
+    result is unchanged, one compiled call serves every gate, and match_batch agrees."""
+    from jaxglue.uncertainty import covariance_metric
+    kA, kB, dA, dB, pr = make_pair(rng, nA=60, nB=55, shift=(3.0, -2.0))
+    pr = pr.numpy()
+
+    def metric(n):  # random SPD pixel covariances, 1-6 px standard deviations
+        L = rng.uniform(1, 6, (n, 2, 1)) * np.eye(2) + np.tril(rng.normal(0, 1.5, (n, 2, 2)), -1)
+        return np.asarray(covariance_metric(jnp.asarray(L @ np.swapaxes(L, 1, 2), jnp.float32), SIZE))
+
+    pr = pr._replace(metric_AB=metric(len(kA)), metric_BA=metric(len(kB)),
+                     pred_AB=pr.pred_AB + rng.normal(0, 4, pr.pred_AB.shape).astype(np.float32),
+                     valid_B=pr.valid_B & (rng.uniform(size=len(kB)) > 0.3))  # some rows without a prediction
+    before = api._match_padded._cache_size()
+    r0 = jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, threshold=0.0)
+    i = np.flatnonzero(r0.matches0 >= 0)
+    j = r0.matches0[i]
+    assert len(i) >= 20
+    m_ab = np_match_m2(pr.pred_AB, pr.valid_A, kB, SIZE, pr.metric_AB, i, j)
+    m_ba = np_match_m2(pr.pred_BA, pr.valid_B, kA, SIZE, pr.metric_BA, j, i)
+    worst = np.maximum(m_ab, m_ba)
+    for g in (float(np.quantile(worst, 0.3)), float(np.median(worst)), 9.21):
+        r = jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, threshold=0.0, prior_gate=g)
+        keep = worst <= g
+        assert 0 < keep.sum() < len(i) or g == 9.21
+        want0 = np.full(len(kA), -1, np.int32)
+        want0[i[keep]] = j[keep]
+        np.testing.assert_array_equal(r.matches0, want0)
+        want1 = np.full(len(kB), -1, np.int32)
+        want1[j[keep]] = i[keep]
+        np.testing.assert_array_equal(r.matches1, want1)
+        # the probabilities are the model's, gated or not
+        np.testing.assert_array_equal(r.matching_scores0, r0.matching_scores0)
+        [rb] = jaxglue.match_batch(params, [dict(kpts=(kA, kB), desc=(dA, dB), prior=pr, image_size=SIZE)],
+                                   threshold=0.0, prior_gate=g)
+        np.testing.assert_array_equal(rb.matches0, r.matches0)
+    assert api._match_padded._cache_size() == before + 1  # one shape (a batch of one is match's): not one per gate
+    # 0 is off; without a prior there is nothing to gate
+    np.testing.assert_array_equal(jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, threshold=0.0,
+                                                prior_gate=0.0).matches0, r0.matches0)
+    free = jaxglue.match(params, (kA, kB), (dA, dB), None, image_size=SIZE, threshold=0.0)
+    np.testing.assert_array_equal(jaxglue.match(params, (kA, kB), (dA, dB), None, image_size=SIZE, threshold=0.0,
+                                                prior_gate=1e-6).matches0, free.matches0)
+    # the config's gate is the default
+    gated = jaxglue.MatcherParams(params.variables, dataclasses.replace(params.config, prior_gate=float(np.median(worst))))
+    np.testing.assert_array_equal(
+        jaxglue.match(gated, (kA, kB), (dA, dB), pr, image_size=SIZE, threshold=0.0).matches0,
+        jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, threshold=0.0,
+                      prior_gate=float(np.median(worst))).matches0)
+    for bad in (-1.0, float("nan"), float("inf"), "9", True):
+        with pytest.raises(ValueError, match="prior_gate: expected a finite number >= 0"):
+            jaxglue.match(params, (kA, kB), (dA, dB), pr, image_size=SIZE, prior_gate=bad)
+    with pytest.raises(ValueError, match="MatcherConfig.prior_gate"):
+        dataclasses.replace(params.config, prior_gate=-2.0)
+    # a checkpoint saved before the field existed has no gate
+    d = json.loads(params.config.to_json())
+    del d["prior_gate"]
+    assert jaxglue.MatcherConfig.from_dict(d).prior_gate == 0.0
 
 
 def test_batched_equals_single(params, rng):

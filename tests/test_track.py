@@ -288,6 +288,10 @@ def test_cli_writes_a_run_folder_and_refuses_a_foreign_one(syn_dir, tmp_path, ca
                        "--out", str(tmp_path / "x")]) == 2
     assert track_main(["--dataset", "eth3d", "--data-root", str(syn_dir), "--frames", "20:10",
                        "--out", str(tmp_path / "y")]) == 2
+    capsys.readouterr()
+    assert track_main(["--dataset", "eth3d", "--data-root", str(syn_dir), "--matchers", "jaxglue", "--prior-gate", "-1",
+                       "--out", str(tmp_path / "z"), "--no-progress"]) == 2
+    assert "MatcherConfig.prior_gate" in capsys.readouterr().err
 
 
 def test_tracker_on_real_tum_frames(shared_data):

@@ -55,6 +55,8 @@ class EvalConfig:
     # model confidence for P/R/F1 and geometry; None = each model's own match_threshold (what
     # jaxglue.match uses by default), e.g. 0.65 for the shipped model, 0.2 for SuperGlue's
     threshold: float | None = None
+    # the prior gate of every model (MatcherConfig.prior_gate; None = each model's own, 0 = off)
+    prior_gate: float | None = None
     flann_ratio: float = 0.7
     guided_radii: tuple[float, ...] = (7.0, 15.0)
     guided_ratio: float = 0.9
@@ -91,6 +93,9 @@ class EvalConfig:
         need(self.threshold is None or isinstance(self.threshold, (int, float)) and not isinstance(self.threshold, bool)
              and 0 <= self.threshold < 1, "threshold", "--threshold",
              "a match confidence in [0, 1) (matching_scores are probabilities), or None for each model's own")
+        need(self.prior_gate is None or isinstance(self.prior_gate, (int, float)) and not isinstance(self.prior_gate, bool)
+             and math.isfinite(self.prior_gate) and self.prior_gate >= 0, "prior_gate", "--prior-gate",
+             "a finite number >= 0 (a squared Mahalanobis distance; 0 = off), or None for each model's own")
         need(0 < self.flann_ratio <= 1, "flann_ratio", "flann_ratio", "a ratio in (0, 1]")
         need(0 < self.guided_ratio <= 1, "guided_ratio", "guided_ratio", "a ratio in (0, 1]")
         need(all(pos(r) for r in self.guided_radii), "guided_radii", "--guided-radius", "radii > 0 (pixels)")

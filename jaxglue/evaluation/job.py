@@ -138,6 +138,8 @@ def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, lim
     if split not in ("test", "val", "train", "all"):
         raise EvaluationError(f"--split: expected test, val, train or all, got {split!r}")
     loaded, ckpts = with_compute_dtypes([resolve_checkpoint(c) for c in ckpts], ckpts, compute_dtypes)
+    if cfg.prior_gate is not None:
+        loaded = [(n, p.with_prior_gate(cfg.prior_gate), m) for n, p, m in loaded]
     names = [n for n, _, _ in loaded]
     names = [n if names.count(n) == 1 else f"{n} [{k}]" for k, n in enumerate(names)]
     # the protocol fixes keypoints and label rules, whatever the checkpoints trained with
@@ -171,6 +173,7 @@ def evaluate_checkpoints(ckpts: list[str], data_overrides: dict, split: str, lim
             "data": dataclasses.asdict(dcfg),
             "checkpoints": {n: {"path": str(Path(c).absolute()), "model": dataclasses.asdict(p.config),
                                 "compute_dtype_used": resolve_compute_dtype(p.config.compute_dtype),
+                                "prior_gate_used": p.config.prior_gate,
                                 "step": m.get("extra", {}).get("step")}
                             for n, c, (_, p, m) in zip(names, ckpts, loaded)}}
     paths = write_outputs(res, cfg, out_dir, meta)

@@ -45,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--matchers", default=",".join(MATCHERS), help=f"comma-separated, from {', '.join(MATCHERS)}")
     p.add_argument("--ckpt", default="pretrained", help="jaxglue model for the jaxglue matchers")
     p.add_argument("--threshold", type=float, default=None, help="jaxglue match threshold (default: the model's)")
+    p.add_argument("--prior-gate", type=float, default=None,
+                   help="drop jaxglue matches the prior rules out: squared Mahalanobis distance above this "
+                        "(with --prior-covariance; 9.21 = the 99%% chi-square gate; 0 = off; default: the model's)")
     p.add_argument("--extractor", choices=("sift", "orb"), default=d.extractor)
     p.add_argument("--keypoints", type=int, default=d.keypoints)
     p.add_argument("--nms-radius", type=float, default=d.nms_radius,
@@ -143,6 +146,8 @@ def _run(args) -> int:
     out = Path(args.out or f"runs/track-{seq.name}-{datetime.now():%Y%m%d-%H%M%S}")
     prepare_out_dir(out)   # refuse a foreign folder before minutes of tracking
     params = load(args.ckpt) if any(n in NEEDS_MODEL for n in names) else None
+    if params is not None and args.prior_gate is not None:
+        params = params.with_prior_gate(args.prior_gate)
     store = FeatureStore(seq, cfg.features)
     results = {}
     for n in names:
@@ -155,6 +160,7 @@ def _run(args) -> int:
     config = {"tool": "python -m jaxglue.track", "sequence": seq.name, "data_root": str(root),
               "frames": f"{start}:{end} step {cfg.step}", "frames_without_gt_skipped": skipped, "imu_gaps": sorted(gaps), "tracker": cfg.to_dict(),
               "matchers": names, "model": args.ckpt if params is not None else None,
+              "prior_gate": params.config.prior_gate if params is not None else None,
               "cpu": cpu_info().describe(), "argv": sys.argv}
     rows = write_run(out, seq, results, config, use_evo=False if args.no_evo else None,
                      draw_worst=lambda r, p: _draw_worst(seq, r, p))
