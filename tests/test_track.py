@@ -212,6 +212,42 @@ def test_tracker_with_the_shipped_model_and_its_prior(syn):
     assert gapped.losses == 0 and ate_rmse(gapped.poses, gapped.gt) < 0.02
 
 
+def test_gate_matches0_drops_a_match_far_outside_the_stated_covariance():
+    """A prior stating 2 px per axis: matches at 1 px pass the 99 % gate, one at 20 px does not,
+    keyframe rows without a prediction are never gated."""
+    from jaxglue.prior import prior_from_homography
+    from jaxglue.track.odometry import gate_matches0
+    from jaxglue.uncertainty import covariance_metric
+
+    kA = np.array([[100.0, 100], [200, 150], [300, 300], [400, 200]])
+    kB = kA + np.array([[1.0, 0], [0, -1], [20, 0], [0, 1]])          # the third lies 20 px off
+    pr = prior_from_homography(kA, kB, np.eye(3), (480, 640), (480, 640)).numpy()
+    met = np.asarray(covariance_metric(np.tile(4.0 * np.eye(2, dtype=np.float32), (4, 1, 1)), (480, 640)))
+    pr = pr._replace(metric_AB=met, metric_BA=met)
+    m0 = np.array([0, 1, 2, 3])
+    np.testing.assert_array_equal(gate_matches0(pr, m0, 9.21), [0, 1, -1, 3])
+    np.testing.assert_array_equal(gate_matches0(pr, m0, 0.0), m0)                    # off
+    np.testing.assert_array_equal(gate_matches0(pr, np.array([0, -1, -1, 3]), 9.21), [0, -1, -1, 3])
+    blind = pr._replace(valid_A=np.array([True, True, False, True]), valid_B=np.array([True, True, False, True]))
+    np.testing.assert_array_equal(gate_matches0(blind, m0, 9.21), m0)               # no prediction: kept
+    with pytest.raises(ValueError, match="TrackerConfig.prior_gate"):
+        TrackerConfig(prior_gate=-1.0)
+
+
+@pytest.mark.slow  # ~40 s (a shipped model over a synthetic sequence, twice)
+def test_tracker_prior_gate_falls_back_to_every_match_when_the_gate_loses_the_frame(syn):
+    import jaxglue
+
+    params = jaxglue.load("sift-fast-syn")
+    cfg = TrackerConfig(step=3, prior_covariance=True, prior_gate=9.21)
+    res = track(syn, make_matcher("jaxglue", params), cfg)
+    assert res.losses == 0 and ate_rmse(res.poses, res.gt) < 0.02
+    # a gate no match passes: every frame falls back to the ungated matches, says so, and is not lost
+    tight = track(syn, make_matcher("jaxglue", params), dataclasses.replace(cfg, prior_gate=1e-9))
+    assert tight.losses == 0 and ate_rmse(tight.poses, tight.gt) < 0.02
+    assert all("the gated matches left the frame lost" in r.note for r in tight.records[1:])
+
+
 def test_a_blank_frame_is_lost_and_an_imu_gap_is_survived(syn_dir, tmp_path):
     d = tmp_path / "seq"
     shutil.copytree(syn_dir, d)
@@ -291,7 +327,7 @@ def test_cli_writes_a_run_folder_and_refuses_a_foreign_one(syn_dir, tmp_path, ca
     capsys.readouterr()
     assert track_main(["--dataset", "eth3d", "--data-root", str(syn_dir), "--matchers", "jaxglue", "--prior-gate", "-1",
                        "--out", str(tmp_path / "z"), "--no-progress"]) == 2
-    assert "MatcherConfig.prior_gate" in capsys.readouterr().err
+    assert "TrackerConfig.prior_gate" in capsys.readouterr().err
 
 
 def test_tracker_on_real_tum_frames(shared_data):

@@ -45,9 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--matchers", default=",".join(MATCHERS), help=f"comma-separated, from {', '.join(MATCHERS)}")
     p.add_argument("--ckpt", default="pretrained", help="jaxglue model for the jaxglue matchers")
     p.add_argument("--threshold", type=float, default=None, help="jaxglue match threshold (default: the model's)")
-    p.add_argument("--prior-gate", type=float, default=None,
-                   help="drop jaxglue matches the prior rules out: squared Mahalanobis distance above this "
-                        "(with --prior-covariance; 9.21 = the 99%% chi-square gate; 0 = off; default: the model's)")
+    p.add_argument("--prior-gate", type=float, default=d.prior_gate,
+                   help="leave the jaxglue matches the prior rules out (squared Mahalanobis distance above this; "
+                        "with --prior-covariance; 9.21 = the 99%% chi-square gate) out of the pose step, and use "
+                        "every match where that leaves the frame lost; 0 = off (default)")
     p.add_argument("--extractor", choices=("sift", "orb"), default=d.extractor)
     p.add_argument("--keypoints", type=int, default=d.keypoints)
     p.add_argument("--nms-radius", type=float, default=d.nms_radius,
@@ -129,7 +130,8 @@ def _run(args) -> int:
                         step=args.step, min_inliers=args.min_inliers, keyframe_min_inliers=args.keyframe_min_inliers,
                         refine=not args.no_refine, prediction_hypothesis=not args.no_prediction_hypothesis,
                         two_sided=not args.one_sided, gate_deg=args.gate_deg, gate_m=args.gate_m,
-                        prior_covariance=args.prior_covariance, fixed_shape=not args.bucketed)
+                        prior_covariance=args.prior_covariance, fixed_shape=not args.bucketed,
+                        prior_gate=args.prior_gate)
     if args.prior_covariance and args.motion != "imu":
         raise ValueError("--prior-covariance: only motion 'imu' states a covariance (constant-velocity gives "
                          "point priors)")
@@ -146,8 +148,6 @@ def _run(args) -> int:
     out = Path(args.out or f"runs/track-{seq.name}-{datetime.now():%Y%m%d-%H%M%S}")
     prepare_out_dir(out)   # refuse a foreign folder before minutes of tracking
     params = load(args.ckpt) if any(n in NEEDS_MODEL for n in names) else None
-    if params is not None and args.prior_gate is not None:
-        params = params.with_prior_gate(args.prior_gate)
     store = FeatureStore(seq, cfg.features)
     results = {}
     for n in names:
@@ -160,7 +160,6 @@ def _run(args) -> int:
     config = {"tool": "python -m jaxglue.track", "sequence": seq.name, "data_root": str(root),
               "frames": f"{start}:{end} step {cfg.step}", "frames_without_gt_skipped": skipped, "imu_gaps": sorted(gaps), "tracker": cfg.to_dict(),
               "matchers": names, "model": args.ckpt if params is not None else None,
-              "prior_gate": params.config.prior_gate if params is not None else None,
               "cpu": cpu_info().describe(), "argv": sys.argv}
     rows = write_run(out, seq, results, config, use_evo=False if args.no_evo else None,
                      draw_worst=lambda r, p: _draw_worst(seq, r, p))

@@ -56,6 +56,11 @@ class JaxglueMatcher:
     def uses_prior(self) -> bool:
         return self.use_prior
 
+    @property
+    def gates_by_prior(self) -> bool:
+        """Whether TrackerConfig.prior_gate applies to its matches (the model given the prior)."""
+        return self.use_prior
+
     def __call__(self, fa: Features, fb: Features, prior: Prior | None, size: tuple[int, int],
                  depth: tuple[np.ndarray, np.ndarray] | None = None, K: np.ndarray | None = None,
                  pad_to: int | None = None) -> np.ndarray:

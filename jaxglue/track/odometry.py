@@ -30,18 +30,32 @@ import time
 from typing import Callable, NamedTuple
 
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxglue.data.common import DataError, Sequence
 from jaxglue.features import FeatureConfig, Features, extract
 from jaxglue.padding import bucket_size
-from jaxglue.prior import prior_from_depth
+from jaxglue.prior import Prior, gate_matches, prior_from_depth
 from jaxglue.track.motion import ImuModel, keyframe_pose_covariance, make_motion
 from jaxglue.track.pose import PoseConfig, estimate_pose
 from jaxglue.uncertainty import pose_covariance
 from jaxglue.track.trajectory import orthonormalized
 
 MIN_DEPTH_M, MAX_DEPTH_M = 0.1, 10.0
+
+
+def gate_matches0(prior: Prior, matches0: np.ndarray, gate: float) -> np.ndarray:
+    """matches0 [N_A] (keyframe -> new frame, -1 = none) with the matches that `prior` rules out
+    (:func:`jaxglue.prior.gate_matches`: squared Mahalanobis distance above `gate`) set to -1."""
+    m0 = np.asarray(matches0)
+    m1 = np.full(len(prior.kpts_B), -1, np.int32)
+    i = np.flatnonzero(m0 >= 0)
+    m1[m0[i]] = i
+    batched = jax.tree.map(lambda x: jnp.asarray(x)[None], prior)
+    g0, _ = gate_matches(batched, jnp.asarray(m0[None], jnp.int32), jnp.asarray(m1[None]), gate)
+    return np.asarray(g0[0]).astype(m0.dtype)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +97,11 @@ class TrackerConfig:
     # no frame stalls for seconds when its keypoint count first reaches a smaller bucket (a
     # blurred frame), and every frame costs what a full one does (a budget, not a lucky median)
     fixed_shape: bool = True
+    # the learned matcher's matches the prior rules out (squared Mahalanobis distance above
+    # this, jaxglue.prior.gate_matches; with prior_covariance) are left out of the pose step;
+    # when that leaves the frame lost, the pose step runs again on every match (the stated
+    # covariance is not always honest: depth at edges, GT error, drift). 0 = off
+    prior_gate: float = 0.0
 
     def __post_init__(self):
         if self.motion not in ("imu", "constant-velocity"):
@@ -93,7 +112,7 @@ class TrackerConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"TrackerConfig.{name}: expected an int >= {lo}, got {v!r}")
         for name in ("ransac_px", "keyframe_max_parallax_px", "nms_radius", "odometry_std_deg", "odometry_std_m",
-                     "gate_deg", "gate_m"):
+                     "gate_deg", "gate_m", "prior_gate"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (name == "ransac_px" and v == 0):
                 raise ValueError(f"TrackerConfig.{name}: expected a finite number >= 0 (> 0 for ransac_px), got {v!r}")
@@ -326,21 +345,33 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
             m0 = np.asarray(matcher(kf.feats, feats, prior, (H, W), **geo))
             t2 = time.perf_counter()
             ms_prior, ms_match = 1e3 * (t1 - t0), 1e3 * (t2 - t1)
-        matched = np.flatnonzero(m0 >= 0)
-        has_depth = np.all(np.isfinite(kf.xyz[matched]), 1)
-        if cfg.two_sided:
-            has_depth |= np.all(np.isfinite(xyz_new[m0[matched]]), 1)
-        ia = matched[has_depth]                      # keyframe keypoints of the usable matches
-        T, inl, won = None, np.zeros(0, int), ""
-        if len(ia):
+
+        def solve(m0):
+            """(usable keyframe rows, T, inlier positions in them, winning hypothesis, ms)."""
+            matched = np.flatnonzero(m0 >= 0)
+            has_depth = np.all(np.isfinite(kf.xyz[matched]), 1)
+            if cfg.two_sided:
+                has_depth |= np.all(np.isfinite(xyz_new[m0[matched]]), 1)
+            ia = matched[has_depth]                      # keyframe keypoints of the usable matches
+            if not len(ia):
+                return ia, None, np.zeros(0, int), "", 0.0
             t0 = time.perf_counter()
             T, inl_mask, won = estimate_pose(kf.xyz[ia], xyz_new[m0[ia]], kf.feats.kpts[ia].astype(np.float64),
                                              feats.kpts[m0[ia]].astype(np.float64), K, T_guess, cfg.pose,
                                              gate=cfg.motion == "imu" and not gap)
-            inl = np.flatnonzero(inl_mask)
-            ms_pnp = 1e3 * (time.perf_counter() - t0)
-            if won == "prediction":
-                note = "pose from the motion prediction refined on its inliers (more than RANSAC's)"
+            return ia, T, np.flatnonzero(inl_mask), won, 1e3 * (time.perf_counter() - t0)
+
+        gated = cfg.prior_gate > 0 and prior is not None and getattr(matcher, "gates_by_prior", False)
+        m_all, m0 = m0, (gate_matches0(prior, m0, cfg.prior_gate) if gated else m0)
+        ia, T, inl, won, ms_pnp = solve(m0)
+        if gated and (T is None or len(inl) < cfg.min_inliers):
+            ia2, T2, inl2, won2, ms2 = solve(m_all)
+            ms_pnp += ms2
+            if T2 is not None and len(inl2) > len(inl):
+                m0, ia, T, inl, won = m_all, ia2, T2, inl2, won2
+                note = f"the gated matches left the frame lost; the pose from every match ({len(inl)} inliers)"
+        if won == "prediction":
+            note = note or "pose from the motion prediction refined on its inliers (more than RANSAC's)"
         lost = T is None or len(inl) < cfg.min_inliers
         if lost:
             if T is None and won == "gated":
