@@ -286,12 +286,15 @@ def test_fixed_shape_compiles_once_before_the_first_frame(syn_dir, tmp_path):
     img = cv2.imread(str(seq.frames[dark].image))
     img[:, : img.shape[1] * 19 // 20] = 0     # a 32-px strip left: ~50 keypoints, bucket 64
     cv2.imwrite(str(seq.frames[dark].image), img)
-    cfg = TrackerConfig(step=3, keypoints=128, min_inliers=4, keyframe_min_inliers=4)   # the others: bucket 128
+    # the others: bucket 128; the prior gate (its own compiled function) at the same one shape
+    cfg = TrackerConfig(step=3, keypoints=128, min_inliers=4, keyframe_min_inliers=4, prior_gate=9.21)
     params = jaxglue.init(jaxglue.MatcherConfig(descriptor_dim=128, model_dim=32, layers=1, sinkhorn_iterations=7,
                                                 match_threshold=0.01), 5)   # a config no other test compiles
-    before = api._match_padded._cache_size()
+    from jaxglue.track import odometry
+    before, before_gate = api._match_padded._cache_size(), odometry._gate_compiled._cache_size()
     fixed = track(seq, make_matcher("jaxglue", params), cfg)
     assert api._match_padded._cache_size() == before + 1 and fixed.warmup_s > 0
+    assert odometry._gate_compiled._cache_size() <= before_gate + 1   # 0 when another test compiled the shape
     assert len({bucket_size(r.keypoints) for r in fixed.records}) >= 2, [r.keypoints for r in fixed.records]
     assert sum(r.matches for r in fixed.records) > 0
     # the padded calls' matches are the bucketed ones' (test_match_api's pad_to test); the

@@ -31,13 +31,12 @@ from typing import Callable, NamedTuple
 
 import cv2
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxglue.data.common import DataError, Sequence
 from jaxglue.features import FeatureConfig, Features, extract
 from jaxglue.padding import bucket_size
-from jaxglue.prior import Prior, gate_matches, prior_from_depth
+from jaxglue.prior import Prior, gate_matches, pad_prior, prior_from_depth
 from jaxglue.track.motion import ImuModel, keyframe_pose_covariance, make_motion
 from jaxglue.track.pose import PoseConfig, estimate_pose
 from jaxglue.uncertainty import pose_covariance
@@ -46,16 +45,27 @@ from jaxglue.track.trajectory import orthonormalized
 MIN_DEPTH_M, MAX_DEPTH_M = 0.1, 10.0
 
 
-def gate_matches0(prior: Prior, matches0: np.ndarray, gate: float) -> np.ndarray:
+_gate_compiled = jax.jit(gate_matches)
+
+
+def gate_matches0(prior: Prior, matches0: np.ndarray, gate: float, pad_to: int | None = None) -> np.ndarray:
     """matches0 [N_A] (keyframe -> new frame, -1 = none) with the matches that `prior` rules out
-    (:func:`jaxglue.prior.gate_matches`: squared Mahalanobis distance above `gate`) set to -1."""
+    (:func:`jaxglue.prior.gate_matches`: squared Mahalanobis distance above `gate`) set to -1.
+
+    Padded to `pad_to` rows (default: the keypoint buckets) and compiled once per shape: op by
+    op it took ~6 ms per frame, compiled 0.3 ms."""
     m0 = np.asarray(matches0)
-    m1 = np.full(len(prior.kpts_B), -1, np.int32)
-    i = np.flatnonzero(m0 >= 0)
-    m1[m0[i]] = i
-    batched = jax.tree.map(lambda x: jnp.asarray(x)[None], prior)
-    g0, _ = gate_matches(batched, jnp.asarray(m0[None], jnp.int32), jnp.asarray(m1[None]), gate)
-    return np.asarray(g0[0]).astype(m0.dtype)
+    nA, nB = len(prior.kpts_A), len(prior.kpts_B)
+    NA, NB = (pad_to, pad_to) if pad_to else (bucket_size(nA), bucket_size(nB))
+    padded = pad_prior(prior.numpy(), NA, NB)
+    m0p = np.full(NA, -1, np.int32)
+    m0p[:nA] = m0
+    m1p = np.full(NB, -1, np.int32)
+    i = np.flatnonzero(m0p >= 0)
+    m1p[m0p[i]] = i
+    batched = jax.tree.map(lambda x: x[None], padded)
+    g0, _ = _gate_compiled(batched, m0p[None], m1p[None], np.float32(gate))
+    return np.asarray(g0)[0, :nA].astype(m0.dtype)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -248,6 +258,8 @@ def _warm_up(matcher: Callable, kf: _Keyframe, K: np.ndarray, size: tuple[int, i
             matcher(kf.feats, kf.feats, prior, size, **geo)
         if with_gaps or not uses_prior:   # the calls without a motion prior
             matcher(kf.feats, kf.feats, None, size, **geo)
+    if uses_prior and cfg.prior_gate > 0 and getattr(matcher, "gates_by_prior", False):
+        gate_matches0(prior, np.full(len(kf.feats.kpts), -1), cfg.prior_gate, cfg.pad_to)
     return time.perf_counter() - t0
 
 
@@ -362,8 +374,11 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
             return ia, T, np.flatnonzero(inl_mask), won, 1e3 * (time.perf_counter() - t0)
 
         gated = cfg.prior_gate > 0 and prior is not None and getattr(matcher, "gates_by_prior", False)
-        m_all, m0 = m0, (gate_matches0(prior, m0, cfg.prior_gate) if gated else m0)
+        t0 = time.perf_counter()
+        m_all, m0 = m0, (gate_matches0(prior, m0, cfg.prior_gate, cfg.pad_to) if gated else m0)
+        ms_gate = 1e3 * (time.perf_counter() - t0)
         ia, T, inl, won, ms_pnp = solve(m0)
+        ms_pnp += ms_gate   # the pose stage's time includes the gate
         if gated and (T is None or len(inl) < cfg.min_inliers):
             ia2, T2, inl2, won2, ms2 = solve(m_all)
             ms_pnp += ms2
