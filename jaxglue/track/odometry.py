@@ -68,6 +68,11 @@ def gate_matches0(prior: Prior, matches0: np.ndarray, gate: float, pad_to: int |
     return np.asarray(g0)[0, :nA].astype(m0.dtype)
 
 
+def _gates(matcher: Callable, cfg: "TrackerConfig") -> bool:
+    """Whether cfg.prior_gate applies to this matcher's matches (when a frame has a prior)."""
+    return cfg.prior_gate > 0 and getattr(matcher, "gates_by_prior", False)
+
+
 @dataclasses.dataclass(frozen=True)
 class TrackerConfig:
     """Everything that decides a tracking run (written to the run folder's config.json)."""
@@ -258,7 +263,7 @@ def _warm_up(matcher: Callable, kf: _Keyframe, K: np.ndarray, size: tuple[int, i
             matcher(kf.feats, kf.feats, prior, size, **geo)
         if with_gaps or not uses_prior:   # the calls without a motion prior
             matcher(kf.feats, kf.feats, None, size, **geo)
-    if uses_prior and cfg.prior_gate > 0 and getattr(matcher, "gates_by_prior", False):
+    if uses_prior and _gates(matcher, cfg):
         gate_matches0(prior, np.full(len(kf.feats.kpts), -1), cfg.prior_gate, cfg.pad_to)
     return time.perf_counter() - t0
 
@@ -373,7 +378,7 @@ def track(seq: Sequence, matcher: Callable, cfg: TrackerConfig = TrackerConfig()
                                              gate=cfg.motion == "imu" and not gap)
             return ia, T, np.flatnonzero(inl_mask), won, 1e3 * (time.perf_counter() - t0)
 
-        gated = cfg.prior_gate > 0 and prior is not None and getattr(matcher, "gates_by_prior", False)
+        gated = prior is not None and _gates(matcher, cfg)
         t0 = time.perf_counter()
         m_all, m0 = m0, (gate_matches0(prior, m0, cfg.prior_gate, cfg.pad_to) if gated else m0)
         ms_gate = 1e3 * (time.perf_counter() - t0)
