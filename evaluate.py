@@ -68,9 +68,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     m.add_argument("--prior-noise", default="dataset,0.5/1,1/2,2/4",
                    help="prior qualities: 'dataset' (the pair's own IMU / perturbed-GT / noisy-H prior) and "
                         "ROT_DEG/TRANS_CM errors added to the GT pose; the first one is the main table's")
-    m.add_argument("--prior-covariance", action="store_true",
+    m.add_argument("--prior-covariance", action=argparse.BooleanOptionalAction, default=None,
                    help="at the ROT/TRANS levels the prior also states the error's covariance (per-keypoint widths, "
-                        "for models trained with train.py --prior-covariance); 'dataset' stays a point prior")
+                        "for models trained with train.py --prior-covariance); 'dataset' stays a point prior. "
+                        "Default: on when every --ckpt was trained with it (the shipped 'pretrained' was)")
     m.add_argument("--pose-estimator", default="ransac",
                    help="essential-matrix estimator: ransac (SuperGlue's protocol: OpenCV RANSAC, no refit) or "
                         "usac_accurate (OpenCV GC-RANSAC with local optimisation; faster, more accurate)")
@@ -96,11 +97,28 @@ def parse_args(argv=None) -> argparse.Namespace:
     return ap.parse_args(argv)
 
 
+def _all_trained_with_covariance(ckpts: list[str]) -> bool:
+    """--prior-covariance's default: whether every checkpoint records training with priors that
+    state their covariance (False without checkpoints; a path that is no checkpoint counts as
+    False here and is reported by the evaluation itself)."""
+    from jaxglue.checkpoint import trained_with_prior_covariance
+
+    def trained(c: str) -> bool:
+        try:
+            return trained_with_prior_covariance(c)
+        except ValueError:
+            return False
+
+    return bool(ckpts) and all(trained(c) for c in ckpts)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     from jaxglue.evaluation import EvalConfig, EvaluationError, evaluate_checkpoints, markdown_table, parse_noise_levels
 
     try:  # every flag is checked before any data is read
+        if args.prior_covariance is None:
+            args.prior_covariance = _all_trained_with_covariance(args.ckpt)
         cfg = EvalConfig(threshold=args.threshold, prior_gate=args.prior_gate, guided_radii=tuple(args.guided_radius),
                          prior_noise=tuple(parse_noise_levels(args.prior_noise)), gt_support_px=args.gt_support_px,
                          pose_estimator=args.pose_estimator, pose_repeats=args.pose_repeats, viz=args.viz,

@@ -33,10 +33,12 @@ FORMAT = 1
 META = "jaxglue.json"
 
 # weights that ship inside the package (jaxglue/weights/<name>/, a saved model folder each):
-# jaxglue.load(name) reads them; "pretrained" is the default model
+# jaxglue.load(name) reads them; "pretrained" is the default model: the recipe the cross-scene
+# runs chose (docs/cross_scene.md), trained on both rooms (sift-fast-syn). Until 2026-12-24 it
+# was sift-prior-l2 (4-px NMS keypoints, point priors), which stays loadable by that name.
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 PRETRAINED = {
-    "pretrained": "sift-prior-l2",
+    "pretrained": "sift-fast-syn",
     "sift-prior-l2": "sift-prior-l2",
     "orb-prior-l2": "orb-prior-l2",   # ORB-256 features (ORB-SLAM front ends)
     # SIFT raw top-N, a prior with a stated covariance, the prior also in the assignment scores
@@ -80,6 +82,16 @@ def model_folder(path: str | os.PathLike) -> Path:
             if (p / sub / META).is_file():
                 return p / sub
     return p
+
+
+def trained_with_prior_covariance(path: str | os.PathLike) -> bool:
+    """Whether the model that `path` names (as :func:`model_folder`) was trained with priors
+    that state their covariance (``train.py --prior-covariance``), as its saved training config
+    records. False for a model without that record (converted weights, older saves)."""
+    meta = read_metadata(model_folder(path))
+    configs = meta.get("extra", {}).get("configs")
+    data = configs.get("data") if isinstance(configs, dict) else None
+    return bool(isinstance(data, dict) and data.get("prior_covariance", False))
 
 
 def current_umask() -> int:

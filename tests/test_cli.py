@@ -56,3 +56,30 @@ def test_ctrl_c_during_start_up_exits_130_with_one_line(tmp_path):
         assert err.strip().splitlines() == ["interrupted (Ctrl-C) outside the training loop; every file on disk "
                                             "is complete"], (delay, err[-2000:])
         assert not (tmp_path / f"run{k}").exists()
+
+
+def test_prior_covariance_follows_what_the_model_was_trained_with(tmp_path):
+    """evaluate.py and the tracker state the prior's covariance by default exactly when the
+    model was trained with it (the shipped "pretrained" was, sift-prior-l2 was not); a flag
+    given either way wins."""
+    import importlib.util
+
+    from jaxglue.track.__main__ import prior_covariance_default
+
+    spec = importlib.util.spec_from_file_location("evaluate_cli", REPO / "evaluate.py")
+    ev = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ev)
+    assert ev._all_trained_with_covariance(["pretrained"])
+    assert ev._all_trained_with_covariance(["pretrained", "sift-cov-ap"])
+    assert not ev._all_trained_with_covariance(["pretrained", "sift-prior-l2"])
+    assert not ev._all_trained_with_covariance([])
+    assert not ev._all_trained_with_covariance([str(tmp_path / "missing")])   # reported by the run itself
+    assert ev.parse_args(["--ckpt", "pretrained"]).prior_covariance is None
+    assert ev.parse_args(["--ckpt", "pretrained", "--no-prior-covariance"]).prior_covariance is False
+
+    assert prior_covariance_default(None, "imu", ["jaxglue", "mnn"], "pretrained")
+    assert not prior_covariance_default(None, "imu", ["jaxglue"], "sift-prior-l2")
+    assert not prior_covariance_default(None, "imu", ["mnn", "guided7"], "pretrained")   # no model runs
+    assert not prior_covariance_default(None, "constant-velocity", ["jaxglue"], "pretrained")  # no covariance
+    assert prior_covariance_default(True, "imu", ["jaxglue"], "sift-prior-l2")
+    assert not prior_covariance_default(False, "imu", ["jaxglue"], "pretrained")

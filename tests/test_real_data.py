@@ -169,16 +169,22 @@ def test_refinement_on_real_tum_pairs_lowers_the_reprojection_error(tum_full):
 # ----------------------------------------------------------------------------- shipped weights
 
 def test_shipped_model_loads_and_fits_the_size_budget():
+    """"pretrained" is the cross-scene recipe trained on both rooms (sift-fast-syn); the model it
+    named before stays loadable as sift-prior-l2 (4-px NMS keypoints, point priors)."""
     from jaxglue import checkpoint
 
     folder = checkpoint.resolve("pretrained")
+    assert folder == checkpoint.resolve("sift-fast-syn")
     size = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
     assert size < 15e6, size
     params = jaxglue.load("pretrained")
     c = params.config
     assert (c.descriptor_dim, c.layers, c.attention, c.keypoint_scores) == (128, 2, "probabilistic", "ignored")
-    meta = checkpoint.read_metadata("pretrained")
-    assert meta["extra"]["configs"]["data"]["dataset"] == "tum,eth3d"  # what it was trained on
+    data = checkpoint.read_metadata("pretrained")["extra"]["configs"]["data"]
+    assert data["dataset"] == "tum,eth3d,synthetic" and data["nms_radius"] == 0.0  # raw keypoints, both rooms
+    assert checkpoint.trained_with_prior_covariance("pretrained")   # evaluate.py / the tracker follow this
+    old = checkpoint.read_metadata("sift-prior-l2")["extra"]["configs"]["data"]
+    assert old["dataset"] == "tum,eth3d" and not checkpoint.trained_with_prior_covariance("sift-prior-l2")
     with pytest.raises(ValueError, match="no checkpoint folder"):
         jaxglue.load("pretrained-nonexistent")
 
@@ -236,8 +242,9 @@ def _tum_sample_counts(shared_data, name: str, fcfg: FeatureConfig, pose_cov=Non
     return model, blind, mnn
 
 
-def test_shipped_model_matches_real_pairs_better_than_mutual_nn(shared_data):
-    model, blind, mnn = _tum_sample_counts(shared_data, "pretrained", FeatureConfig())
+def test_shipped_nms_model_matches_real_pairs_better_than_mutual_nn(shared_data):
+    """sift-prior-l2 ("pretrained" until 2026-12-24) on the 4-px NMS keypoints it was trained on."""
+    model, blind, mnn = _tum_sample_counts(shared_data, "sift-prior-l2", FeatureConfig())
     assert model.f1 > mnn.f1 and model.recall > mnn.recall, (model, mnn)
     assert blind.f1 > mnn.f1 and blind.precision > mnn.precision, (blind, mnn)
 

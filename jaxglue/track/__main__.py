@@ -60,9 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gyro-bias-dps", type=float, default=ImuModel.gyro_bias_dps, help="residual gyro bias, deg/s")
     p.add_argument("--velocity-error", type=float, default=ImuModel.velocity_error_mps,
                    help="velocity error of the IMU increment, m/s")
-    p.add_argument("--prior-covariance", action="store_true",
+    p.add_argument("--prior-covariance", action=argparse.BooleanOptionalAction, default=None,
                    help="state the IMU increment's covariance to the prior (per-keypoint widths; for models "
-                        "trained with --prior-covariance); motion 'imu' only")
+                        "trained with --prior-covariance); motion 'imu' only. Default: on with motion 'imu' when "
+                        "--ckpt was trained with it (the shipped 'pretrained' was) and a jaxglue matcher runs")
     p.add_argument("--imu-gap", action="append", default=[], metavar="START:END",
                    help="frames without a motion prior (an IMU drop-out); repeatable")
     p.add_argument("--min-inliers", type=int, default=d.min_inliers, help="fewer PnP inliers = lost")
@@ -85,6 +86,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="run folder (default: runs/track-<sequence>-<time>)")
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+def prior_covariance_default(flag: bool | None, motion: str, matchers: list[str], ckpt: str) -> bool:
+    """--prior-covariance as given, or by default what the model was trained with: on when the
+    motion model states a covariance ('imu'), a jaxglue matcher runs and `ckpt` records training
+    with priors that state theirs."""
+    if flag is not None:
+        return flag
+    from jaxglue.checkpoint import trained_with_prior_covariance
+    from jaxglue.track.matchers import NEEDS_MODEL
+
+    return motion == "imu" and any(n in NEEDS_MODEL for n in matchers) and trained_with_prior_covariance(ckpt)
 
 
 def main(argv=None) -> int:
@@ -123,6 +136,7 @@ def _run(args) -> int:
     bad = [m for m in names if m not in MATCHERS]
     if bad or not names:
         raise ValueError(f"--matchers: unknown {bad or names}; choose from {', '.join(MATCHERS)}")
+    args.prior_covariance = prior_covariance_default(args.prior_covariance, args.motion, names, args.ckpt)
     cfg = TrackerConfig(extractor=args.extractor, keypoints=args.keypoints, nms_radius=args.nms_radius,
                         motion=args.motion,
                         imu=ImuModel(gyro_bias_dps=args.gyro_bias_dps, velocity_error_mps=args.velocity_error,
