@@ -303,3 +303,21 @@ def test_two_passes_without_a_motion_estimate_beat_one_pass_and_mutual_nn(shared
     # an FP; on the 200 TUM test pairs under the standard protocol it is 88.1 vs 84.2)
     assert two.f1 > blind.f1 + 0.01 and two.recall > blind.recall + 0.05, (two, blind)
     assert two.f1 > mnn.f1 + 0.05, (two, mnn)
+
+
+def test_raw_sift_top_n_on_real_frames_is_every_detection_s_top_n(shared_data):
+    """extract(nms_radius=0) lets SIFT keep its top-N before describing; on real frames of both
+    rooms (many second orientations at equal response) it returns what describing every
+    detection and keeping the stable top-N returns, row for row."""
+    import cv2
+
+    for seq in (read_tum(shared_data / "tum_fr1_rpy")[0], read_eth3d(shared_data / "hololens_000")[0]):
+        for i in (0, len(seq) // 2):
+            img = seq.image(i)
+            kps, desc = cv2.SIFT_create().detectAndCompute(img, None)
+            pts = np.array([k.pt for k in kps], np.float32)
+            order = np.argsort(-np.array([k.response for k in kps], np.float32), kind="stable")[:512]
+            f = extract(img, FeatureConfig(nms_radius=0.0))
+            np.testing.assert_array_equal(f.kpts, pts[order])
+            np.testing.assert_allclose(f.desc, desc[order] / np.linalg.norm(desc[order], axis=1, keepdims=True),
+                                       atol=1e-6)

@@ -300,6 +300,7 @@ def test_features_sift_orb_nms_and_fill(seq):
     np.testing.assert_array_equal(f.kpts, np.array([k.pt for k in kept], np.float32))
     np.testing.assert_allclose(f.desc, ref / np.linalg.norm(ref, axis=1, keepdims=True), atol=1e-6)
     blank = np.full((480, 640), 100, np.uint8)
+    assert F.extract(blank, F.FeatureConfig(max_keypoints=64, nms_radius=0)).kpts.shape == (0, 2)
     f = F.extract(blank, F.FeatureConfig(max_keypoints=64, fill_random=True), np.random.default_rng(0))
     assert f.kpts.shape == (64, 2) and f.random.all() and np.all(f.scores == 0)
     f = F.extract(blank, F.FeatureConfig(max_keypoints=64))
@@ -308,6 +309,28 @@ def test_features_sift_orb_nms_and_fill(seq):
         F.FeatureConfig(extractor="akaze")
     with pytest.raises(ValueError, match="image: expected uint8"):
         F.extract(blank.astype(np.float32))
+
+
+def _sift_top_n_reference(img, n):
+    """The detector's raw top-n as every detection described, then the stable top-n by response."""
+    kps, desc = cv2.SIFT_create().detectAndCompute(img, None)
+    pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+    keep = F.nms(pts, np.array([k.response for k in kps], np.float32), 0.0, n)
+    return pts[keep], desc[keep] / np.linalg.norm(desc[keep], axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("n", [16, 100, 300, 5000])
+def test_raw_sift_top_n_lets_sift_keep_it_and_gives_the_same_rows(seq, n):
+    """Without NMS, extract() has SIFT keep its top-N before describing (fewer descriptors): the
+    same keypoints, descriptors and row order as describing every detection and keeping the
+    stable top-N by response (ties at the boundary, SIFT's second orientations, included); more
+    than it detects gives every detection."""
+    for i in (0, 5):
+        img = seq.image(i)
+        ref_pts, ref_desc = _sift_top_n_reference(img, n)
+        f = F.extract(img, F.FeatureConfig(max_keypoints=n, nms_radius=0))
+        np.testing.assert_array_equal(f.kpts, ref_pts)
+        np.testing.assert_allclose(f.desc, ref_desc, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------- pairs
