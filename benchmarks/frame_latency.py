@@ -6,7 +6,8 @@
 A front end keeps the previous frame A's keypoints; for each new frame B it runs:
 
 1. ``features``: ``jaxglue.features.extract(image_B)`` (OpenCV SIFT or ORB as the model's
-   descriptors need, ``--extractor``; top N after NMS) on the
+   descriptors need, ``--extractor``; top N after the NMS the model was trained with,
+   ``--nms-radius``; raw SIFT also as before 2026-12-24, every detection described) on the
    640x480 image (already decoded and undistorted: loading is timed apart as ``load``);
 2. ``prior``: ``jaxglue.prior_from_depth(kpts_A, kpts_B, depth_A, depth_B, K, K, T_AB)`` with
    T_AB from the motion estimate (here the GT pose of the TUM sample) -- eagerly, as users call
@@ -28,17 +29,28 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import jax
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from export_speed import cpu_bf16, cpu_name  # noqa: E402
 
 import jaxglue  # noqa: E402
+from jaxglue.checkpoint import model_folder, read_metadata  # noqa: E402
 from jaxglue.data.tum_format import read_tum_sequence  # noqa: E402
-from jaxglue.features import DESCRIPTOR_DIM, EXTRACTORS, FeatureConfig, extract  # noqa: E402
+from jaxglue.features import DESCRIPTOR_DIM, EXTRACTORS, FeatureConfig, extract, nms  # noqa: E402
 from jaxglue.geometry import relative_pose_from_world  # noqa: E402
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr1_rpy"
+
+
+def _trained_nms_radius(ckpt: str) -> float:
+    """The NMS radius (px) of the model's training features, as its saved config records; 4 (the
+    FeatureConfig default) where it records none."""
+    meta = read_metadata(model_folder(ckpt))
+    data = meta.get("extra", {}).get("configs", {}).get("data", {})
+    return float(data.get("nms_radius", FeatureConfig.nms_radius)) if isinstance(data, dict) else FeatureConfig.nms_radius
 
 
 def main() -> None:
@@ -51,6 +63,9 @@ def main() -> None:
     p.add_argument("--extractor", choices=EXTRACTORS,
                    help="features of the frames (default: the one whose descriptor size the model takes: "
                         "sift for sift-prior-l2, orb for orb-prior-l2)")
+    p.add_argument("--nms-radius", type=float, default=None,
+                   help="px (0 = the detector's raw top-N); default: what the model was trained with (0 for "
+                        "pretrained, 4 for sift-prior-l2)")
     p.add_argument("--gap", type=int, default=3, help="frames between A and B")
     p.add_argument("--repeats", type=int, default=15)
     p.add_argument("--compute-dtype", default="auto", choices=jaxglue.precision.CONFIG_DTYPES,
@@ -63,7 +78,8 @@ def main() -> None:
     seq = read_tum_sequence(a.data)
     params = jaxglue.load(a.ckpt).with_compute_dtype(a.compute_dtype)
     extractor = a.extractor or next(e for e, c in DESCRIPTOR_DIM.items() if c == params.config.descriptor_dim)
-    fcfg = FeatureConfig(extractor=extractor, max_keypoints=a.keypoints)
+    nms_radius = a.nms_radius if a.nms_radius is not None else _trained_nms_radius(a.ckpt)
+    fcfg = FeatureConfig(extractor=extractor, max_keypoints=a.keypoints, nms_radius=nms_radius)
     iA, iB = 0, a.gap
     size = seq.image_size
     img_A, img_B = seq.image(iA), seq.image(iB)
@@ -98,8 +114,17 @@ def main() -> None:
     def load():
         return seq.image(iB), seq.depth(iB)
 
+    def features_all_described():
+        # raw SIFT top-N as extract() did before 2026-12-24: every detection described, then the top N
+        kps, desc = cv2.SIFT_create().detectAndCompute(img_B, None)
+        keep = nms(np.array([k.pt for k in kps], np.float32).reshape(-1, 2),
+                   np.array([k.response for k in kps], np.float32), 0.0, a.keypoints)
+        return [kps[i] for i in keep], desc[keep]
+
     parts = {"load": load, "features": features, "prior": prior, "prior (jit)": prior_jitted,
              "match": match, "frame": frame}
+    if extractor == "sift" and nms_radius <= 0:
+        parts["features, every detection described"] = features_all_described
     first = {}
     for k, f in parts.items():  # warm-up; the first call includes compilation
         t = time.perf_counter()
@@ -114,18 +139,20 @@ def main() -> None:
     ms = {k: 1e3 * statistics.median(v) for k, v in times.items()}
     n_matches = int((match().matches0 >= 0).sum())
     print(f"CPU: {cpu_name()} ({cpu_bf16()}), {os.cpu_count()} cores; jax {jax.__version__}; "
-          f"{a.data.name} frames {iA} -> {iB}, {size[1]}x{size[0]}, {len(fA.kpts)} / {len(fB.kpts)} {extractor} keypoints, "
+          f"{a.data.name} frames {iA} -> {iB}, {size[1]}x{size[0]}, {len(fA.kpts)} / {len(fB.kpts)} {extractor} keypoints "
+          f"(NMS {nms_radius:g} px), "
           f"{a.ckpt} (L={params.config.layers}, Sinkhorn: at most {params.config.sinkhorn_iterations} iterations, stopped at tolerance {params.config.sinkhorn_tolerance:g}, "
           f"{jaxglue.precision.describe_compute_dtype(a.compute_dtype)}), {n_matches} matches; median of {a.repeats}, interleaved")
     total = ms["features"] + ms["prior"] + ms["match"]
     for k in parts:
         share = f"{100 * ms[k] / total:5.1f} % of features + prior + match" if k in ("features", "prior", "match") else ""
-        print(f"  {k:12s} {ms[k]:8.1f} ms   (first call {1e3 * first[k]:7.0f} ms)  {share}")
+        print(f"  {k:36s} {ms[k]:8.1f} ms   (first call {1e3 * first[k]:7.0f} ms)  {share}")
     print(f"  sum of parts {total:8.1f} ms; with the jitted prior {total - ms['prior'] + ms['prior (jit)']:.1f} ms")
     if a.out:
         with open(a.out, "w") as f:
             json.dump({"cpu": cpu_name(), "cpu_flags": cpu_bf16(), "ms": ms, "first_call_s": first,
-                       "keypoints": [len(fA.kpts), len(fB.kpts)], "extractor": extractor, "matches": n_matches,
+                       "keypoints": [len(fA.kpts), len(fB.kpts)], "extractor": extractor, "nms_radius": nms_radius,
+                       "matches": n_matches,
                        "compute_dtype": a.compute_dtype,
                        "compute_dtype_used": jaxglue.precision.resolve_compute_dtype(a.compute_dtype)}, f, indent=2)
 
