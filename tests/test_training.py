@@ -113,6 +113,8 @@ def test_bad_input(tmp_path, cache):
         DataConfig(synthetic_random_camera=1)
     with pytest.raises(ValueError, match="--synthetic-max-pairs.*does not include"):
         DataConfig(dataset="tum", synthetic_max_pairs=50)
+    with pytest.raises(ValueError, match="--texture-dir.*does not include"):   # not silently unused
+        DataConfig(dataset="tum,eth3d", synthetic_texture_dir="cache/photos")
     with pytest.raises(TrainingError, match="holds no run"):
         run(tmp_path, cache, "nothing", 1, resume=True)
 

@@ -44,7 +44,10 @@ DATASETS = ("synthetic", "eth3d", "tum", "interiornet", "hpatches", "homography"
 # DataConfig fields that only the synthetic world reads (field: its train.py flag); refused
 # when --dataset has no synthetic world, dropped when a model is scored on one without it
 SYNTHETIC_ONLY_FIELDS = {"synthetic_random_camera": "--synthetic-random-camera",
-                         "synthetic_max_pairs": "--synthetic-max-pairs"}
+                         "synthetic_max_pairs": "--synthetic-max-pairs",
+                         "synthetic_texture_dir": "--texture-dir",
+                         "synthetic_sequences": "--synthetic-sequences",
+                         "synthetic_duration_s": "--synthetic-duration"}
 
 
 @dataclasses.dataclass(frozen=True)
