@@ -21,26 +21,43 @@ DESCRIPTOR_DIM = {"sift": 128, "orb": 256}
 ORB_BORDER = 32  # ORB cannot describe keypoints closer than this to the border
 
 
+SIFT_CONTRAST_THRESHOLD = 0.04  # OpenCV's default contrastThreshold
+
+
 @dataclasses.dataclass(frozen=True)
 class FeatureConfig:
     extractor: str = "sift"
     max_keypoints: int = 512
     nms_radius: float = 4.0      # px; 0 disables
     fill_random: bool = False    # pad to exactly max_keypoints with random keypoints
+    # SIFT's contrastThreshold. The top N by response of a lower threshold's detections are
+    # the default's detections plus the next strongest, so a lower one fills frames where the
+    # default finds fewer than N (blur, low texture) and leaves the others alone
+    contrast_threshold: float = SIFT_CONTRAST_THRESHOLD
 
     def __post_init__(self):
         if self.extractor not in EXTRACTORS:
             raise ValueError(f"FeatureConfig.extractor: expected one of {EXTRACTORS}, got {self.extractor!r}")
         if self.max_keypoints < 1:
             raise ValueError(f"FeatureConfig.max_keypoints: expected >= 1, got {self.max_keypoints}")
+        c = self.contrast_threshold
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not (0 < c < 1):
+            raise ValueError(f"FeatureConfig.contrast_threshold: expected a number in (0, 1) (SIFT's "
+                             f"contrastThreshold, default {SIFT_CONTRAST_THRESHOLD}), got {c!r}")
+        if self.extractor != "sift" and c != SIFT_CONTRAST_THRESHOLD:
+            raise ValueError(f"FeatureConfig.contrast_threshold: a SIFT setting; extractor is {self.extractor!r}")
 
     @property
     def descriptor_dim(self) -> int:
         return DESCRIPTOR_DIM[self.extractor]
 
     def key(self) -> str:
-        """Short hash of the settings, for cache folder names."""
-        return hashlib.sha1(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:10]
+        """Short hash of the settings, for cache folder names (a setting at its default that
+        older versions did not have is left out, so their caches keep their names)."""
+        d = dataclasses.asdict(self)
+        if d["contrast_threshold"] == SIFT_CONTRAST_THRESHOLD:
+            del d["contrast_threshold"]
+        return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
 
 
 class Features(NamedTuple):
@@ -90,7 +107,7 @@ def nms(pts: np.ndarray, response: np.ndarray, radius: float, limit: int | None 
 
 def _detector(cfg: FeatureConfig):
     if cfg.extractor == "sift":
-        return cv2.SIFT_create()
+        return cv2.SIFT_create(contrastThreshold=float(cfg.contrast_threshold))
     return cv2.ORB_create(nfeatures=max(4 * cfg.max_keypoints, 2000), edgeThreshold=ORB_BORDER,
                           patchSize=31, fastThreshold=10)
 
@@ -111,12 +128,12 @@ def _unit_descriptors(desc, extractor: str) -> np.ndarray:
     return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-6)
 
 
-def _sift_top_n(image: np.ndarray, n: int):
-    """cv2.SIFT_create(n).detectAndCompute(image), its keypoints (and descriptor rows) put back
+def _sift_top_n(image: np.ndarray, n: int, contrast_threshold: float = SIFT_CONTRAST_THRESHOLD):
+    """cv2.SIFT_create(n, contrastThreshold=...).detectAndCompute(image), its keypoints (and descriptor rows) put back
     in the order SIFT lists all its detections (x, then y, then size descending, then angle:
     OpenCV's de-duplication sort), which ``retainBest`` shuffles. The stable top-N by response
     taken from that order is then the one taken from every detection, ties included."""
-    kps, desc = cv2.SIFT_create(n).detectAndCompute(image, None)
+    kps, desc = cv2.SIFT_create(n, contrastThreshold=float(contrast_threshold)).detectAndCompute(image, None)
     if not kps:
         return kps, desc
     x, y = np.array([k.pt for k in kps], np.float32).T
@@ -142,7 +159,7 @@ def extract(image: np.ndarray, cfg: FeatureConfig = FeatureConfig(),
         # the top-N by response is all that is kept: SIFT keeps it itself before describing
         # (about 2.5x fewer descriptors on a 640x480 frame, ~20 % of the extraction time);
         # the same keypoints and descriptors in the same order as describing every detection
-        kps, desc_all = _sift_top_n(image, cfg.max_keypoints)
+        kps, desc_all = _sift_top_n(image, cfg.max_keypoints, cfg.contrast_threshold)
     elif cfg.extractor == "sift":
         # one scale-space pyramid: describing every detection costs less than compute()
         # building the pyramid again for the kept ones (the descriptors are identical)

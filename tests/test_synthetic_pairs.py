@@ -333,6 +333,32 @@ def test_raw_sift_top_n_lets_sift_keep_it_and_gives_the_same_rows(seq, n):
         np.testing.assert_allclose(f.desc, ref_desc, atol=1e-6)
 
 
+def test_a_lower_sift_contrast_threshold_fills_blurred_frames_and_keeps_textured_ones(seq):
+    """FeatureConfig.contrast_threshold: where the default finds at least N, a lower threshold
+    gives the same top-N rows; where it finds fewer (a blurred frame), the lower one returns
+    them all plus the next strongest, up to N."""
+    raw = F.FeatureConfig(max_keypoints=100, nms_radius=0)
+    low = dataclasses.replace(raw, contrast_threshold=0.01)
+    img = seq.image(0)
+    a, b = F.extract(img, raw), F.extract(img, low)
+    assert len(a.kpts) == 100
+    np.testing.assert_array_equal(a.kpts, b.kpts)
+    np.testing.assert_array_equal(a.desc, b.desc)
+    blurred = cv2.GaussianBlur(img, (0, 0), 4.0)
+    full = dataclasses.replace(raw, max_keypoints=2000)
+    a, b = F.extract(blurred, full), F.extract(blurred, dataclasses.replace(full, contrast_threshold=0.005))
+    assert 0 < len(a.kpts) < len(b.kpts)
+    assert {tuple(p) for p in a.kpts.tolist()} <= {tuple(p) for p in b.kpts.tolist()}
+    # the cache name of the default settings is the one older versions gave them
+    assert F.FeatureConfig().key() == F.FeatureConfig(contrast_threshold=0.04).key() == "47cd6a548d"
+    assert low.key() != raw.key()
+    for bad in (0, 1.0, -0.1, True, "0.02"):
+        with pytest.raises(ValueError, match="FeatureConfig.contrast_threshold"):
+            F.FeatureConfig(contrast_threshold=bad)
+    with pytest.raises(ValueError, match="contrast_threshold: a SIFT setting"):
+        F.FeatureConfig(extractor="orb", contrast_threshold=0.01)
+
+
 # ----------------------------------------------------------------------------- pairs
 
 def test_overlap_score(seq):

@@ -331,6 +331,9 @@ def test_cli_writes_a_run_folder_and_refuses_a_foreign_one(syn_dir, tmp_path, ca
     assert track_main(["--dataset", "eth3d", "--data-root", str(syn_dir), "--matchers", "jaxglue", "--prior-gate", "-1",
                        "--out", str(tmp_path / "z"), "--no-progress"]) == 2
     assert "TrackerConfig.prior_gate" in capsys.readouterr().err
+    assert track_main(["--dataset", "eth3d", "--data-root", str(syn_dir), "--matchers", "mnn", "--sift-contrast", "0",
+                       "--out", str(tmp_path / "c"), "--no-progress"]) == 2
+    assert "contrast_threshold" in capsys.readouterr().err
 
 
 def test_tracker_on_real_tum_frames(shared_data):

@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "every match where that leaves the frame lost; 0 = off (default)")
     p.add_argument("--extractor", choices=("sift", "orb"), default=d.extractor)
     p.add_argument("--keypoints", type=int, default=d.keypoints)
+    p.add_argument("--sift-contrast", type=float, default=d.contrast_threshold,
+                   help="SIFT's contrastThreshold: lower fills blurred frames up to --keypoints and leaves the top "
+                        "--keypoints of textured ones as they are (default: OpenCV's)")
     p.add_argument("--nms-radius", type=float, default=d.nms_radius,
                    help="px; 0 = the detector's raw top-N (what the standard protocol scores); the shipped SIFT "
                         "model was trained on 4")
@@ -138,6 +141,7 @@ def _run(args) -> int:
         raise ValueError(f"--matchers: unknown {bad or names}; choose from {', '.join(MATCHERS)}")
     args.prior_covariance = prior_covariance_default(args.prior_covariance, args.motion, names, args.ckpt)
     cfg = TrackerConfig(extractor=args.extractor, keypoints=args.keypoints, nms_radius=args.nms_radius,
+                        contrast_threshold=args.sift_contrast,
                         motion=args.motion,
                         imu=ImuModel(gyro_bias_dps=args.gyro_bias_dps, velocity_error_mps=args.velocity_error,
                                      seed=args.seed),

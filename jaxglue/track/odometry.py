@@ -34,7 +34,7 @@ import jax
 import numpy as np
 
 from jaxglue.data.common import DataError, Sequence
-from jaxglue.features import FeatureConfig, Features, extract
+from jaxglue.features import SIFT_CONTRAST_THRESHOLD, FeatureConfig, Features, extract
 from jaxglue.padding import bucket_size
 from jaxglue.prior import Prior, gate_matches, pad_prior, prior_from_depth
 from jaxglue.track.motion import ImuModel, keyframe_pose_covariance, make_motion
@@ -80,6 +80,9 @@ class TrackerConfig:
     extractor: str = "sift"
     keypoints: int = 512
     nms_radius: float = 0.0            # px; 0 = the detector's raw top-N, as users pass them
+    # SIFT's contrastThreshold (FeatureConfig.contrast_threshold): lower keeps the same top-N on
+    # textured frames and fills blurred ones, where the default finds a fraction of N
+    contrast_threshold: float = SIFT_CONTRAST_THRESHOLD
     motion: str = "imu"                # "imu" (GT increment + IMU-model error) | "constant-velocity"
     imu: ImuModel = ImuModel()
     step: int = 1                      # track every step-th frame
@@ -131,6 +134,7 @@ class TrackerConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (name == "ransac_px" and v == 0):
                 raise ValueError(f"TrackerConfig.{name}: expected a finite number >= 0 (> 0 for ransac_px), got {v!r}")
+        self.features   # FeatureConfig checks its own fields (contrast_threshold: SIFT only, in (0, 1))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -149,7 +153,8 @@ class TrackerConfig:
 
     @property
     def features(self) -> FeatureConfig:
-        return FeatureConfig(extractor=self.extractor, max_keypoints=self.keypoints, nms_radius=float(self.nms_radius))
+        return FeatureConfig(extractor=self.extractor, max_keypoints=self.keypoints, nms_radius=float(self.nms_radius),
+                             contrast_threshold=self.contrast_threshold)
 
 
 class FeatureStore:
