@@ -34,6 +34,10 @@ class FeatureConfig:
     # the default's detections plus the next strongest, so a lower one fills frames where the
     # default finds fewer than N (blur, low texture) and leaves the others alone
     contrast_threshold: float = SIFT_CONTRAST_THRESHOLD
+    # when contrast_threshold leaves fewer than max_keypoints, detect again at this lower
+    # threshold and keep its top N (0 = off). Frames with enough keypoints keep exactly the
+    # features of contrast_threshold and its cost; the others cost a second detection
+    fill_contrast_threshold: float = 0.0
 
     def __post_init__(self):
         if self.extractor not in EXTRACTORS:
@@ -46,6 +50,12 @@ class FeatureConfig:
                              f"contrastThreshold, default {SIFT_CONTRAST_THRESHOLD}), got {c!r}")
         if self.extractor != "sift" and c != SIFT_CONTRAST_THRESHOLD:
             raise ValueError(f"FeatureConfig.contrast_threshold: a SIFT setting; extractor is {self.extractor!r}")
+        f = self.fill_contrast_threshold
+        if isinstance(f, bool) or not isinstance(f, (int, float)) or not (f == 0 or 0 < f < c):
+            raise ValueError(f"FeatureConfig.fill_contrast_threshold: expected 0 (off) or a number in (0, "
+                             f"contrast_threshold = {c}), got {f!r}")
+        if self.extractor != "sift" and f:
+            raise ValueError(f"FeatureConfig.fill_contrast_threshold: a SIFT setting; extractor is {self.extractor!r}")
 
     @property
     def descriptor_dim(self) -> int:
@@ -55,8 +65,9 @@ class FeatureConfig:
         """Short hash of the settings, for cache folder names (a setting at its default that
         older versions did not have is left out, so their caches keep their names)."""
         d = dataclasses.asdict(self)
-        if d["contrast_threshold"] == SIFT_CONTRAST_THRESHOLD:
-            del d["contrast_threshold"]
+        for name, default in (("contrast_threshold", SIFT_CONTRAST_THRESHOLD), ("fill_contrast_threshold", 0.0)):
+            if d[name] == default:
+                del d[name]
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
 
 
@@ -143,18 +154,9 @@ def _sift_top_n(image: np.ndarray, n: int, contrast_threshold: float = SIFT_CONT
     return [kps[i] for i in order], desc[order]
 
 
-def extract(image: np.ndarray, cfg: FeatureConfig = FeatureConfig(),
-            rng: np.random.Generator | None = None) -> Features:
-    """Detect and describe keypoints of a uint8 image ([H, W] gray or [H, W, 3] BGR)."""
-    if image is None or image.ndim not in (2, 3) or image.size == 0:
-        raise ValueError(f"image: expected a non-empty [H, W] or [H, W, 3] array, got "
-                         f"{None if image is None else image.shape}")
-    if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    if image.dtype != np.uint8:
-        raise ValueError(f"image: expected uint8, got {image.dtype}")
-    H, W = image.shape
-    det = _detector(cfg)
+def _detect_and_keep(image: np.ndarray, cfg: FeatureConfig, det):
+    """Keypoints (cv2.KeyPoint list) and unit descriptors [N, C] of the top max_keypoints after
+    NMS, in the order extract() returns them."""
     if cfg.extractor == "sift" and cfg.nms_radius <= 0:
         # the top-N by response is all that is kept: SIFT keeps it itself before describing
         # (about 2.5x fewer descriptors on a 640x480 frame, ~20 % of the extraction time);
@@ -171,9 +173,27 @@ def extract(image: np.ndarray, cfg: FeatureConfig = FeatureConfig(),
     keep = nms(pts, resp, cfg.nms_radius, cfg.max_keypoints)
     kps = [kps[i] for i in keep]
     if desc_all is not None:
-        desc = _unit_descriptors(desc_all[keep], cfg.extractor)
-    else:
-        kps, desc = _describe(det, image, kps, cfg.extractor)
+        return kps, _unit_descriptors(desc_all[keep], cfg.extractor)
+    return _describe(det, image, kps, cfg.extractor)
+
+
+def extract(image: np.ndarray, cfg: FeatureConfig = FeatureConfig(),
+            rng: np.random.Generator | None = None) -> Features:
+    """Detect and describe keypoints of a uint8 image ([H, W] gray or [H, W, 3] BGR)."""
+    if image is None or image.ndim not in (2, 3) or image.size == 0:
+        raise ValueError(f"image: expected a non-empty [H, W] or [H, W, 3] array, got "
+                         f"{None if image is None else image.shape}")
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.dtype != np.uint8:
+        raise ValueError(f"image: expected uint8, got {image.dtype}")
+    H, W = image.shape
+    det = _detector(cfg)
+    kps, desc = _detect_and_keep(image, cfg, det)
+    if cfg.fill_contrast_threshold and len(kps) < cfg.max_keypoints:
+        # too few at the usual threshold (blur, low texture): the frame's top N at the lower one
+        low = dataclasses.replace(cfg, contrast_threshold=cfg.fill_contrast_threshold, fill_contrast_threshold=0.0)
+        kps, desc = _detect_and_keep(image, low, _detector(low))
     pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
     resp = np.array([k.response for k in kps], np.float32)
     scores = resp / resp.max() if len(resp) and resp.max() > 0 else np.ones_like(resp)

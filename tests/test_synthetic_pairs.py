@@ -359,6 +359,31 @@ def test_a_lower_sift_contrast_threshold_fills_blurred_frames_and_keeps_textured
         F.FeatureConfig(extractor="orb", contrast_threshold=0.01)
 
 
+def test_fill_contrast_threshold_detects_again_only_where_too_few_were_found(seq):
+    """FeatureConfig.fill_contrast_threshold: a frame with max_keypoints at the usual threshold
+    keeps exactly those features; one with fewer gets exactly the lower threshold's."""
+    for nms_radius in (0.0, 4.0):
+        usual = F.FeatureConfig(max_keypoints=100, nms_radius=nms_radius)
+        fill = dataclasses.replace(usual, fill_contrast_threshold=0.005)
+        low = dataclasses.replace(usual, contrast_threshold=0.005)
+        sharp, blurred = seq.image(0), cv2.GaussianBlur(seq.image(0), (0, 0), 6.0)
+        a, b = F.extract(sharp, usual), F.extract(sharp, fill)
+        assert len(a.kpts) == 100
+        np.testing.assert_array_equal(a.kpts, b.kpts)
+        np.testing.assert_array_equal(a.desc, b.desc)
+        many = [dataclasses.replace(x, max_keypoints=2000) for x in (usual, fill, low)]
+        a, b, c = (F.extract(blurred, x) for x in many)
+        assert len(a.kpts) < 2000 and len(b.kpts) > len(a.kpts), (len(a.kpts), len(b.kpts))
+        np.testing.assert_array_equal(b.kpts, c.kpts)
+        np.testing.assert_array_equal(b.desc, c.desc)
+    assert fill.key() != usual.key() and F.FeatureConfig(fill_contrast_threshold=0.0).key() == "47cd6a548d"
+    for bad in (0.04, 0.05, -0.01, True):
+        with pytest.raises(ValueError, match="FeatureConfig.fill_contrast_threshold"):
+            F.FeatureConfig(fill_contrast_threshold=bad)
+    with pytest.raises(ValueError, match="fill_contrast_threshold: a SIFT setting"):
+        F.FeatureConfig(extractor="orb", fill_contrast_threshold=0.01)
+
+
 # ----------------------------------------------------------------------------- pairs
 
 def test_overlap_score(seq):

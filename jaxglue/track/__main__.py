@@ -54,6 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sift-contrast", type=float, default=d.contrast_threshold,
                    help="SIFT's contrastThreshold: lower fills blurred frames up to --keypoints and leaves the top "
                         "--keypoints of textured ones as they are (default: OpenCV's)")
+    p.add_argument("--sift-fill-contrast", type=float, default=d.fill_contrast_threshold,
+                   help="a frame with fewer than --keypoints SIFT keypoints at --sift-contrast is detected again at "
+                        "this lower contrastThreshold (blurred frames; 0.01 is a good value); frames with enough "
+                        "keep their features and cost. 0 = off (default)")
     p.add_argument("--nms-radius", type=float, default=d.nms_radius,
                    help="px; 0 = the detector's raw top-N (what the standard protocol scores); the shipped SIFT "
                         "model was trained on 4")
@@ -141,7 +145,7 @@ def _run(args) -> int:
         raise ValueError(f"--matchers: unknown {bad or names}; choose from {', '.join(MATCHERS)}")
     args.prior_covariance = prior_covariance_default(args.prior_covariance, args.motion, names, args.ckpt)
     cfg = TrackerConfig(extractor=args.extractor, keypoints=args.keypoints, nms_radius=args.nms_radius,
-                        contrast_threshold=args.sift_contrast,
+                        contrast_threshold=args.sift_contrast, fill_contrast_threshold=args.sift_fill_contrast,
                         motion=args.motion,
                         imu=ImuModel(gyro_bias_dps=args.gyro_bias_dps, velocity_error_mps=args.velocity_error,
                                      seed=args.seed),

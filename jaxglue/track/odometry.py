@@ -83,6 +83,9 @@ class TrackerConfig:
     # SIFT's contrastThreshold (FeatureConfig.contrast_threshold): lower keeps the same top-N on
     # textured frames and fills blurred ones, where the default finds a fraction of N
     contrast_threshold: float = SIFT_CONTRAST_THRESHOLD
+    # FeatureConfig.fill_contrast_threshold: frames with fewer than `keypoints` at
+    # contrast_threshold are detected again at this lower one (0 = off)
+    fill_contrast_threshold: float = 0.0
     motion: str = "imu"                # "imu" (GT increment + IMU-model error) | "constant-velocity"
     imu: ImuModel = ImuModel()
     step: int = 1                      # track every step-th frame
@@ -154,7 +157,8 @@ class TrackerConfig:
     @property
     def features(self) -> FeatureConfig:
         return FeatureConfig(extractor=self.extractor, max_keypoints=self.keypoints, nms_radius=float(self.nms_radius),
-                             contrast_threshold=self.contrast_threshold)
+                             contrast_threshold=self.contrast_threshold,
+                             fill_contrast_threshold=self.fill_contrast_threshold)
 
 
 class FeatureStore:
