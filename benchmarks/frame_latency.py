@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from export_speed import cpu_bf16, cpu_name  # noqa: E402
 
 import jaxglue  # noqa: E402
-from jaxglue.checkpoint import model_folder, read_metadata  # noqa: E402
+from jaxglue.checkpoint import training_data_config  # noqa: E402
 from jaxglue.data.tum_format import read_tum_sequence  # noqa: E402
 from jaxglue.features import DESCRIPTOR_DIM, EXTRACTORS, FeatureConfig, extract, nms  # noqa: E402
 from jaxglue.geometry import relative_pose_from_world  # noqa: E402
@@ -48,9 +48,7 @@ DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr
 def _trained_nms_radius(ckpt: str) -> float:
     """The NMS radius (px) of the model's training features, as its saved config records; 4 (the
     FeatureConfig default) where it records none."""
-    meta = read_metadata(model_folder(ckpt))
-    data = meta.get("extra", {}).get("configs", {}).get("data", {})
-    return float(data.get("nms_radius", FeatureConfig.nms_radius)) if isinstance(data, dict) else FeatureConfig.nms_radius
+    return float(training_data_config(ckpt).get("nms_radius", FeatureConfig.nms_radius))
 
 
 def main() -> None:

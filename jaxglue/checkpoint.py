@@ -84,14 +84,20 @@ def model_folder(path: str | os.PathLike) -> Path:
     return p
 
 
-def trained_with_prior_covariance(path: str | os.PathLike) -> bool:
-    """Whether the model that `path` names (as :func:`model_folder`) was trained with priors
-    that state their covariance (``train.py --prior-covariance``), as its saved training config
-    records. False for a model without that record (converted weights, older saves)."""
+def training_data_config(path: str | os.PathLike) -> dict:
+    """The data settings (``DataConfig`` as saved) the model that `path` names (as
+    :func:`model_folder`) was trained with; {} for a model without that record (converted
+    weights, older saves)."""
     meta = read_metadata(model_folder(path))
     configs = meta.get("extra", {}).get("configs")
     data = configs.get("data") if isinstance(configs, dict) else None
-    return bool(isinstance(data, dict) and data.get("prior_covariance", False))
+    return data if isinstance(data, dict) else {}
+
+
+def trained_with_prior_covariance(path: str | os.PathLike) -> bool:
+    """Whether the model that `path` names was trained with priors that state their covariance
+    (``train.py --prior-covariance``), as its saved training config records."""
+    return bool(training_data_config(path).get("prior_covariance", False))
 
 
 def current_umask() -> int:

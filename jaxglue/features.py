@@ -30,9 +30,9 @@ class FeatureConfig:
     max_keypoints: int = 512
     nms_radius: float = 4.0      # px; 0 disables
     fill_random: bool = False    # pad to exactly max_keypoints with random keypoints
-    # SIFT's contrastThreshold. The top N by response of a lower threshold's detections are
-    # the default's detections plus the next strongest, so a lower one fills frames where the
-    # default finds fewer than N (blur, low texture) and leaves the others alone
+    # SIFT's contrastThreshold. A lower one fills frames where the default finds fewer than N
+    # (blur, low texture) with the next strongest; on textured frames its top N is nearly always
+    # the default's (261 of 267 real frames: SIFT's pre-threshold lets a few other extrema in)
     contrast_threshold: float = SIFT_CONTRAST_THRESHOLD
     # when contrast_threshold leaves fewer than max_keypoints, detect again at this lower
     # threshold and keep its top N (0 = off). Frames with enough keypoints keep exactly the
