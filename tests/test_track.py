@@ -457,6 +457,25 @@ def test_pose_jacobian_agrees_with_central_differences(rng):
     np.testing.assert_allclose(J, num, rtol=1e-4, atol=1e-3)
 
 
+def test_a_settled_inlier_set_is_polished_once_and_gives_what_its_own_lm_gives(rng):
+    from jaxglue.track.pose import PoseConfig, _polish
+
+    # noisy inliers, so the LM minimum is not the true motion and each start must find it
+    X_kf, X_new, uv_kf, uv_new, K, T = _pose_scene(rng, 120, 40)
+    uv_new[:120] += rng.normal(0, 0.7, (120, 2))
+    uv_kf[:120] += rng.normal(0, 0.7, (120, 2))
+    cfg = PoseConfig()
+    starts = [_perturbed(T, 0.3, 0.006, rng) for _ in range(3)]
+    alone = [_polish(S, X_kf, X_new, uv_kf, uv_new, K, cfg) for S in starts]
+    settled: dict = {}
+    shared = [_polish(S, X_kf, X_new, uv_kf, uv_new, K, cfg, settled=settled) for S in starts]
+    assert len(settled) == 1                                   # one inlier set, polished once
+    for (Ta, fa, ra), (Ts, fs, rs) in zip(alone, shared):
+        assert np.array_equal(fa, fs) and np.array_equal(ra, rs) and fa[:120].sum() > 100
+        np.testing.assert_allclose(Ts, Ta, atol=1e-8)         # the same minimum from every start
+    assert not np.allclose(alone[0][0], T, atol=1e-6)         # (the noise moved it off the truth)
+
+
 def test_the_imu_gate_rejects_a_self_consistent_wrong_pose(rng):
     from jaxglue.track.pose import deviation, estimate_pose
 

@@ -59,8 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "this lower contrastThreshold (blurred frames; 0.01 is a good value); frames with enough "
                         "keep their features and cost. 0 = off (default)")
     p.add_argument("--nms-radius", type=float, default=d.nms_radius,
-                   help="px; 0 = the detector's raw top-N (what the standard protocol scores); the shipped SIFT "
-                        "model was trained on 4")
+                   help="px; 0 = the detector's raw top-N (what the standard protocol scores and the pretrained "
+                        "model was trained on; sift-prior-l2 was trained on 4)")
     p.add_argument("--motion", choices=("imu", "constant-velocity"), default=d.motion,
                    help="the tracker's motion prediction: imu = GT increment + IMU-model error (below); "
                         "constant-velocity = the last estimated motion again")

@@ -46,13 +46,21 @@ class PoseConfig:
     gate_m: float = 0.15
 
 
+def _focal(K: np.ndarray) -> np.ndarray:
+    return np.array([K[0, 0], K[1, 1]])
+
+
 def project(T: np.ndarray, X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(pixels [M, 2], in front [M] bool) of points X [M, 3] moved by T [4, 4] into a camera K.
     Points behind the camera, or NaN, are not in front (their pixels are meaningless)."""
-    Xc = X @ T[:3, :3].T + T[:3, 3]
-    z = Xc[:, 2]
+    return _pixels(X @ T[:3, :3].T + T[:3, 3], K)
+
+
+def _pixels(P: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pixels [M, 2], in front [M] bool) of camera points P [M, 3]."""
+    z = P[:, 2]
     front = np.isfinite(z) & (z > 1e-6)
-    uv = Xc[:, :2] / np.where(front, z, 1.0)[:, None] * K[[0, 1], [0, 1]] + K[:2, 2]
+    uv = P[:, :2] / np.where(front, z, 1.0)[:, None] * _focal(K) + K[:2, 2]
     return uv, front
 
 
@@ -69,10 +77,10 @@ def inlier_masks(T: np.ndarray, X_kf: np.ndarray, X_new: np.ndarray, uv_kf: np.n
     within `px` of uv_new under T, and its new-frame point into the keyframe within `px` of
     uv_kf under T^-1."""
     uv_f, ok_f = project(T, X_kf, K)
-    uv_b, ok_b = project(_inverse(T), X_new, K)
+    uv_b, ok_b = _pixels((X_new - T[:3, 3]) @ T[:3, :3], K)      # T^-1 without forming it
     with np.errstate(invalid="ignore"):
-        fwd = ok_f & (np.linalg.norm(uv_f - uv_new, axis=1) < px)
-        rev = ok_b & (np.linalg.norm(uv_b - uv_kf, axis=1) < px)
+        fwd = ok_f & (np.einsum("ij,ij->i", uv_f - uv_new, uv_f - uv_new) < px * px)
+        rev = ok_b & (np.einsum("ij,ij->i", uv_b - uv_kf, uv_b - uv_kf) < px * px)
     return fwd, rev
 
 
@@ -84,27 +92,49 @@ def _se3_update(xi: np.ndarray, T: np.ndarray) -> np.ndarray:
     return D @ T
 
 
+def _camera_points(T: np.ndarray, X_f: np.ndarray, X_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(p [F, 3] = T X_f in the new camera, q [B, 3] = T^-1 X_b in the keyframe camera)."""
+    R, t = T[:3, :3], T[:3, 3]
+    return X_f @ R.T + t, (X_b - t) @ R
+
+
+def _stacked_residuals(p, q, uv_f, uv_b, K) -> np.ndarray:
+    """[2F + 2B] reprojection residuals (px) of camera points p, q: u, v per point, forward first."""
+    return np.concatenate([(_pixels(p, K)[0] - uv_f).ravel(), (_pixels(q, K)[0] - uv_b).ravel()])
+
+
 def _residuals(T, X_f, uv_f, X_b, uv_b, K) -> np.ndarray:
-    r_f = project(T, X_f, K)[0] - uv_f
-    r_b = project(_inverse(T), X_b, K)[0] - uv_b
-    return np.concatenate([r_f.ravel(), r_b.ravel()])
+    return _stacked_residuals(*_camera_points(T, X_f, X_b), uv_f, uv_b, K)
 
 
-def _skew(P: np.ndarray) -> np.ndarray:
-    """[n, 3, 3] cross-product matrices of P [n, 3]."""
-    S = np.zeros((len(P), 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -P[:, 2], P[:, 1], -P[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = P[:, 2], -P[:, 1], P[:, 0]
-    return S
+def _jacobian(R: np.ndarray, p: np.ndarray, q: np.ndarray, X_b: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """[2F + 2B, 6] residual derivative from the camera points (see :func:`pose_jacobian`).
 
-
-def _dproj(P: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """[n, 2, 3] derivative of the pinhole projection at camera points P [n, 3]."""
-    x, y, z = P[:, 0], P[:, 1], P[:, 2]
-    D = np.zeros((len(P), 2, 3))
-    D[:, 0, 0], D[:, 0, 2] = K[0, 0] / z, -K[0, 0] * x / z**2
-    D[:, 1, 1], D[:, 1, 2] = K[1, 1] / z, -K[1, 1] * y / z**2
-    return D
+    Closed form per row: with a = d(pixel coordinate)/d(point), the forward row is
+    (p x a, a) and the reverse row, with b = a R^T, is (b x X_b, -b)."""
+    fx, fy = K[0, 0], K[1, 1]
+    F, B = len(p), len(q)
+    J = np.empty((2 * F + 2 * B, 6))
+    iz = 1.0 / p[:, 2]
+    Jf = J[:2 * F].reshape(F, 2, 6)
+    # u row: a = (fx/z, 0, -fx x/z^2); v row: a = (0, fy/z, -fy y/z^2)
+    au0, au2 = fx * iz, -fx * p[:, 0] * iz * iz
+    av1, av2 = fy * iz, -fy * p[:, 1] * iz * iz
+    px_, py_, pz_ = p[:, 0], p[:, 1], p[:, 2]
+    Jf[:, 0, 0], Jf[:, 0, 1], Jf[:, 0, 2] = py_ * au2, pz_ * au0 - px_ * au2, -py_ * au0
+    Jf[:, 0, 3], Jf[:, 0, 4], Jf[:, 0, 5] = au0, 0.0, au2
+    Jf[:, 1, 0], Jf[:, 1, 1], Jf[:, 1, 2] = py_ * av2 - pz_ * av1, -px_ * av2, px_ * av1
+    Jf[:, 1, 3], Jf[:, 1, 4], Jf[:, 1, 5] = 0.0, av1, av2
+    iz = 1.0 / q[:, 2]
+    bu = np.outer(fx * iz, R[:, 0]) + np.outer(-fx * q[:, 0] * iz * iz, R[:, 2])      # [B, 3]
+    bv = np.outer(fy * iz, R[:, 1]) + np.outer(-fy * q[:, 1] * iz * iz, R[:, 2])
+    Jb = J[2 * F:].reshape(B, 2, 6)
+    for row, b in ((0, bu), (1, bv)):
+        Jb[:, row, 0] = b[:, 1] * X_b[:, 2] - b[:, 2] * X_b[:, 1]
+        Jb[:, row, 1] = b[:, 2] * X_b[:, 0] - b[:, 0] * X_b[:, 2]
+        Jb[:, row, 2] = b[:, 0] * X_b[:, 1] - b[:, 1] * X_b[:, 0]
+        Jb[:, row, 3:] = -b
+    return J
 
 
 def pose_jacobian(T: np.ndarray, X_f: np.ndarray, X_b: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -113,14 +143,8 @@ def pose_jacobian(T: np.ndarray, X_f: np.ndarray, X_b: np.ndarray, K: np.ndarray
 
     Forward: p = R X + t moves to p + w x p + v.  Reverse: q = R^T (Y - t) moves, to first
     order, to q + R^T ([Y]x w - v)."""
-    R, t = T[:3, :3], T[:3, 3]
-    p = X_f @ R.T + t
-    dp = np.concatenate([-_skew(p), np.broadcast_to(np.eye(3), (len(p), 3, 3))], 2)       # [F, 3, 6]
-    q = (X_b - t) @ R
-    dq = np.concatenate([R.T @ _skew(X_b), np.broadcast_to(-R.T, (len(q), 3, 3))], 2)     # [B, 3, 6]
-    J_f = (_dproj(p, K) @ dp).reshape(-1, 6)
-    J_b = (_dproj(q, K) @ dq).reshape(-1, 6)
-    return np.concatenate([J_f, J_b])
+    p, q = _camera_points(T, X_f, X_b)
+    return _jacobian(T[:3, :3], p, q, X_b, K)
 
 
 def refine_pose(T: np.ndarray, X_f: np.ndarray, uv_f: np.ndarray, X_b: np.ndarray, uv_b: np.ndarray,
@@ -129,20 +153,23 @@ def refine_pose(T: np.ndarray, X_f: np.ndarray, uv_f: np.ndarray, X_b: np.ndarra
     uv_f [F, 2] new pixels) and the reverse pairs (X_b [B, 3] new-frame points, uv_b [B, 2]
     keyframe pixels), minimising the summed squared reprojection error in px^2."""
     lam = 1e-3
-    r = _residuals(T, X_f, uv_f, X_b, uv_b, K)
+    p, q = _camera_points(T, X_f, X_b)
+    r = _stacked_residuals(p, q, uv_f, uv_b, K)
     cost = float(r @ r)
     for _ in range(iterations):
-        J = pose_jacobian(T, X_f, X_b, K)
+        J = _jacobian(T[:3, :3], p, q, X_b, K)     # p, q: the camera points at the current T
         A, g = J.T @ J, J.T @ r
+        damp = np.diag(np.diag(A) + 1e-9)
         improved = False
         while lam < 1e8:
-            step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-9), -g)
+            step = np.linalg.solve(A + lam * damp, -g)
             T_new = _se3_update(step, T)
-            r_new = _residuals(T_new, X_f, uv_f, X_b, uv_b, K)
+            p_new, q_new = _camera_points(T_new, X_f, X_b)
+            r_new = _stacked_residuals(p_new, q_new, uv_f, uv_b, K)
             c_new = float(r_new @ r_new)
             if np.isfinite(c_new) and c_new < cost:
                 improved, gain = True, cost - c_new
-                T, r, cost, lam = T_new, r_new, c_new, max(lam / 3, 1e-7)
+                T, p, q, r, cost, lam = T_new, p_new, q_new, r_new, c_new, max(lam / 3, 1e-7)
                 break
             lam *= 4
         if not improved or gain < 1e-10 * max(cost, 1.0):
@@ -150,13 +177,21 @@ def refine_pose(T: np.ndarray, X_f: np.ndarray, uv_f: np.ndarray, X_b: np.ndarra
     return T
 
 
-def _polish(T, X_kf, X_new, uv_kf, uv_new, K, cfg: PoseConfig, rounds: int = 3):
+def _polish(T, X_kf, X_new, uv_kf, uv_new, K, cfg: PoseConfig, rounds: int = 3, settled: dict | None = None):
     """(T, forward mask, reverse mask): LM on both directions' inliers, re-counted after each
-    round, while the inliers do not shrink."""
+    round, while the inliers do not shrink.
+
+    settled: inlier sets that an earlier hypothesis of the same matches refined to a fixed point
+    (LM on them re-counts to them), with that pose. Reaching one, this hypothesis would converge
+    to the same pose and set, so that result is returned without the LM (filled in here)."""
     fwd, rev = inlier_masks(T, X_kf, X_new, uv_kf, uv_new, K, cfg.ransac_px)
     if not cfg.refine:
         return T, fwd, rev
+    settled = {} if settled is None else settled
     for _ in range(rounds):
+        key = (fwd.tobytes(), rev.tobytes())
+        if key in settled:
+            return settled[key], fwd, rev
         if fwd.sum() + rev.sum() < cfg.min_points:
             break
         T_new = refine_pose(T, X_kf[fwd], uv_new[fwd], X_new[rev], uv_kf[rev], K)
@@ -166,6 +201,7 @@ def _polish(T, X_kf, X_new, uv_kf, uv_new, K, cfg: PoseConfig, rounds: int = 3):
         same = np.array_equal(f2, fwd) and np.array_equal(r2, rev)
         T, fwd, rev = T_new, f2, r2
         if same:
+            settled[key] = T
             break
     return T, fwd, rev
 
@@ -226,8 +262,9 @@ def estimate_pose(X_kf: np.ndarray, X_new: np.ndarray, uv_kf: np.ndarray, uv_new
     if cfg.prediction_hypothesis:
         hypotheses.append(("prediction", np.asarray(T_guess, np.float64)))
     best, gated = (None, np.zeros(M, bool), ""), False
+    settled: dict = {}   # hypotheses that reach one inlier set end at one pose: polish it once
     for name, T in hypotheses:
-        T, fwd, rev = _polish(T, X_kf, X_new, uv_kf, uv_new, K, cfg)
+        T, fwd, rev = _polish(T, X_kf, X_new, uv_kf, uv_new, K, cfg, settled=settled)
         inl = fwd | rev
         if gate and inl.sum() >= cfg.min_points:
             deg, m = deviation(T, T_guess)
