@@ -144,6 +144,34 @@ def test_ckpt_variant_changes_only_inference_settings(tmp_path, capsys):
     assert "refusing to overwrite" in capsys.readouterr().err
 
 
+def test_average_ckpts_is_the_leafwise_mean_and_refuses_other_architectures(tmp_path, capsys):
+    """benchmarks/average_ckpts.py: every weight of the result is the mean of the sources';
+    sources may differ in inference settings (the first one's are kept), not in architecture."""
+    import dataclasses
+
+    import jax
+    import jaxglue
+
+    mod = load_script("average_ckpts")
+    cfg = jaxglue.MatcherConfig(descriptor_dim=32, model_dim=32, layers=1, keypoint_encoder_layers=(16,))
+    a = jaxglue.save(jaxglue.init(cfg, 0), tmp_path / "a")
+    b = jaxglue.save(jaxglue.init(dataclasses.replace(cfg, match_threshold=0.3), 1), tmp_path / "b")
+    assert mod.main([str(a), str(b), str(tmp_path / "m")]) == 0
+    pa, pb, pm = (jaxglue.load(tmp_path / n, compute_dtype=None) for n in "abm")
+    for x, y, m in zip(*(jax.tree.leaves(p.variables) for p in (pa, pb, pm))):
+        np.testing.assert_allclose(m, (np.asarray(x) + np.asarray(y)) / 2, rtol=1e-6, atol=1e-7)
+    assert pm.config == pa.config
+    from jaxglue.checkpoint import read_metadata
+    assert read_metadata(tmp_path / "m")["extra"]["average_of"] == [str(a), str(b)]
+    wide = jaxglue.save(jaxglue.init(dataclasses.replace(cfg, model_dim=16), 2), tmp_path / "wide")
+    assert mod.main([str(a), str(wide), str(tmp_path / "w")]) == 2           # another architecture
+    assert mod.main([str(a), str(b), str(tmp_path / "m")]) == 2              # exists
+    assert mod.main([str(a), str(tmp_path / "w")]) == 2                      # one source
+    assert not (tmp_path / "w").exists()
+    err = capsys.readouterr().err
+    assert "model_dim" in err and "refusing to overwrite" in err
+
+
 def test_recall_at_precision_interpolates_the_models_curve(tmp_path, capsys):
     """The baseline's precision 0.8 lies between the model's curve points (P 0.6, R 0.9) and
     (P 1.0, R 0.5), so the recall there is 0.7; a model below it everywhere says so."""
