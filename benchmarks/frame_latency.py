@@ -68,8 +68,12 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=15)
     p.add_argument("--compute-dtype", default="auto", choices=jaxglue.precision.CONFIG_DTYPES,
                    help="auto = what jaxglue.load gives a user: bf16 where the CPU has bf16 units")
+    p.add_argument("--no-tune-allocator", action="store_true",
+                   help="keep glibc's default allocator (jaxglue.tune_allocator() is called otherwise, as the "
+                        "tracker does)")
     p.add_argument("--out", help="write the results as JSON")
     a = p.parse_args()
+    allocator = (jaxglue.runtime.allocator_settings() if a.no_tune_allocator else jaxglue.tune_allocator()).describe()
     if not (a.data / "associated.txt").is_file() and not (a.data / "rgb.txt").is_file():
         p.error(f"--data: {a.data} is not a TUM-format sequence (no associated.txt / rgb.txt)")
 
@@ -140,7 +144,7 @@ def main() -> None:
           f"{a.data.name} frames {iA} -> {iB}, {size[1]}x{size[0]}, {len(fA.kpts)} / {len(fB.kpts)} {extractor} keypoints "
           f"(NMS {nms_radius:g} px), "
           f"{a.ckpt} (L={params.config.layers}, Sinkhorn: at most {params.config.sinkhorn_iterations} iterations, stopped at tolerance {params.config.sinkhorn_tolerance:g}, "
-          f"{jaxglue.precision.describe_compute_dtype(a.compute_dtype)}), {n_matches} matches; median of {a.repeats}, interleaved")
+          f"{jaxglue.precision.describe_compute_dtype(a.compute_dtype)}), {n_matches} matches; median of {a.repeats}, interleaved; {allocator}")
     total = ms["features"] + ms["prior"] + ms["match"]
     for k in parts:
         share = f"{100 * ms[k] / total:5.1f} % of features + prior + match" if k in ("features", "prior", "match") else ""
@@ -148,7 +152,7 @@ def main() -> None:
     print(f"  sum of parts {total:8.1f} ms; with the jitted prior {total - ms['prior'] + ms['prior (jit)']:.1f} ms")
     if a.out:
         with open(a.out, "w") as f:
-            json.dump({"cpu": cpu_name(), "cpu_flags": cpu_bf16(), "ms": ms, "first_call_s": first,
+            json.dump({"cpu": cpu_name(), "cpu_flags": cpu_bf16(), "allocator": allocator, "ms": ms, "first_call_s": first,
                        "keypoints": [len(fA.kpts), len(fB.kpts)], "extractor": extractor, "nms_radius": nms_radius,
                        "matches": n_matches,
                        "compute_dtype": a.compute_dtype,

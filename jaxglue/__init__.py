@@ -26,12 +26,13 @@ Entry points: ``jaxglue.init(config, key)``, ``jaxglue.load(path)`` (a model or 
 ``jaxglue.match_two_pass(params, kpts, desc, image_size=...)`` (:mod:`jaxglue.two_pass`).
 """
 
-from jaxglue import attention, checks, geometry, imu, losses, precision, prior, sinkhorn, uncertainty
+from jaxglue import attention, checks, geometry, imu, losses, precision, prior, runtime, sinkhorn, uncertainty
 from jaxglue.api import BUCKETS, MatchResult, init, match, match_batch, warmup
 from jaxglue.checkpoint import load, save
 from jaxglue.convert import from_superglue
 from jaxglue.imu import Preintegrated, preintegrate, preintegrate_with_covariance, relative_pose_covariance
 from jaxglue.model import Matcher, MatcherConfig, MatcherParams, PairBatch
+from jaxglue.runtime import tune_allocator
 from jaxglue.prior import (Prior, prior_from_depth, prior_from_epipolar, prior_from_fundamental,
                            prior_from_homography, prior_from_keypoint_depth, prior_from_warps)
 from jaxglue.two_pass import TwoPassConfig, TwoPassInfo, match_two_pass

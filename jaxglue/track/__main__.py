@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-evo", action="store_true", help="compute ATE / RPE with jaxglue's own code even if evo is installed")
     p.add_argument("--out", default=None, help="run folder (default: runs/track-<sequence>-<time>)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-tune-allocator", action="store_true",
+                   help="keep glibc's default allocator (by default jaxglue.tune_allocator() keeps freed memory for "
+                        "reuse: SIFT extraction about 1.7x faster here; timings only, the tracks are the same)")
     return p
 
 
@@ -129,6 +132,9 @@ def _run(args) -> int:
     from jaxglue.track.motion import ImuModel
     from jaxglue.track.odometry import FeatureStore, TrackerConfig, track
     from jaxglue.track.report import prepare_out_dir, write_run
+    from jaxglue.runtime import allocator_settings, tune_allocator
+
+    allocator = (allocator_settings() if args.no_tune_allocator else tune_allocator()).describe()
 
     root = Path(args.data_root)
     if not root.is_dir():
@@ -182,7 +188,7 @@ def _run(args) -> int:
     config = {"tool": "python -m jaxglue.track", "sequence": seq.name, "data_root": str(root),
               "frames": f"{start}:{end} step {cfg.step}", "frames_without_gt_skipped": skipped, "imu_gaps": sorted(gaps), "tracker": cfg.to_dict(),
               "matchers": names, "model": args.ckpt if params is not None else None,
-              "cpu": cpu_info().describe(), "argv": sys.argv}
+              "cpu": cpu_info().describe(), "allocator": allocator, "argv": sys.argv}
     rows = write_run(out, seq, results, config, use_evo=False if args.no_evo else None,
                      draw_worst=lambda r, p: _draw_worst(seq, r, p))
     from jaxglue.track.report import markdown_table
