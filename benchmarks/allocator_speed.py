@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "tum_fr1_rpy_full"
 
 
-def child(data: str, keypoints: list[int], tuned: bool, repeats: int) -> dict:
+def child(data: str, keypoints: list[int], tuned: bool, repeats: int, arenas: int | None = None) -> dict:
     import resource
     import time
 
@@ -37,7 +37,7 @@ def child(data: str, keypoints: list[int], tuned: bool, repeats: int) -> dict:
     from jaxglue.data.tum_format import read_tum
     from jaxglue.features import FeatureConfig, extract
 
-    settings = jaxglue.tune_allocator() if tuned else jaxglue.runtime.allocator_settings()
+    settings = (jaxglue.tune_allocator(arenas=arenas) if tuned else jaxglue.runtime.allocator_settings())
     seq = read_tum(Path(data))[0]
     images = [seq.image(k) for k in range(0, min(len(seq), 200), 20)][:10]
     cfg = FeatureConfig(nms_radius=0)
@@ -86,10 +86,12 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--hugetlb", action="store_true", help="also processes with GLIBC_TUNABLES=glibc.malloc.hugetlb=1")
     ap.add_argument("--out", help="write the rows as JSON here")
-    ap.add_argument("--child", choices=("default", "tuned"), help=argparse.SUPPRESS)
+    ap.add_argument("--arenas", action="store_true", help="also processes with tune_allocator(arenas=1)")
+    ap.add_argument("--child", choices=("default", "tuned", "tuned1"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
-        print(json.dumps(child(args.data, args.keypoints, args.child == "tuned", args.repeats)))
+        print(json.dumps(child(args.data, args.keypoints, args.child != "default", args.repeats,
+                               1 if args.child == "tuned1" else None)))
         return 0
     if not Path(args.data).is_dir():
         print(f"error: --data {args.data}: not a folder", file=sys.stderr)
@@ -98,6 +100,8 @@ def main(argv=None) -> int:
 
     print(cpu_info().describe())
     kinds = [("default", "default", {}), ("tuned", "tuned", {})]
+    if args.arenas:
+        kinds.append(("tuned, one arena", "tuned1", {}))
     if args.hugetlb:
         kinds.append(("default + hugetlb", "default", {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}))
     rows = []

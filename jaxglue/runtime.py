@@ -29,6 +29,7 @@ import sys
 # mallopt parameter numbers (glibc malloc.h)
 M_TRIM_THRESHOLD = -1
 M_MMAP_THRESHOLD = -3
+M_ARENA_MAX = -8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,11 +40,13 @@ class AllocatorSettings:
     mmap_threshold_mb: int
     trim_threshold_mb: int
     reason: str = ""
+    arenas: int | None = None
 
     def describe(self) -> str:
         if self.applied:
+            arenas = f", at most {self.arenas} arena(s)" if self.arenas else ""
             return (f"glibc malloc: mmap threshold {self.mmap_threshold_mb} MB, trim threshold "
-                    f"{self.trim_threshold_mb} MB (freed memory reused)")
+                    f"{self.trim_threshold_mb} MB{arenas} (freed memory reused)")
         return f"allocator defaults ({self.reason})"
 
 
@@ -62,7 +65,8 @@ def _glibc():
     return libc, ""
 
 
-def tune_allocator(mmap_threshold_mb: int = 256, trim_threshold_mb: int = 512) -> AllocatorSettings:
+def tune_allocator(mmap_threshold_mb: int = 256, trim_threshold_mb: int = 512,
+                   arenas: int | None = None) -> AllocatorSettings:
     """Raise glibc's mmap and trim thresholds so that large blocks freed by one frame (SIFT's
     pyramid) are reused by the next instead of being unmapped and faulted in again.
 
@@ -70,11 +74,18 @@ def tune_allocator(mmap_threshold_mb: int = 256, trim_threshold_mb: int = 512) -
     growing dynamically to at most 32 MB). trim_threshold_mb: free heap kept before returning
     any to the OS (default 128 KB, dynamic). Returns what was done; on a C library other than
     glibc nothing is changed (``applied`` False). Calling it again with other values applies them.
+
+    arenas: at most this many malloc arenas (None: glibc's default, 8 per core). A thread's own
+    arena grows in sub-heaps of at most 64 MB, so larger blocks allocated off the main thread
+    (XLA's buffers at N = 2048) are mapped from the OS whatever the threshold; with 1 every
+    thread shares the main heap. Takes effect for threads that have not allocated yet.
     """
     global _applied
     for name, v in (("mmap_threshold_mb", mmap_threshold_mb), ("trim_threshold_mb", trim_threshold_mb)):
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 4096:
             raise ValueError(f"tune_allocator: {name} expected an int in [1, 4096] (MB), got {v!r}")
+    if arenas is not None and (isinstance(arenas, bool) or not isinstance(arenas, int) or arenas < 1):
+        raise ValueError(f"tune_allocator: arenas expected None or an int >= 1, got {arenas!r}")
     if trim_threshold_mb < mmap_threshold_mb:
         raise ValueError(f"tune_allocator: trim_threshold_mb ({trim_threshold_mb}) must be at least "
                          f"mmap_threshold_mb ({mmap_threshold_mb}), or freed blocks are given back at once")
@@ -83,9 +94,10 @@ def tune_allocator(mmap_threshold_mb: int = 256, trim_threshold_mb: int = 512) -
         _applied = AllocatorSettings(False, mmap_threshold_mb, trim_threshold_mb, why)
         return _applied
     ok = (libc.mallopt(M_MMAP_THRESHOLD, mmap_threshold_mb << 20) == 1
-          and libc.mallopt(M_TRIM_THRESHOLD, trim_threshold_mb << 20) == 1)
+          and libc.mallopt(M_TRIM_THRESHOLD, trim_threshold_mb << 20) == 1
+          and (arenas is None or libc.mallopt(M_ARENA_MAX, arenas) == 1))
     _applied = AllocatorSettings(ok, mmap_threshold_mb, trim_threshold_mb,
-                                 "" if ok else "glibc refused the values (mallopt returned 0)")
+                                 "" if ok else "glibc refused the values (mallopt returned 0)", arenas)
     return _applied
 
 

@@ -52,7 +52,8 @@ def test_tuned_allocator_reuses_freed_blocks_instead_of_faulting_them_in_again()
 
 def test_tune_allocator_refuses_values_that_cannot_work():
     for kw in ({"mmap_threshold_mb": 0}, {"mmap_threshold_mb": True}, {"trim_threshold_mb": 10 ** 6},
-               {"mmap_threshold_mb": 64, "trim_threshold_mb": 32}, {"mmap_threshold_mb": 1.5}):
+               {"mmap_threshold_mb": 64, "trim_threshold_mb": 32}, {"mmap_threshold_mb": 1.5}, {"arenas": 0},
+               {"arenas": True}):
         with pytest.raises(ValueError, match="tune_allocator"):
             tune_allocator(**kw)
 
@@ -61,9 +62,10 @@ def test_allocator_settings_say_what_was_done():
     import jaxglue
 
     out = subprocess.run([sys.executable, "-c", "import jaxglue; print(jaxglue.runtime.allocator_settings().describe()); "
-                          "print(jaxglue.tune_allocator(64, 128).describe())"], capture_output=True, text=True,
+                          "print(jaxglue.tune_allocator(64, 128).describe()); print(jaxglue.tune_allocator(arenas=1).describe())"], capture_output=True, text=True,
                          check=True).stdout.splitlines()
     assert out[0] == "allocator defaults (tune_allocator() not called)"
     if _glibc()[0] is not None:
-        assert out[1].startswith("glibc malloc: mmap threshold 64 MB, trim threshold 128 MB")
+        assert out[1].startswith("glibc malloc: mmap threshold 64 MB, trim threshold 128 MB (")
+        assert out[2].startswith("glibc malloc: mmap threshold 256 MB, trim threshold 512 MB, at most 1 arena(s)")
     assert jaxglue.tune_allocator is tune_allocator
