@@ -114,6 +114,9 @@ def _all_trained_with_covariance(ckpts: list[str]) -> bool:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    # SIFT's pyramid reused frame to frame instead of faulted in again (speed only; jaxglue.runtime)
+    from jaxglue.runtime import tune_allocator
+    tune_allocator()
     from jaxglue.evaluation import EvalConfig, EvaluationError, evaluate_checkpoints, markdown_table, parse_noise_levels
 
     try:  # every flag is checked before any data is read

@@ -174,6 +174,9 @@ def init_distributed(args) -> None:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    # SIFT's pyramid reused frame to frame instead of faulted in again (speed only; jaxglue.runtime)
+    from jaxglue.runtime import tune_allocator
+    tune_allocator()
 
     if args.resume and not args.workdir:
         print("error: --resume needs --workdir", file=sys.stderr)
