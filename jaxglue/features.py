@@ -71,6 +71,29 @@ class FeatureConfig:
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
 
 
+def config_for(model, max_keypoints: int | None = None) -> FeatureConfig:
+    """The FeatureConfig that `model` (a shipped name such as "pretrained", or a model / run
+    folder) was trained with: its extractor, NMS radius, SIFT contrast thresholds and, unless
+    `max_keypoints` is given, its keypoint count. Random fill-in (a training device) is off.
+
+    Use it so that the keypoints a model sees are the kind it learned: ``pretrained`` takes the
+    detector's raw top-N (``nms_radius`` 0), ``sift-prior-l2`` 4-px NMS (this module's default).
+    A model without a training record (converted weights) is an error: pass a FeatureConfig."""
+    from jaxglue.checkpoint import training_data_config
+
+    d = training_data_config(model)
+    if not d:
+        raise ValueError(f"model {model!r}: no training record (converted or older weights); build a "
+                         f"FeatureConfig for the keypoints it expects")
+    # a field missing from an older record had, in training, the default it was introduced with
+    return FeatureConfig(
+        extractor=d.get("extractor", FeatureConfig.extractor),
+        max_keypoints=int(max_keypoints if max_keypoints is not None else d.get("keypoints", FeatureConfig.max_keypoints)),
+        nms_radius=float(d.get("nms_radius", FeatureConfig.nms_radius)),
+        contrast_threshold=float(d.get("contrast_threshold", SIFT_CONTRAST_THRESHOLD)),
+        fill_contrast_threshold=float(d.get("fill_contrast_threshold", 0.0)))
+
+
 class Features(NamedTuple):
     """kpts [N, 2] float32 pixels, desc [N, C] float32 (unit norm), scores [N] in [0, 1],
     random [N] bool (True for fill-in keypoints)."""

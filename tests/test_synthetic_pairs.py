@@ -817,3 +817,19 @@ def test_train_scales_leave_the_random_camera_world_native(tmp_path):
     assert names and not any("@" in n for n in names)
     sizes = {S.draw_camera(np.random.default_rng([0, i, 1]))[1:] for i in range(3)}
     assert {tuple(s.image_size[::-1]) for p in train.parts for s in p.seqs.values()} <= sizes
+
+
+def test_config_for_gives_each_shipped_model_the_keypoints_it_was_trained_on(tmp_path):
+    import jaxglue
+
+    pre = F.config_for("pretrained")
+    assert (pre.extractor, pre.nms_radius, pre.max_keypoints, pre.fill_random) == ("sift", 0.0, 512, False)
+    assert pre.key() == F.FeatureConfig(nms_radius=0.0).key()        # the training cache of the raw top-N
+    # an older record without the NMS field: trained with the 4-px NMS of its time
+    assert F.config_for("sift-prior-l2").nms_radius == 4.0
+    assert F.config_for("orb-prior-l2").extractor == "orb"
+    assert F.config_for("pretrained", max_keypoints=2048).max_keypoints == 2048
+    cfg = jaxglue.MatcherConfig(descriptor_dim=32, model_dim=32, layers=1, keypoint_encoder_layers=(16,))
+    bare = jaxglue.save(jaxglue.init(cfg, 0), tmp_path / "bare")     # no training record
+    with pytest.raises(ValueError, match="no training record"):
+        F.config_for(bare)
