@@ -73,8 +73,9 @@ class FeatureConfig:
 
 def config_for(model, max_keypoints: int | None = None) -> FeatureConfig:
     """The FeatureConfig that `model` (a shipped name such as "pretrained", or a model / run
-    folder) was trained with: its extractor, NMS radius, SIFT contrast thresholds and, unless
-    `max_keypoints` is given, its keypoint count. Random fill-in (a training device) is off.
+    folder) was trained with: its extractor, NMS radius and, unless `max_keypoints` is given,
+    its keypoint count. Random fill-in (a training device) is off; SIFT's contrast thresholds
+    are OpenCV's (training has no setting for them).
 
     Use it so that the keypoints a model sees are the kind it learned: ``pretrained`` takes the
     detector's raw top-N (``nms_radius`` 0), ``sift-prior-l2`` 4-px NMS (this module's default).
@@ -89,9 +90,7 @@ def config_for(model, max_keypoints: int | None = None) -> FeatureConfig:
     return FeatureConfig(
         extractor=d.get("extractor", FeatureConfig.extractor),
         max_keypoints=int(max_keypoints if max_keypoints is not None else d.get("keypoints", FeatureConfig.max_keypoints)),
-        nms_radius=float(d.get("nms_radius", FeatureConfig.nms_radius)),
-        contrast_threshold=float(d.get("contrast_threshold", SIFT_CONTRAST_THRESHOLD)),
-        fill_contrast_threshold=float(d.get("fill_contrast_threshold", 0.0)))
+        nms_radius=float(d.get("nms_radius", FeatureConfig.nms_radius)))
 
 
 class Features(NamedTuple):

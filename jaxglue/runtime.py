@@ -8,8 +8,9 @@ mapped from the OS and returned after each image, so every frame zero-fills ~17 
 high mmap threshold and trim threshold the same blocks are reused from frame to frame.
 
 Measured (2-core AMD EPYC, AVX2 only, a shared host, ``benchmarks/allocator_speed.py``):
-``jaxglue.features.extract`` of a TUM frame (SIFT top-512, raw) from ~17 000 to ~150 page
-faults per frame and about half the time; the model's match is unchanged at N = 512.
+``jaxglue.features.extract`` of a TUM frame (SIFT top-512, raw) in a front end's loop went
+from ~18 000 page faults per frame to none, and from 77-87 ms to 40-45 ms; the model's match
+is level at N = 512.
 
 The settings are process-wide, so the library never applies them by itself: the command-line
 tools call :func:`tune_allocator` at start-up (``--no-tune-allocator`` turns it off), and an
